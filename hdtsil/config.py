@@ -165,6 +165,9 @@ class RunConfig:
     """Episodes averaged by the reward and success-ratio metrics."""
     torch_threads: int = 1
     """torch.set_num_threads for the run (1 or 2 on a small machine)."""
+    tune_allocator: bool = True
+    """Keep freed memory in the process (glibc ``mallopt``, ``hdtsil.runtime``): page faults
+    on the policy's large temporaries otherwise cost a large share of each update."""
     tensorboard: bool = True
     """Also write TensorBoard scalars when tensorboard is installed."""
     progress: bool = True

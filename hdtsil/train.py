@@ -52,6 +52,7 @@ _RESUMABLE = {
     "tensorboard",
     "progress",
     "torch_threads",
+    "tune_allocator",
 }
 
 
@@ -201,8 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         target = exc.filename or args.out
         _fail(parser, f"run directory {target} is not writable ({exc.strerror or exc})")
 
-    import torch
-
+    from hdtsil import runtime
     from hdtsil.agents.flat import CHECKPOINT_FILE, FlatDTSIL
     from hdtsil.checkpoint import CheckpointError
 
@@ -210,7 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.resume:
             agent = FlatDTSIL.load(out)  # built with the saved config's torch_threads
             agent.config = cfg
-            torch.set_num_threads(cfg.torch_threads)  # a resume may change it
+            runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it
         else:
             agent = FlatDTSIL(cfg.task, cfg)
     except (

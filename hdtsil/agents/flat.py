@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 import tasks.registry as registry
+from hdtsil import runtime
 from hdtsil.agents.baselines import AlgoSpec, algo_spec
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
 from hdtsil.buffer import TrajectoryBuffer
@@ -188,7 +189,7 @@ class FlatDTSIL:
         self.task = registry.get(cfg.task)
         self.algo: AlgoSpec = algo_spec(cfg.agent.algo)
         a = cfg.agent
-        torch.set_num_threads(cfg.torch_threads)
+        runtime.configure(cfg.torch_threads, cfg.tune_allocator)
         self.seeds = seeds = component_seeds(cfg.seed)
         spec = self.task.embedding_spec
         self.spec = spec

@@ -8,94 +8,176 @@ update z, new n)::
     n = tanh(W_in x + b_in + r * (W_hn h + b_hn))
     h' = (1 - z) * n + z * h
 
-with ``h`` multiplied by ``keep[t]`` (0 where the recurrent state is reset) before step t.
+with ``h`` set to zero before every step t where ``reset[t]``.
 
 Why by hand: recurrent PPO spends most of its time unrolling the GRU over 128 steps of small
-minibatches, where autograd's per-operation bookkeeping dominates. Here the input projections
-of all T steps are one matrix product (outside, under autograd), the loop does one product
-per step, and the backward loop accumulates the recurrent weight gradient with one product
-over all steps at the end. ``tests/hdtsil/test_nets.py`` checks it against ``nn.GRUCell``
-and with ``torch.autograd.gradcheck``.
+minibatches, where the cost of each step is the fixed cost of a handful of small operations,
+not arithmetic. Three things cut the number of sequential steps and operations:
+
+1. Segment packing. A reset cuts an environment's sequence into independent segments (each
+   starts from zero, or from ``h0`` for the first). All segments are unrolled together,
+   longest first, in the packed layout of variable-length sequences: position p of every
+   segment still running, then position p+1, ... So the loop takes P steps (P the longest
+   segment) instead of T, over exactly the T*B rows there are, with no padding. Apple-Gold
+   episodes end within 45 steps, so a 128-step rollout needs at most 45.
+2. The input projections of all steps are one matrix product, outside the loop, under
+   autograd; the loop does one product per step.
+3. The backward loop only carries the gradient through time; every gradient that does not
+   depend on it, and the recurrent weight's gradient (one product over all steps), are
+   computed outside the loop.
+
+``tests/hdtsil/test_nets.py`` checks it against an ``nn.GRUCell`` loop (with resets) and with
+``torch.autograd.gradcheck``.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
 
 class _GRUUnroll(torch.autograd.Function):
+    """Hidden states of a GRU without resets over sequences in packed layout.
+
+    ``gi`` (N, 3H) holds the input projections step by step: step t is the next ``sizes[t]``
+    rows (a non-increasing list: sequences sorted longest first, row j of a step continues
+    row j of the step before), N = sum(sizes). ``h0`` (sizes[0], H). Returns (N, H) in the
+    same layout. Equal sizes [B] * T are just a time-major (T*B, .) sequence.
+    """
+
     @staticmethod
     def forward(
-        ctx: Any, gi: Tensor, w_hh: Tensor, b_hh: Tensor, h0: Tensor, keep: Tensor
+        ctx: Any, gi: Tensor, w_hh: Tensor, b_hh: Tensor, h0: Tensor, sizes: list[int]
     ) -> Tensor:
-        t_len = gi.shape[0]
         hsz = h0.shape[-1]
-        gi_rz, gi_n = gi[..., : 2 * hsz], gi[..., 2 * hsz :]
-        h = h0
-        hps, rzs, ns, ghns, hs = [], [], [], [], []
+        out = gi.new_empty(gi.shape[0], hsz)
+        ns = gi.new_empty(gi.shape[0], hsz)
+        rzs = gi.new_empty(gi.shape[0], 2 * hsz)
+        ghs = gi.new_empty(gi.shape[0], 3 * hsz)
         w_t = w_hh.t()
-        for t in range(t_len):
-            hp = h * keep[t]
-            gh = torch.addmm(b_hh, hp, w_t)
-            rz = torch.sigmoid(gi_rz[t] + gh[:, : 2 * hsz])
-            gh_n = gh[:, 2 * hsz :]
-            n = torch.tanh(torch.addcmul(gi_n[t], rz[:, :hsz], gh_n))
-            h = torch.lerp(n, hp, rz[:, hsz:])  # (1 - z) * n + z * hp
-            hps.append(hp)
-            rzs.append(rz)
-            ns.append(n)
-            ghns.append(gh_n)
-            hs.append(h)
-        out = torch.stack(hs)
-        ctx.save_for_backward(
-            w_hh, keep, torch.stack(hps), torch.stack(rzs), torch.stack(ns), torch.stack(ghns)
-        )
+        h = h0
+        for k, gi_t, out_t, rz, gh, n in zip(
+            sizes, gi.split(sizes), out.split(sizes), rzs.split(sizes), ghs.split(sizes),
+            ns.split(sizes), strict=True,
+        ):  # fmt: skip
+            if k < h.shape[0]:
+                h = h[:k]
+            torch.addmm(b_hh, h, w_t, out=gh)
+            torch.add(gi_t[:, : 2 * hsz], gh[:, : 2 * hsz], out=rz).sigmoid_()
+            torch.addcmul(gi_t[:, 2 * hsz :], rz[:, :hsz], gh[:, 2 * hsz :], out=n).tanh_()
+            torch.lerp(n, h, rz[:, hsz:], out=out_t)  # (1 - z) * n + z * h
+            h = out_t
+        ctx.save_for_backward(w_hh, h0, out, rzs, ns, ghs)
+        ctx.sizes = sizes
         return out
 
     @staticmethod
     def backward(ctx: Any, d_out: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, None]:
-        w_hh, keep, hps, rzs, ns, ghns = ctx.saved_tensors
-        t_len, b, hsz = hps.shape
-        r, z = rzs[..., :hsz], rzs[..., hsz:]
+        w_hh, h0, out, rzs, ns, ghs = ctx.saved_tensors
+        sizes = ctx.sizes
+        n_rows, hsz = out.shape
+        # The state each step started from: h0, then the previous step's first rows.
+        steps = out.split(sizes)
+        if len(set(sizes)) == 1:
+            hps = torch.cat([h0, out[: n_rows - sizes[0]]])
+        else:
+            hps = torch.cat([h0, *(o[:k] for o, k in zip(steps[:-1], sizes[1:], strict=True))])
+        r, z = rzs[:, :hsz], rzs[:, hsz:]
         # Everything that does not depend on the incoming gradient, for all steps at once:
-        # d_gi[t] = dh[t] * gain[t] (per gate), d_gh[t] = d_gi[t] * (1, 1, r).
+        # d_gi = dh * gain (per gate), d_gh = dh * gain_h.
         dn_dh = (1.0 - z) * (1.0 - ns * ns)  # through n's tanh
         gain = torch.stack(
-            [dn_dh * ghns * r * (1.0 - r), (hps - ns) * z * (1.0 - z), dn_dh], dim=2
-        )  # (T, B, 3, H)
-        gh_scale = torch.stack([torch.ones_like(r), torch.ones_like(r), r], dim=2)
-        gh_scale_keep = gh_scale * keep.unsqueeze(-1)
-        z_keep = z * keep
-        d_gi = d_out.new_empty(t_len, b, 3, hsz)
-        d_next = d_out.new_zeros(b, hsz)
-        for t in range(t_len - 1, -1, -1):
-            dh = d_out[t] + d_next
-            torch.mul(dh.unsqueeze(1), gain[t], out=d_gi[t])
-            d_gh_keep = (d_gi[t] * gh_scale_keep[t]).reshape(b, 3 * hsz)
-            # d h_{t-1} = keep * (dh * z + d_gh @ W_hh)
-            d_next = torch.addmm(dh * z_keep[t], d_gh_keep, w_hh)
-        flat_gh = (d_gi * gh_scale).reshape(t_len * b, 3 * hsz)
-        d_w = flat_gh.t() @ hps.reshape(t_len * b, hsz)
+            [dn_dh * ghs[:, 2 * hsz :] * r * (1.0 - r), (hps - ns) * z * (1.0 - z), dn_dh],
+            dim=1,
+        )  # (N, 3, H)
+        gain_h = gain.clone()
+        gain_h[:, 2] *= r
+        dhs = torch.empty_like(out)
+        # d h_{t-1} for every sequence: the rows of sequences that end at step t-1 have never
+        # been written (later steps have fewer rows), so they hold the zero they need.
+        d_next = d_out.new_zeros(sizes[0], hsz)
+        for k, d_out_t, dh, gh_t, z_t in zip(
+            sizes[::-1], d_out.split(sizes)[::-1], dhs.split(sizes)[::-1],
+            gain_h.split(sizes)[::-1], z.split(sizes)[::-1], strict=True,
+        ):  # fmt: skip
+            d_k = d_next[:k] if k < sizes[0] else d_next
+            torch.add(d_out_t, d_k, out=dh)
+            d_gh = (dh.unsqueeze(1) * gh_t).view(k, 3 * hsz)
+            torch.addmm(dh * z_t, d_gh, w_hh, out=d_k)  # d h_{t-1} = dh * z + d_gh @ W_hh
+        d_gi = (dhs.unsqueeze(1) * gain).view(n_rows, 3 * hsz)
+        flat_gh = (dhs.unsqueeze(1) * gain_h).view(n_rows, 3 * hsz)
+        d_w = flat_gh.t() @ hps
         d_b = flat_gh.sum(0)
-        return d_gi.reshape(t_len, b, 3 * hsz), d_w, d_b, d_next, None
+        return d_gi, d_w, d_b, d_next, None
+
+
+class SegmentPacking(NamedTuple):
+    """How the steps of a (T, B) sequence with resets are laid out as packed segments."""
+
+    index: Tensor
+    """(B*T,) int64: packed row of each step, env-major order (b, t)."""
+    order: Tensor
+    """(B*T,) int64: env-major step of each packed row (the inverse of ``index``)."""
+    sizes: list[int]
+    """Live segments at each position p = 0 .. P-1 (non-increasing; P the longest)."""
+    env: Tensor
+    """(S,) int64: the environment of each segment, longest first."""
+    from_h0: Tensor
+    """(S, 1) float: 1 for segments that start from ``h0`` (an env's first, not reset)."""
+
+
+def pack_segments(reset: Tensor) -> SegmentPacking:
+    """The packed segment layout of :mod:`this module <hdtsil.nets.gru>` for resets (T, B)."""
+    t_len, b = reset.shape
+    starts = reset.t().clone()
+    starts[:, 0] = True
+    flat = starts.reshape(-1)
+    n = flat.numel()
+    seg = torch.cumsum(flat, 0) - 1  # segment of each env-major step
+    first = torch.nonzero(flat).squeeze(1)  # env-major index of each segment's first step
+    pos = torch.arange(n, device=reset.device) - first[seg]
+    lengths = torch.diff(first, append=first.new_tensor([n]))
+    by_length = torch.sort(lengths, descending=True, stable=True).indices  # column -> segment
+    column = torch.empty_like(by_length)
+    column[by_length] = torch.arange(by_length.numel(), device=reset.device)
+    first = first[by_length]
+    env = torch.div(first, t_len, rounding_mode="floor")
+    from_h0 = ((first % t_len == 0) & ~reset[0].index_select(0, env)).unsqueeze(1)
+    counts = (lengths.unsqueeze(0) > torch.arange(int(lengths.max())).unsqueeze(1)).sum(1)
+    offsets = torch.cumsum(counts, 0) - counts  # first packed row of each position
+    index = offsets[pos] + column[seg]
+    order = torch.empty_like(index)
+    order[index] = torch.arange(n, device=reset.device)
+    return SegmentPacking(index, order, counts.tolist(), env, from_h0.float())
 
 
 def gru_unroll(
     x: Tensor,
     h0: Tensor,
-    keep: Tensor,
     weight_ih: Tensor,
     weight_hh: Tensor,
     bias_ih: Tensor,
     bias_hh: Tensor,
+    reset: Tensor | None = None,
 ) -> Tensor:
     """Hidden states (T, B, H) of a GRU over inputs x (T, B, E) from h0 (B, H).
 
-    ``keep`` (T, B, 1) multiplies the state before each step (0.0 resets it). Parameters use
-    the ``nn.GRUCell`` layout: ``weight_ih`` (3H, E), ``weight_hh`` (3H, H), biases (3H,).
+    ``reset`` (T, B) bool, optional, zeroes the state before the steps where it is set.
+    Parameters use the ``nn.GRUCell`` layout: ``weight_ih`` (3H, E), ``weight_hh`` (3H, H),
+    biases (3H,).
     """
-    gi = torch.nn.functional.linear(x, weight_ih, bias_ih)
-    return _GRUUnroll.apply(gi, weight_hh, bias_hh, h0, keep)
+    t_len, b = x.shape[:2]
+    if reset is None or t_len == 1 or not bool(reset[1:].any()):
+        if reset is not None:
+            h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
+        gi = torch.nn.functional.linear(x.reshape(t_len * b, -1), weight_ih, bias_ih)
+        out = _GRUUnroll.apply(gi, weight_hh, bias_hh, h0, [b] * t_len)
+        return out.view(t_len, b, -1)
+    pk = pack_segments(reset)
+    x_packed = x.transpose(0, 1).reshape(b * t_len, -1).index_select(0, pk.order)
+    gi = torch.nn.functional.linear(x_packed, weight_ih, bias_ih)
+    h0_seg = h0.index_select(0, pk.env) * pk.from_h0
+    out = _GRUUnroll.apply(gi, weight_hh, bias_hh, h0_seg, pk.sizes).index_select(0, pk.index)
+    return out.view(b, t_len, -1).transpose(0, 1)

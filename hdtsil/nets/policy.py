@@ -10,7 +10,8 @@ observation o_t. The network:
    state (``demo_encoder="gru"``, as the official release does) or the features themselves
    (``"fc"``);
 4. additive (Bahdanau) attention of h_t over the valid encoder outputs:
-   ``score_j = v . tanh(W h_t + U enc_j)``, softmax over valid j, ``readout = sum_j w_j enc_j``;
+   ``score_j = v . tanh(W h_t + U enc_j)``, softmax over valid j, ``readout = sum_j w_j enc_j``
+   (:mod:`hdtsil.nets.attention`, with a hand-written backward pass);
 5. ``[readout, h_t, obs features]`` -> linear policy head (categorical or Gaussian) and linear
    value head.
 
@@ -40,13 +41,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from hdtsil.nets.attention import additive_attention
 from hdtsil.nets.config import NetConfig
 from hdtsil.nets.encoders import make_encoder
 from hdtsil.nets.gru import gru_unroll
 from hdtsil.nets.heads import ActionDist, CategoricalHead, GaussianHead
-
-# Score given to masked demo states; exp(-1e9 - max) is exactly 0 in float32.
-_MASKED_SCORE = -1e9
 
 
 class PolicyOutput(NamedTuple):
@@ -243,13 +242,10 @@ class TrajectoryPolicy(nn.Module):
 
     # ------------------------------------------------------------------ network
 
-    def _gru(self, x: Tensor, h0: Tensor, keep: Tensor) -> Tensor:
-        g = self.gru
-        return gru_unroll(x, h0, keep, g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh)
-
-    def _unroll(self, x: Tensor, reset: Tensor, h0: Tensor) -> Tensor:
+    def _unroll(self, x: Tensor, reset: Tensor | None, h0: Tensor) -> Tensor:
         """GRU over time with h zeroed before every step where ``reset``; (T, B, H)."""
-        return self._gru(x, h0, (~reset).unsqueeze(-1).to(x.dtype))
+        g = self.gru
+        return gru_unroll(x, h0, g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh, reset)
 
     def _encode_parts(self, parts: Tensor, mask: Tensor) -> Tensor:
         """Encoder outputs (K, M, E) for K demo parts (K, M, D) with prefix masks (K, M).
@@ -261,8 +257,8 @@ class TrajectoryPolicy(nn.Module):
         if self.config.demo_encoder == "fc":
             return d
         x = d.transpose(0, 1)  # (M, K, E)
-        keep = x.new_ones(x.shape[0], x.shape[1], 1)
-        return self._gru(x, x.new_zeros(x.shape[1], self.hidden_size), keep).transpose(0, 1)
+        h0 = x.new_zeros(x.shape[1], self.hidden_size)
+        return self._unroll(x, None, h0).transpose(0, 1).contiguous()
 
     def _part_keys(self, parts: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Encoder outputs (K, M, E) and attention keys (K, M, A) of K demo parts."""
@@ -323,14 +319,9 @@ class TrajectoryPolicy(nn.Module):
             ids = inverse[ids]
             demo_u = rows[:, : m1 * d].reshape(-1, m1, d)
             enc_u, keys_u = self._part_keys(demo_u, rows[:, m1 * d :] > 0.5)  # (K, M, E/A)
-        query = self.att_query(hs.transpose(0, 1).reshape(b * t, 1, -1))  # (BT, 1, A)
-        keys = keys_u.index_select(0, ids).add_(query)
-        score = self.att_v(torch.tanh(keys)).squeeze(-1)  # (BT, M)
-        score = score.masked_fill(~mask_bt, _MASKED_SCORE)
-        weights = torch.softmax(score, dim=-1) * mask_bt.any(-1, keepdim=True)
-        # Multiply-and-sum, not bmm: CPU bmm over 1024 tiny (1 x M) @ (M x E) products is a
-        # per-matrix loop in its backward pass.
-        readout = (weights.unsqueeze(-1) * enc_u.index_select(0, ids)).sum(1)
+        query = self.att_query(hs.transpose(0, 1).reshape(b * t, -1))  # (BT, A)
+        v = self.att_v.weight.view(-1)
+        readout = additive_attention(query, keys_u, enc_u, v, ids, mask_bt)  # (BT, E)
         return readout.reshape(b, t, -1).transpose(0, 1)
 
     def forward(

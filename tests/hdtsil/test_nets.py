@@ -17,7 +17,8 @@ from hdtsil.nets import (
     TrajectoryPolicy,
     make_encoder,
 )
-from hdtsil.nets.gru import _GRUUnroll, gru_unroll
+from hdtsil.nets.attention import additive_attention, additive_attention_reference
+from hdtsil.nets.gru import _GRUUnroll, gru_unroll, pack_segments
 
 torch.set_num_threads(1)
 
@@ -61,31 +62,125 @@ def dist_params(dist) -> torch.Tensor:
 # ----------------------------------------------------------------------------- GRU
 
 
-def test_gru_unroll_matches_grucell_loop_with_resets():
-    g = torch.Generator().manual_seed(1)
-    cell = torch.nn.GRUCell(6, 7)
-    x = torch.randn(9, 4, 6, generator=g)
-    h0 = torch.randn(4, 7, generator=g)
-    keep = (torch.rand(9, 4, 1, generator=g) > 0.3).float()
-    out = gru_unroll(x, h0, keep, cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
+def grucell_reference(cell, x, h0, reset):
+    """The slow reference: nn.GRUCell stepped over time, h zeroed where reset."""
     h, ref = h0, []
-    for t in range(9):
-        h = cell(x[t], h * keep[t])
+    for t in range(x.shape[0]):
+        h = cell(x[t], h * (~reset[t]).unsqueeze(1).to(h.dtype))
         ref.append(h)
-    torch.testing.assert_close(out, torch.stack(ref), atol=1e-6, rtol=1e-5)
+    return torch.stack(ref)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**16),
+    t=st.integers(1, 12),
+    b=st.integers(1, 5),
+    p_reset=st.sampled_from([0.0, 0.1, 0.4, 1.0]),
+)
+def test_gru_unroll_matches_grucell_loop_with_resets(seed, t, b, p_reset):
+    g = torch.Generator().manual_seed(seed)
+    cell = torch.nn.GRUCell(6, 7)
+    x = torch.randn(t, b, 6, generator=g, requires_grad=True)
+    h0 = torch.randn(b, 7, generator=g, requires_grad=True)
+    reset = torch.rand(t, b, generator=g) < p_reset
+    w = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
+    out = gru_unroll(x, h0, *w, reset=reset)
+    ref = grucell_reference(cell, x, h0, reset)
+    torch.testing.assert_close(out, ref, atol=1e-6, rtol=1e-5)
+    # Gradients of every input and parameter agree too (packing routes them back).
+    d = torch.randn(out.shape, generator=g)
+    got = torch.autograd.grad(out, (x, h0, *w), d)
+    want = torch.autograd.grad(ref, (x, h0, *w), d)
+    for a, e in zip(got, want, strict=True):
+        torch.testing.assert_close(a, e, atol=1e-5, rtol=1e-4)
+
+
+def test_segment_packing_on_a_hand_made_case():
+    # env 0: resets at t=2 and t=3 -> segments [0,1], [2], [3,4];
+    # env 1: reset at t=0 -> one segment [0..4] that starts from zero, not h0.
+    reset = torch.zeros(5, 2, dtype=torch.bool)
+    reset[2, 0] = reset[3, 0] = reset[0, 1] = True
+    pk = pack_segments(reset)
+    # Segments longest first (ties in order): [1: 0..4], [0: 0,1], [0: 3,4], [0: 2]; the
+    # packed rows hold position 0 of all four, then position 1 of the first three, ...
+    assert pk.sizes == [4, 3, 1, 1, 1]
+    assert pk.env.tolist() == [1, 0, 0, 0]
+    assert pk.from_h0.squeeze(1).tolist() == [0.0, 1.0, 0.0, 0.0]
+    assert pk.index.tolist() == [1, 5, 3, 2, 6] + [0, 4, 7, 8, 9]
+    assert pk.index[pk.order].tolist() == list(range(10))
 
 
 def test_gru_unroll_gradients_are_exact():
     g = torch.Generator().manual_seed(2)
     t, b, h = 5, 3, 4
-    args = (
-        torch.randn(t, b, 3 * h, generator=g, dtype=torch.double).requires_grad_(),
-        torch.randn(3 * h, h, generator=g, dtype=torch.double).requires_grad_(),
-        torch.randn(3 * h, generator=g, dtype=torch.double).requires_grad_(),
-        torch.randn(b, h, generator=g, dtype=torch.double).requires_grad_(),
-        (torch.rand(t, b, 1, generator=g) > 0.3).double(),
+    w_hh = torch.randn(3 * h, h, generator=g, dtype=torch.double, requires_grad=True)
+    b_hh = torch.randn(3 * h, generator=g, dtype=torch.double, requires_grad=True)
+    for sizes in ([b] * t, [3, 3, 2, 1, 1]):
+        args = (
+            torch.randn(sum(sizes), 3 * h, generator=g, dtype=torch.double).requires_grad_(),
+            w_hh,
+            b_hh,
+            torch.randn(sizes[0], h, generator=g, dtype=torch.double).requires_grad_(),
+        )
+        assert torch.autograd.gradcheck(lambda *a: _GRUUnroll.apply(*a, sizes), args)  # noqa: B023
+    # The packed path (resets in mid-sequence) end to end, double precision.
+    x = torch.randn(6, 3, 2, generator=g, dtype=torch.double, requires_grad=True)
+    h0 = torch.randn(3, h, generator=g, dtype=torch.double, requires_grad=True)
+    w_ih = torch.randn(3 * h, 2, generator=g, dtype=torch.double, requires_grad=True)
+    reset = torch.tensor([[0, 1, 0], [1, 0, 0], [0, 0, 0], [0, 1, 1], [0, 0, 0], [1, 0, 0]])
+    assert torch.autograd.gradcheck(
+        lambda x, h0, w_ih, w_hh, b_ih, b_hh: gru_unroll(
+            x, h0, w_ih, w_hh, b_ih, b_hh, reset=reset.bool()
+        ),
+        (x, h0, w_ih, w_hh, b_hh, b_hh.detach().clone().requires_grad_()),
     )
-    assert torch.autograd.gradcheck(_GRUUnroll.apply, args)
+
+
+# ----------------------------------------------------------------------------- attention
+
+
+def attention_inputs(seed, n, k, m, a, e, dtype=torch.float32, p_valid=0.7):
+    g = torch.Generator().manual_seed(seed)
+    query = torch.randn(n, a, generator=g, dtype=dtype, requires_grad=True)
+    keys = torch.randn(k, m, a, generator=g, dtype=dtype, requires_grad=True)
+    values = torch.randn(k, m, e, generator=g, dtype=dtype, requires_grad=True)
+    v = torch.randn(a, generator=g, dtype=dtype, requires_grad=True)
+    ids = torch.randint(0, k, (n,), generator=g)
+    valid = torch.randint(0, m + 1, (n,), generator=g)  # prefix lengths, 0 included
+    mask = torch.arange(m).unsqueeze(0) < valid.unsqueeze(1)
+    mask &= torch.rand(n, m, generator=g) < p_valid / 0.7  # and some holes
+    return query, keys, values, v, ids, mask
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**16),
+    n=st.integers(1, 9),
+    k=st.integers(1, 4),
+    m=st.integers(1, 5),
+)
+def test_additive_attention_matches_autograd_reference(seed, n, k, m):
+    query, keys, values, v, ids, mask = attention_inputs(seed, n, k, m, a=6, e=5)
+    got = additive_attention(query, keys, values, v, ids, mask)
+    want = additive_attention_reference(query, keys, values, v, ids, mask)
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-5)
+    d = torch.randn(got.shape, generator=torch.Generator().manual_seed(seed))
+    inputs = (query, keys, values, v)
+    for a, b in zip(torch.autograd.grad(got, inputs, d), torch.autograd.grad(want, inputs, d),
+                    strict=True):  # fmt: skip
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_additive_attention_gradients_are_exact():
+    query, keys, values, v, ids, mask = attention_inputs(7, 6, 3, 4, 5, 3, torch.double)
+    mask[0] = False  # a query without any valid state: readout 0, gradient 0
+    out = additive_attention(query, keys, values, v, ids, mask)
+    assert torch.equal(out[0], torch.zeros_like(out[0]))
+    assert torch.autograd.gradcheck(
+        lambda q, kk, vv, w: additive_attention(q, kk, vv, w, ids, mask),
+        (query, keys, values, v),
+    )
 
 
 # ----------------------------------------------------------------------------- heads

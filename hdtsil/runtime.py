@@ -1,0 +1,48 @@
+"""Process-level settings that make CPU training fast: threads and the C allocator.
+
+Why the allocator: a PPO minibatch of the trajectory-conditioned policy allocates and frees
+a few tensors of about 6 MB (the attention's (1024, 11, 128) intermediates) dozens of times.
+With glibc's default settings, memory freed at the top of the heap beyond 128 KB is handed
+back to the kernel, so each of those tensors lands on fresh pages and pays a page fault per
+4 KB before it is written: measured in ``bench/bench_train.py`` runs on the 2-core machine,
+a fresh (1024, 11, 128) outer product took 1.2 ms against 0.3 ms on reused memory.
+:func:`tune_allocator` keeps freed memory in the process (trim threshold 1 GB, 64 MB of
+padding on each heap growth, blocks up to 32 MB from the heap instead of their own
+mappings): the same reuse a caching allocator gives, at the cost of not returning up to
+about 1 GB of freed memory to the system while the process runs.
+
+On a C library other than glibc (``mallopt`` missing) it does nothing and says so.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+
+import torch
+
+_M_TRIM_THRESHOLD = -1
+_M_TOP_PAD = -2
+_M_MMAP_THRESHOLD = -3
+
+
+@functools.cache
+def tune_allocator() -> bool:
+    """Apply the glibc settings of the module docstring once per process; True if applied."""
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = ctypes.CDLL(name).mallopt if name else None
+    except (OSError, AttributeError):
+        mallopt = None
+    if mallopt is None:
+        return False
+    settings = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, 1 << 30), (_M_TOP_PAD, 64 << 20))
+    return all(mallopt(param, value) == 1 for param, value in settings)
+
+
+def configure(torch_threads: int, allocator: bool) -> None:
+    """Set torch's intra-op threads and, when ``allocator``, :func:`tune_allocator`."""
+    torch.set_num_threads(torch_threads)
+    if allocator:
+        tune_allocator()
