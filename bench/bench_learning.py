@@ -133,7 +133,8 @@ def main() -> None:
 
     cell = torch.nn.GRUCell(64, 128)
     x = torch.rand(T, N // 4, 64, requires_grad=True)
-    keep = (torch.rand(T, N // 4, 1) > 0.1).float()
+    reset = torch.rand(T, N // 4) < 0.1
+    keep = (~reset).unsqueeze(-1).float()
     h0 = torch.zeros(N // 4, 128)
 
     def loop() -> None:
@@ -145,7 +146,7 @@ def main() -> None:
 
     def mine() -> None:
         w = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
-        gru_unroll(x, h0, keep, *w).sum().backward()
+        gru_unroll(x, h0, *w, reset=reset).sum().backward()
 
     record("gru_grucell_loop_fwd_bwd", timed(loop, args.trials * 4))
     record("gru_unroll_fwd_bwd", timed(mine, args.trials * 4))
