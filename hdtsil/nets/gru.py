@@ -153,6 +153,25 @@ def pack_segments(reset: Tensor) -> SegmentPacking:
     return SegmentPacking(index, order, counts.tolist(), env, from_h0.float())
 
 
+def _gru_inference(
+    x: Tensor, h0: Tensor, params: tuple[Tensor, ...], reset: Tensor | None
+) -> Tensor:
+    """:func:`gru_unroll` without gradients: torch's own GRU kernels (collection, evaluation),
+    which do the whole step, or the whole sequence, in one call."""
+    if reset is not None:
+        h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
+    if x.shape[0] == 1:
+        return torch.gru_cell(x[0], h0, *params).unsqueeze(0)
+    if reset is None or not bool(reset[1:].any()):
+        return torch.gru(x, h0.unsqueeze(0), params, True, 1, 0.0, False, False, False)[0]
+    keep = (~reset).unsqueeze(-1).to(h0.dtype)
+    h, out = h0, []
+    for t in range(x.shape[0]):
+        h = torch.gru_cell(x[t], h * keep[t] if t else h, *params)
+        out.append(h)
+    return torch.stack(out)
+
+
 def gru_unroll(
     x: Tensor,
     h0: Tensor,
@@ -165,10 +184,14 @@ def gru_unroll(
     """Hidden states (T, B, H) of a GRU over inputs x (T, B, E) from h0 (B, H).
 
     ``reset`` (T, B) bool, optional, zeroes the state before the steps where it is set.
-    Parameters use the ``nn.GRUCell`` layout: ``weight_ih`` (3H, E), ``weight_hh`` (3H, H),
-    biases (3H,).
+    Without gradients (``torch.no_grad()`` or no input that requires them) torch's fused GRU
+    kernels compute the same values (to float rounding). Parameters use the ``nn.GRUCell``
+    layout: ``weight_ih`` (3H, E), ``weight_hh`` (3H, H), biases (3H,).
     """
     t_len, b = x.shape[:2]
+    params = (weight_ih, weight_hh, bias_ih, bias_hh)
+    if not torch.is_grad_enabled() or not any(t.requires_grad for t in (x, h0, *params)):
+        return _gru_inference(x, h0, params, reset)
     if reset is None or t_len == 1 or not bool(reset[1:].any()):
         if reset is not None:
             h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)

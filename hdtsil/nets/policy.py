@@ -150,6 +150,10 @@ class TrajectoryPolicy(nn.Module):
             )
         self.v_head = nn.Linear(feat, 1)
         self._demo_cache: _DemoCache | None = None
+        # Modules the demo encodings depend on (their parameters' versions key the cache).
+        self._encoding_modules: tuple[nn.Module, ...] = ()
+        if self.use_demo:
+            self._encoding_modules = (self.embed, self.gru, self.att_key)
         self._init_parameters(torch.Generator().manual_seed(int(seed)))
 
     # ------------------------------------------------------------------ set-up
@@ -270,8 +274,9 @@ class TrajectoryPolicy(nn.Module):
         whose part changed since the previous call. The cache is dropped whenever a parameter
         it depends on was modified in place (optimiser step, ``load_state_dict``: tensor
         version counters); call :meth:`clear_demo_cache` after writing to ``param.data``."""
-        modules = (self.embed, self.gru, self.att_key)
-        versions = tuple(p._version for mod in modules for p in mod.parameters())
+        versions = tuple(
+            p._version for mod in self._encoding_modules for p in mod._parameters.values()
+        )
         c = self._demo_cache
         if (
             c is None

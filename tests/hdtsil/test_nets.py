@@ -88,6 +88,8 @@ def test_gru_unroll_matches_grucell_loop_with_resets(seed, t, b, p_reset):
     out = gru_unroll(x, h0, *w, reset=reset)
     ref = grucell_reference(cell, x, h0, reset)
     torch.testing.assert_close(out, ref, atol=1e-6, rtol=1e-5)
+    with torch.no_grad():  # the inference path (torch's fused kernels)
+        torch.testing.assert_close(gru_unroll(x, h0, *w, reset=reset), ref, atol=1e-6, rtol=1e-5)
     # Gradients of every input and parameter agree too (packing routes them back).
     d = torch.randn(out.shape, generator=g)
     got = torch.autograd.grad(out, (x, h0, *w), d)
