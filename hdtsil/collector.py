@@ -396,7 +396,14 @@ class Collector:
 
     def collect(self, progress: float = 0.0) -> CollectResult:
         """Run ``num_steps`` steps of every env; ``progress`` in [0, 1] drives the buffer's
-        explore/exploit schedule for demonstrations sampled during this rollout."""
+        explore/exploit schedule for demonstrations sampled during this rollout. The policy
+        keeps its demo encodings between steps (``TrajectoryPolicy.demo_cache``)."""
+        if self.policy is None:
+            return self._collect(progress)
+        with self.policy.demo_cache():
+            return self._collect(progress)
+
+    def _collect(self, progress: float) -> CollectResult:
         self.progress = float(progress)
         T, n = self.num_steps, self.num_envs
         algo = self.algo

@@ -25,14 +25,17 @@ Efficiency: the FC layers, attention and heads run batched over all T*B steps; o
 recurrence loops over time. Demo parts repeat over many consecutive steps of an environment
 (they change only at part switches and episode starts) and environments often show the same
 part (the empty part, or the best trajectory when exploiting), so each distinct part of a
-batch is encoded once and its encoding shared by the steps that show it; during collection
-(:meth:`TrajectoryPolicy.act`, :meth:`TrajectoryPolicy.value`) the encodings are kept between
-calls and only the environments whose part changed are re-encoded.
+batch is encoded once and its encoding shared by the steps that show it; during a rollout
+(:meth:`TrajectoryPolicy.act`, :meth:`TrajectoryPolicy.value` inside
+:meth:`TrajectoryPolicy.demo_cache`) the encodings are kept between calls and only the
+environments whose part changed are re-encoded.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -150,6 +153,7 @@ class TrajectoryPolicy(nn.Module):
             )
         self.v_head = nn.Linear(feat, 1)
         self._demo_cache: _DemoCache | None = None
+        self._caching = False
         # Modules the demo encodings depend on (their parameters' versions key the cache).
         self._encoding_modules: tuple[nn.Module, ...] = ()
         if self.use_demo:
@@ -270,10 +274,11 @@ class TrajectoryPolicy(nn.Module):
         return enc, self.att_key(enc)
 
     def _cached_part_keys(self, parts: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """:meth:`_part_keys` for one collection step (B parts), re-encoding only the rows
-        whose part changed since the previous call. The cache is dropped whenever a parameter
-        it depends on was modified in place (optimiser step, ``load_state_dict``: tensor
-        version counters); call :meth:`clear_demo_cache` after writing to ``param.data``."""
+        """:meth:`_part_keys` for one collection step (B parts) inside :meth:`demo_cache`,
+        re-encoding only the rows whose part changed since the previous call. The cache is
+        also dropped when a parameter it depends on was modified in place by an operation
+        that bumps tensor version counters (``load_state_dict``, the for-loop optimisers);
+        fused optimiser kernels do not bump them, hence the context manager."""
         versions = tuple(
             p._version for mod in self._encoding_modules for p in mod._parameters.values()
         )
@@ -299,12 +304,26 @@ class TrajectoryPolicy(nn.Module):
         """Forget the collection-time demo encodings (see :meth:`_cached_part_keys`)."""
         self._demo_cache = None
 
+    @contextlib.contextmanager
+    def demo_cache(self) -> Iterator[None]:
+        """Within this context, :meth:`act` and :meth:`value` keep the encodings of the demo
+        parts between calls and re-encode only the environments whose part changed: for a
+        rollout, during which the parameters must not change. Leaving it forgets them."""
+        outer = self._caching
+        self._caching = True
+        try:
+            yield
+        finally:
+            self._caching = outer
+            if not outer:
+                self._demo_cache = None
+
     def _attend(self, hs: Tensor, demo: Tensor, mask: Tensor) -> Tensor:
         """Bahdanau readout (T, B, E) of hidden states (T, B, H) over demo parts."""
         t, b, m1, d = demo.shape
         # Env-major order so that a part repeated on consecutive steps of one env is adjacent.
         mask_bt = mask.transpose(0, 1).reshape(b * t, m1)
-        if t == 1 and not torch.is_grad_enabled():  # collection: parts persist between calls
+        if t == 1 and self._caching and not torch.is_grad_enabled():  # in demo_cache()
             enc_u, keys_u = self._cached_part_keys(demo[0], mask[0])
             ids = torch.arange(b, device=demo.device)
         else:

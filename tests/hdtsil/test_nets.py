@@ -415,13 +415,16 @@ def test_policy_input_errors_name_the_field():
 
 
 def test_collection_cache_of_demo_encodings_matches_uncached_forward():
-    """act/value re-encode only changed parts between calls; results equal a full forward,
-    also after parts change for some envs and after an optimiser step on the parameters."""
+    """Inside demo_cache(), act/value re-encode only changed parts between calls; results
+    equal a full forward, also after parts change for some envs and after an optimiser step
+    that bumps the parameters' versions."""
     pol = tiny_policy()
     opt = torch.optim.Adam(pol.parameters(), lr=1e-2)
     g = torch.Generator().manual_seed(11)
     obs, emb, demo, mask, reset, h = inputs(1, 4, seed=11)
     emb, demo, mask, reset = emb[0], demo[0].clone(), mask[0].clone(), reset[0]
+    ctx = pol.demo_cache()
+    ctx.__enter__()
     for step in range(6):
         if step in (2, 4):
             changed = torch.tensor([True, False, step == 4, False])
@@ -435,7 +438,11 @@ def test_collection_cache_of_demo_encodings_matches_uncached_forward():
         full = pol(None, emb[None], demo[None], mask[None], reset[None], h).value[0]
         torch.testing.assert_close(cached, full.detach(), atol=1e-6, rtol=1e-5)
     assert pol._demo_cache is not None
-    pol.clear_demo_cache()
+    ctx.__exit__(None, None, None)
+    assert pol._demo_cache is None
+    # Outside the context nothing is kept: a step of any optimiser (fused kernels do not
+    # bump version counters) cannot leave stale encodings behind.
+    pol.value(None, emb, demo, mask, reset, h)
     assert pol._demo_cache is None
 
 
