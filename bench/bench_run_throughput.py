@@ -1,0 +1,101 @@
+"""Throughput of whole training runs: environment steps per second over a real run, learning,
+logging and checkpoints included, one process alone on the machine.
+
+``bench/bench_train.py`` times a few iterations of each phase; this runs
+``python -m hdtsil.train`` for each ``--algo`` (one after the other, never side by side) and
+reads its ``metrics.csv``: the overall rate (steps over wall time from the start of the
+process to its exit), the rate of each logged interval, and the rate over the iterations
+with J = 10 SL updates against those with J = 1 (``sl_updates``). Results go to
+``bench/results/train_run.json``::
+
+    python bench/bench_run_throughput.py --algos dtsil,ppo --steps 10e6 --seed 0
+
+``--summarise DIR [DIR ...]`` reads finished run directories instead of training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import ROOT, command_line, machine_info, write_json
+
+
+def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
+    """Rates of one run directory from its metrics.csv (and the process wall time if known)."""
+    with open(run_dir / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{run_dir / 'metrics.csv'}: no rows")
+    steps = np.array([float(r["env_steps"]) for r in rows])
+    times = np.array([float(r["time_s"]) for r in rows])
+    sl = np.array([float(r["sl_updates"] or 0) for r in rows])
+    d_steps = np.diff(steps, prepend=0.0)
+    d_time = np.diff(times, prepend=0.0)
+    rate = d_steps / np.maximum(d_time, 1e-9)
+    out: dict[str, object] = {
+        "run": str(run_dir),
+        "env_steps": int(steps[-1]),
+        "train_time_s": round(float(times[-1]), 1),
+        "steps_per_s": round(float(steps[-1] / times[-1]), 1),
+        "interval_steps_per_s": {
+            q: round(float(np.percentile(rate, p)), 1)
+            for q, p in (("p5", 5), ("median", 50), ("p95", 95))
+        },
+        "final_avg_reward": float(rows[-1]["avg_reward"]),
+    }
+    for name, sel in (("j_gt_1", sl > 1), ("j_le_1", sl <= 1)):
+        if sel.any():
+            out[f"steps_per_s_{name}"] = round(float(d_steps[sel].sum() / d_time[sel].sum()), 1)
+            out[f"steps_{name}"] = int(d_steps[sel].sum())
+    if wall_s is not None:
+        out["process_wall_s"] = round(wall_s, 1)
+        out["process_steps_per_s"] = round(float(steps[-1] / wall_s), 1)
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--algos", default="dtsil,ppo", help="comma-separated --algo values")
+    p.add_argument("--steps", default="10e6")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--runs", default="runs/throughput", help="parent of the run directories")
+    p.add_argument("--summarise", nargs="+", metavar="DIR", help="only read these run dirs")
+    p.add_argument("--out", default="bench/results/train_run.json")
+    args = p.parse_args()
+    results = []
+    load_before = os.getloadavg()
+    if args.summarise:
+        results = [summarise(Path(d)) for d in args.summarise]
+    else:
+        for algo in args.algos.split(","):
+            run = Path(args.runs) / f"{algo}_s{args.seed}"
+            cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", "apple_gold", "--algo", algo,
+                   "--steps", args.steps, "--seed", str(args.seed), "--out", str(run),
+                   "--no-progress", "--log_every", "2", "--torch_threads", "1"]  # fmt: skip
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, cwd=ROOT)
+            r = summarise(ROOT / run, time.perf_counter() - t0)
+            r["algo"] = algo
+            print(r, flush=True)
+            results.append(r)
+    record = {
+        "benchmark": "training throughput of whole runs on Apple-Gold (env steps/s)",
+        "command": command_line(),
+        "machine": machine_info(load_average_before=[round(x, 2) for x in load_before]),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "results": results,
+    }
+    write_json(args.out, record)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
