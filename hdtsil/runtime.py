@@ -4,8 +4,8 @@ Why the allocator: a PPO minibatch of the trajectory-conditioned policy allocate
 a few tensors of about 6 MB (the attention's (1024, 11, 128) intermediates) dozens of times.
 With glibc's default settings, memory freed at the top of the heap beyond 128 KB is handed
 back to the kernel, so each of those tensors lands on fresh pages and pays a page fault per
-4 KB before it is written: measured in ``bench/bench_train.py`` runs on the 2-core machine,
-a fresh (1024, 11, 128) outer product took 1.2 ms against 0.3 ms on reused memory.
+4 KB before it is written: timed inside a PPO minibatch on the 2-core machine, a fresh
+(1024, 11, 128) outer product took 1.2 ms, against 0.3 ms with these settings.
 :func:`tune_allocator` keeps freed memory in the process (trim threshold 1 GB, 64 MB of
 padding on each heap growth, blocks up to 32 MB from the heap instead of their own
 mappings): the same reuse a caching allocator gives, at the cost of not returning up to

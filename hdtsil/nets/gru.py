@@ -57,17 +57,22 @@ class _GRUUnroll(torch.autograd.Function):
         rzs = gi.new_empty(gi.shape[0], 2 * hsz)
         ghs = gi.new_empty(gi.shape[0], 3 * hsz)
         w_t = w_hh.t()
+        h2 = 2 * hsz
         h = h0
-        for k, gi_t, out_t, rz, gh, n in zip(
-            sizes, gi.split(sizes), out.split(sizes), rzs.split(sizes), ghs.split(sizes),
-            ns.split(sizes), strict=True,
+        # Every per-step view made up front (one split each): slicing inside the loop costs
+        # as much as some of the arithmetic.
+        for k, gi_rz, gi_n, gh, gh_rz, gh_n, rz, r, z, n, out_t in zip(
+            sizes, gi[:, :h2].split(sizes), gi[:, h2:].split(sizes), ghs.split(sizes),
+            ghs[:, :h2].split(sizes), ghs[:, h2:].split(sizes), rzs.split(sizes),
+            rzs[:, :hsz].split(sizes), rzs[:, hsz:].split(sizes), ns.split(sizes),
+            out.split(sizes), strict=True,
         ):  # fmt: skip
             if k < h.shape[0]:
                 h = h[:k]
             torch.addmm(b_hh, h, w_t, out=gh)
-            torch.add(gi_t[:, : 2 * hsz], gh[:, : 2 * hsz], out=rz).sigmoid_()
-            torch.addcmul(gi_t[:, 2 * hsz :], rz[:, :hsz], gh[:, 2 * hsz :], out=n).tanh_()
-            torch.lerp(n, h, rz[:, hsz:], out=out_t)  # (1 - z) * n + z * h
+            torch.add(gi_rz, gh_rz, out=rz).sigmoid_()
+            torch.addcmul(gi_n, r, gh_n, out=n).tanh_()
+            torch.lerp(n, h, z, out=out_t)  # (1 - z) * n + z * h
             h = out_t
         ctx.save_for_backward(w_hh, h0, out, rzs, ns, ghs)
         ctx.sizes = sizes
@@ -98,13 +103,15 @@ class _GRUUnroll(torch.autograd.Function):
         # d h_{t-1} for every sequence: the rows of sequences that end at step t-1 have never
         # been written (later steps have fewer rows), so they hold the zero they need.
         d_next = d_out.new_zeros(sizes[0], hsz)
-        for k, d_out_t, dh, gh_t, z_t in zip(
+        d_nexts = {k: d_next[:k] for k in set(sizes)}
+        for k, d_out_t, dh, dh3, gh_t, z_t in zip(
             sizes[::-1], d_out.split(sizes)[::-1], dhs.split(sizes)[::-1],
-            gain_h.split(sizes)[::-1], z.split(sizes)[::-1], strict=True,
+            dhs.unsqueeze(1).split(sizes)[::-1], gain_h.split(sizes)[::-1],
+            z.split(sizes)[::-1], strict=True,
         ):  # fmt: skip
-            d_k = d_next[:k] if k < sizes[0] else d_next
+            d_k = d_nexts[k]
             torch.add(d_out_t, d_k, out=dh)
-            d_gh = (dh.unsqueeze(1) * gh_t).view(k, 3 * hsz)
+            d_gh = (dh3 * gh_t).view(k, 3 * hsz)
             torch.addmm(dh * z_t, d_gh, w_hh, out=d_k)  # d h_{t-1} = dh * z + d_gh @ W_hh
         d_gi = (dhs.unsqueeze(1) * gain).view(n_rows, 3 * hsz)
         flat_gh = (dhs.unsqueeze(1) * gain_h).view(n_rows, 3 * hsz)
@@ -156,20 +163,13 @@ def pack_segments(reset: Tensor) -> SegmentPacking:
 def _gru_inference(
     x: Tensor, h0: Tensor, params: tuple[Tensor, ...], reset: Tensor | None
 ) -> Tensor:
-    """:func:`gru_unroll` without gradients: torch's own GRU kernels (collection, evaluation),
-    which do the whole step, or the whole sequence, in one call."""
+    """:func:`gru_unroll` without gradients or resets after the first step: torch's own GRU
+    kernels (collection, demo encodings), which do the whole step, or sequence, in one call."""
     if reset is not None:
         h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
     if x.shape[0] == 1:
         return torch.gru_cell(x[0], h0, *params).unsqueeze(0)
-    if reset is None or not bool(reset[1:].any()):
-        return torch.gru(x, h0.unsqueeze(0), params, True, 1, 0.0, False, False, False)[0]
-    keep = (~reset).unsqueeze(-1).to(h0.dtype)
-    h, out = h0, []
-    for t in range(x.shape[0]):
-        h = torch.gru_cell(x[t], h * keep[t] if t else h, *params)
-        out.append(h)
-    return torch.stack(out)
+    return torch.gru(x, h0.unsqueeze(0), params, True, 1, 0.0, False, False, False)[0]
 
 
 def gru_unroll(
@@ -184,15 +184,19 @@ def gru_unroll(
     """Hidden states (T, B, H) of a GRU over inputs x (T, B, E) from h0 (B, H).
 
     ``reset`` (T, B) bool, optional, zeroes the state before the steps where it is set.
-    Without gradients (``torch.no_grad()`` or no input that requires them) torch's fused GRU
-    kernels compute the same values (to float rounding). Parameters use the ``nn.GRUCell``
-    layout: ``weight_ih`` (3H, E), ``weight_hh`` (3H, H), biases (3H,).
+    Without gradients (``torch.no_grad()`` or no input that requires them) and without resets
+    after the first step, torch's fused GRU kernels compute the same values (to float
+    rounding). Parameters use the ``nn.GRUCell`` layout: ``weight_ih`` (3H, E), ``weight_hh``
+    (3H, H), biases (3H,).
     """
     t_len, b = x.shape[:2]
     params = (weight_ih, weight_hh, bias_ih, bias_hh)
-    if not torch.is_grad_enabled() or not any(t.requires_grad for t in (x, h0, *params)):
+    mid_resets = reset is not None and t_len > 1 and bool(reset[1:].any())
+    if not mid_resets and (
+        not torch.is_grad_enabled() or not any(t.requires_grad for t in (x, h0, *params))
+    ):
         return _gru_inference(x, h0, params, reset)
-    if reset is None or t_len == 1 or not bool(reset[1:].any()):
+    if not mid_resets:
         if reset is not None:
             h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
         gi = torch.nn.functional.linear(x.reshape(t_len * b, -1), weight_ih, bias_ih)

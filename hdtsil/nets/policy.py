@@ -22,7 +22,8 @@ Recurrent state is reset explicitly: ``reset[t]`` zeroes h before step t (episod
 demo-part switches, Section 3.2), so a reset in mid-sequence gives exactly a fresh start.
 
 Efficiency: the FC layers, attention and heads run batched over all T*B steps; only the GRU
-recurrence loops over time. Demo parts repeat over many consecutive steps of an environment
+recurrence loops, over the longest segment between resets rather than all T steps
+(:mod:`hdtsil.nets.gru`). Demo parts repeat over many consecutive steps of an environment
 (they change only at part switches and episode starts) and environments often show the same
 part (the empty part, or the best trajectory when exploiting), so each distinct part of a
 batch is encoded once and its encoding shared by the steps that show it; during a rollout
