@@ -121,43 +121,60 @@ class _GRUUnroll(torch.autograd.Function):
 
 
 class SegmentPacking(NamedTuple):
-    """How the steps of a (T, B) sequence with resets are laid out as packed segments."""
+    """How the steps of sequences with resets are laid out as packed segments."""
 
     index: Tensor
-    """(B*T,) int64: packed row of each step, env-major order (b, t)."""
+    """(R,) int64: packed row of each step, in sequence-major order (each environment's
+    steps together, environments in order, groups in order)."""
     order: Tensor
-    """(B*T,) int64: env-major step of each packed row (the inverse of ``index``)."""
+    """(R,) int64: sequence-major step of each packed row (the inverse of ``index``)."""
     sizes: list[int]
     """Live segments at each position p = 0 .. P-1 (non-increasing; P the longest)."""
     env: Tensor
-    """(S,) int64: the environment of each segment, longest first."""
+    """(S,) int64: the row of ``h0`` each segment starts from (longest segment first; 0 for
+    segments that start from zero)."""
     from_h0: Tensor
     """(S, 1) float: 1 for segments that start from ``h0`` (an env's first, not reset)."""
+
+
+def _pack(starts: Tensor, h0_row: Tensor) -> SegmentPacking:
+    """Packing of R sequence-major steps; ``starts`` (R,) marks each segment's first step,
+    ``h0_row`` (R,) the row of ``h0`` a segment starting there continues (-1: from zero)."""
+    n = starts.numel()
+    seg = torch.cumsum(starts, 0) - 1  # segment of each step
+    first = torch.nonzero(starts).squeeze(1)  # first step of each segment
+    pos = torch.arange(n, device=starts.device) - first[seg]
+    lengths = torch.diff(first, append=first.new_tensor([n]))
+    by_length = torch.sort(lengths, descending=True, stable=True).indices  # column -> segment
+    column = torch.empty_like(by_length)
+    column[by_length] = torch.arange(by_length.numel(), device=starts.device)
+    h0_of = h0_row[first[by_length]]
+    counts = (lengths.unsqueeze(0) > torch.arange(int(lengths.max())).unsqueeze(1)).sum(1)
+    offsets = torch.cumsum(counts, 0) - counts  # first packed row of each position
+    index = offsets[pos] + column[seg]
+    order = torch.empty_like(index)
+    order[index] = torch.arange(n, device=starts.device)
+    from_h0 = (h0_of >= 0).unsqueeze(1).float()
+    return SegmentPacking(index, order, counts.tolist(), h0_of.clamp(min=0), from_h0)
+
+
+def _starts(reset: Tensor | None, t_len: int, b: int, offset: int) -> tuple[Tensor, Tensor]:
+    """Segment starts and h0 rows (see :func:`_pack`) of one (T, B) group, env-major, whose
+    environments are rows ``offset .. offset+B-1`` of the joint ``h0``."""
+    starts = torch.zeros(b, t_len, dtype=torch.bool)
+    if reset is not None:
+        starts.copy_(reset.t())
+    h0_row = torch.full((b, t_len), -1, dtype=torch.long)
+    first_from_h0 = ~starts[:, 0]
+    h0_row[:, 0] = torch.where(first_from_h0, torch.arange(offset, offset + b), -1)
+    starts[:, 0] = True
+    return starts.reshape(-1), h0_row.reshape(-1)
 
 
 def pack_segments(reset: Tensor) -> SegmentPacking:
     """The packed segment layout of :mod:`this module <hdtsil.nets.gru>` for resets (T, B)."""
     t_len, b = reset.shape
-    starts = reset.t().clone()
-    starts[:, 0] = True
-    flat = starts.reshape(-1)
-    n = flat.numel()
-    seg = torch.cumsum(flat, 0) - 1  # segment of each env-major step
-    first = torch.nonzero(flat).squeeze(1)  # env-major index of each segment's first step
-    pos = torch.arange(n, device=reset.device) - first[seg]
-    lengths = torch.diff(first, append=first.new_tensor([n]))
-    by_length = torch.sort(lengths, descending=True, stable=True).indices  # column -> segment
-    column = torch.empty_like(by_length)
-    column[by_length] = torch.arange(by_length.numel(), device=reset.device)
-    first = first[by_length]
-    env = torch.div(first, t_len, rounding_mode="floor")
-    from_h0 = ((first % t_len == 0) & ~reset[0].index_select(0, env)).unsqueeze(1)
-    counts = (lengths.unsqueeze(0) > torch.arange(int(lengths.max())).unsqueeze(1)).sum(1)
-    offsets = torch.cumsum(counts, 0) - counts  # first packed row of each position
-    index = offsets[pos] + column[seg]
-    order = torch.empty_like(index)
-    order[index] = torch.arange(n, device=reset.device)
-    return SegmentPacking(index, order, counts.tolist(), env, from_h0.float())
+    return _pack(*_starts(reset.cpu(), t_len, b, 0))
 
 
 def _gru_inference(
@@ -170,6 +187,58 @@ def _gru_inference(
     if x.shape[0] == 1:
         return torch.gru_cell(x[0], h0, *params).unsqueeze(0)
     return torch.gru(x, h0.unsqueeze(0), params, True, 1, 0.0, False, False, False)[0]
+
+
+GRUGroup = tuple[Tensor, Tensor, "Tensor | None"]
+"""One set of sequences for :func:`gru_unroll_many`: x (T, B, E), h0 (B, H), reset (T, B)."""
+
+
+def gru_unroll_many(
+    groups: list[GRUGroup],
+    weight_ih: Tensor,
+    weight_hh: Tensor,
+    bias_ih: Tensor,
+    bias_hh: Tensor,
+) -> list[Tensor]:
+    """:func:`gru_unroll` of several groups of sequences (each its own T and B) through the
+    same GRU, as one packed unroll: one loop over the longest segment of any group, not one
+    per group (the policy's agent sequences and its demo-part encodings)."""
+    params = (weight_ih, weight_hh, bias_ih, bias_hh)
+    needs_grad = torch.is_grad_enabled() and any(
+        t.requires_grad for t in (*params, *(x for x, _, _ in groups), *(h for _, h, _ in groups))
+    )
+    mid = [r is not None and r.shape[0] > 1 and bool(r[1:].any()) for _, _, r in groups]
+    if not needs_grad and not any(mid):
+        return [_gru_inference(x, h0, params, r) for x, h0, r in groups]
+    if len(groups) == 1 and not mid[0]:
+        x, h0, reset = groups[0]
+        t_len, b = x.shape[:2]
+        if reset is not None:
+            h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
+        gi = torch.nn.functional.linear(x.reshape(t_len * b, -1), weight_ih, bias_ih)
+        return [_GRUUnroll.apply(gi, weight_hh, bias_hh, h0, [b] * t_len).view(t_len, b, -1)]
+    starts, h0_rows, offset = [], [], 0
+    for x, _, reset in groups:
+        t_len, b = x.shape[:2]
+        st, hr = _starts(None if reset is None else reset.cpu(), t_len, b, offset)
+        starts.append(st)
+        h0_rows.append(hr)
+        offset += b
+    pk = _pack(torch.cat(starts), torch.cat(h0_rows))
+    device = groups[0][0].device
+    index, order, env = pk.index.to(device), pk.order.to(device), pk.env.to(device)
+    rows = torch.cat([x.transpose(0, 1).reshape(-1, x.shape[-1]) for x, _, _ in groups])
+    gi = torch.nn.functional.linear(rows.index_select(0, order), weight_ih, bias_ih)
+    h0_all = torch.cat([h0 for _, h0, _ in groups])
+    h0_seg = h0_all.index_select(0, env) * pk.from_h0.to(device)
+    out = _GRUUnroll.apply(gi, weight_hh, bias_hh, h0_seg, pk.sizes).index_select(0, index)
+    results, start = [], 0
+    for x, _, _ in groups:
+        t_len, b = x.shape[:2]
+        block = out[start : start + t_len * b]
+        results.append(block.view(b, t_len, -1).transpose(0, 1))
+        start += t_len * b
+    return results
 
 
 def gru_unroll(
@@ -189,22 +258,4 @@ def gru_unroll(
     rounding). Parameters use the ``nn.GRUCell`` layout: ``weight_ih`` (3H, E), ``weight_hh``
     (3H, H), biases (3H,).
     """
-    t_len, b = x.shape[:2]
-    params = (weight_ih, weight_hh, bias_ih, bias_hh)
-    mid_resets = reset is not None and t_len > 1 and bool(reset[1:].any())
-    if not mid_resets and (
-        not torch.is_grad_enabled() or not any(t.requires_grad for t in (x, h0, *params))
-    ):
-        return _gru_inference(x, h0, params, reset)
-    if not mid_resets:
-        if reset is not None:
-            h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
-        gi = torch.nn.functional.linear(x.reshape(t_len * b, -1), weight_ih, bias_ih)
-        out = _GRUUnroll.apply(gi, weight_hh, bias_hh, h0, [b] * t_len)
-        return out.view(t_len, b, -1)
-    pk = pack_segments(reset)
-    x_packed = x.transpose(0, 1).reshape(b * t_len, -1).index_select(0, pk.order)
-    gi = torch.nn.functional.linear(x_packed, weight_ih, bias_ih)
-    h0_seg = h0.index_select(0, pk.env) * pk.from_h0
-    out = _GRUUnroll.apply(gi, weight_hh, bias_hh, h0_seg, pk.sizes).index_select(0, pk.index)
-    return out.view(b, t_len, -1).transpose(0, 1)
+    return gru_unroll_many([(x, h0, reset)], weight_ih, weight_hh, bias_ih, bias_hh)[0]

@@ -48,7 +48,7 @@ from torch import Tensor, nn
 from hdtsil.nets.attention import additive_attention
 from hdtsil.nets.config import NetConfig
 from hdtsil.nets.encoders import make_encoder
-from hdtsil.nets.gru import gru_unroll
+from hdtsil.nets.gru import gru_unroll, gru_unroll_many
 from hdtsil.nets.heads import ActionDist, CategoricalHead, GaussianHead
 
 
@@ -319,35 +319,69 @@ class TrajectoryPolicy(nn.Module):
             if not outer:
                 self._demo_cache = None
 
-    def _attend(self, hs: Tensor, demo: Tensor, mask: Tensor) -> Tensor:
-        """Bahdanau readout (T, B, E) of hidden states (T, B, H) over demo parts."""
+    def _unique_parts(self, demo: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The K distinct parts (K, M, D) of a (T, B) batch with their masks (K, M), the part
+        of each step (BT,) and each step's mask (BT, M), steps in env-major order (b, t)."""
         t, b, m1, d = demo.shape
         # Env-major order so that a part repeated on consecutive steps of one env is adjacent.
         mask_bt = mask.transpose(0, 1).reshape(b * t, m1)
-        if t == 1 and self._caching and not torch.is_grad_enabled():  # in demo_cache()
-            enc_u, keys_u = self._cached_part_keys(demo[0], mask[0])
-            ids = torch.arange(b, device=demo.device)
-        else:
-            new = torch.ones(b, t, dtype=torch.bool, device=demo.device)
-            if t > 1:
-                same = (demo[1:] == demo[:-1]).all(-1).all(-1) & (mask[1:] == mask[:-1]).all(-1)
-                new[:, 1:] = ~same.transpose(0, 1)
-            new = new.reshape(-1)
-            first = torch.nonzero(new).squeeze(-1)
-            ids = torch.cumsum(new.long(), 0) - 1  # position -> its run of one part
-            # Then across runs and envs (envs following the same demo, empty parts): sorting
-            # the few run-distinct parts is cheap, sorting all T*B would not be.
-            rows = torch.cat(
-                [demo.transpose(0, 1).reshape(b * t, m1 * d)[first], mask_bt[first].float()], 1
-            )
-            rows, inverse = torch.unique(rows, dim=0, return_inverse=True)
-            ids = inverse[ids]
-            demo_u = rows[:, : m1 * d].reshape(-1, m1, d)
-            enc_u, keys_u = self._part_keys(demo_u, rows[:, m1 * d :] > 0.5)  # (K, M, E/A)
+        new = torch.ones(b, t, dtype=torch.bool, device=demo.device)
+        if t > 1:
+            same = (demo[1:] == demo[:-1]).all(-1).all(-1) & (mask[1:] == mask[:-1]).all(-1)
+            new[:, 1:] = ~same.transpose(0, 1)
+        new = new.reshape(-1)
+        first = torch.nonzero(new).squeeze(-1)
+        ids = torch.cumsum(new.long(), 0) - 1  # position -> its run of one part
+        # Then across runs and envs (envs following the same demo, empty parts): sorting the
+        # few run-distinct parts is cheap, sorting all T*B would not be.
+        rows = torch.cat(
+            [demo.transpose(0, 1).reshape(b * t, m1 * d)[first], mask_bt[first].float()], 1
+        )
+        rows, inverse = torch.unique(rows, dim=0, return_inverse=True)
+        demo_u = rows[:, : m1 * d].reshape(-1, m1, d)
+        return demo_u, rows[:, m1 * d :] > 0.5, inverse[ids], mask_bt
+
+    def _readout(
+        self, hs: Tensor, enc_u: Tensor, keys_u: Tensor, ids: Tensor, mask_bt: Tensor
+    ) -> Tensor:
+        """Bahdanau readout (T, B, E) of hidden states (T, B, H) over the encoded parts."""
+        t, b = hs.shape[:2]
         query = self.att_query(hs.transpose(0, 1).reshape(b * t, -1))  # (BT, A)
         v = self.att_v.weight.view(-1)
         readout = additive_attention(query, keys_u, enc_u, v, ids, mask_bt)  # (BT, E)
         return readout.reshape(b, t, -1).transpose(0, 1)
+
+    def _uses_cache(self, t: int) -> bool:
+        return t == 1 and self._caching and not torch.is_grad_enabled()  # in demo_cache()
+
+    def _attend(self, hs: Tensor, demo: Tensor, mask: Tensor) -> Tensor:
+        """Readout (T, B, E) of hidden states (T, B, H) over demo parts encoded on their own
+        (collection steps, the ``fc`` demo encoder; :meth:`forward` otherwise encodes them in
+        the same GRU unroll as the agent's steps)."""
+        t, b, m1, _ = demo.shape
+        if self._uses_cache(t):
+            enc_u, keys_u = self._cached_part_keys(demo[0], mask[0])
+            ids = torch.arange(b, device=demo.device)
+            mask_bt = mask[0]
+        else:
+            demo_u, mask_u, ids, mask_bt = self._unique_parts(demo, mask)
+            enc_u, keys_u = self._part_keys(demo_u, mask_u)  # (K, M, E/A)
+        return self._readout(hs, enc_u, keys_u, ids, mask_bt)
+
+    def _unroll_with_parts(
+        self, x: Tensor, reset: Tensor, h0: Tensor, demo: Tensor, mask: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Hidden states (T, B, H) and readouts (T, B, E): the agent's steps and the distinct
+        demo parts (each from a zero state) in one packed GRU unroll."""
+        demo_u, mask_u, ids, mask_bt = self._unique_parts(demo, mask)
+        d = F.relu(self.embed(demo_u)).transpose(0, 1)  # (M, K, E)
+        g = self.gru
+        hs, enc = gru_unroll_many(
+            [(x, h0, reset), (d, d.new_zeros(d.shape[1], self.hidden_size), None)],
+            g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh,
+        )  # fmt: skip
+        enc_u = enc.transpose(0, 1).contiguous()  # (K, M, E)
+        return hs, self._readout(hs, enc_u, self.att_key(enc_u), ids, mask_bt)
 
     def forward(
         self,
@@ -367,10 +401,14 @@ class TrajectoryPolicy(nn.Module):
         obs, emb, demo, demo_mask, reset, h0 = self._inputs(obs, emb, demo, demo_mask, reset, h0)
         t, b = emb.shape[:2]
         x = F.relu(self.embed(emb))
-        hs = self._unroll(x, reset, h0)
-        feats = [hs]
-        if self.use_demo:
-            feats.insert(0, self._attend(hs, demo, demo_mask))
+        if self.use_demo and self.config.demo_encoder == "gru" and not self._uses_cache(t):
+            hs, readout = self._unroll_with_parts(x, reset, h0, demo, demo_mask)
+            feats = [readout, hs]
+        else:
+            hs = self._unroll(x, reset, h0)
+            feats = [hs]
+            if self.use_demo:
+                feats.insert(0, self._attend(hs, demo, demo_mask))
         if obs is not None:
             flat = obs.reshape(t * b, *self.obs_shape)
             feats.append(self.encoder(flat).reshape(t, b, -1))

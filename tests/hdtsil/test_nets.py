@@ -18,7 +18,7 @@ from hdtsil.nets import (
     make_encoder,
 )
 from hdtsil.nets.attention import additive_attention, additive_attention_reference
-from hdtsil.nets.gru import _GRUUnroll, gru_unroll, pack_segments
+from hdtsil.nets.gru import _GRUUnroll, gru_unroll, gru_unroll_many, pack_segments
 
 torch.set_num_threads(1)
 
@@ -107,10 +107,36 @@ def test_segment_packing_on_a_hand_made_case():
     # Segments longest first (ties in order): [1: 0..4], [0: 0,1], [0: 3,4], [0: 2]; the
     # packed rows hold position 0 of all four, then position 1 of the first three, ...
     assert pk.sizes == [4, 3, 1, 1, 1]
-    assert pk.env.tolist() == [1, 0, 0, 0]
+    assert pk.env.tolist() == [0, 0, 0, 0]  # the h0 row; only [0: 0,1] starts from h0
     assert pk.from_h0.squeeze(1).tolist() == [0.0, 1.0, 0.0, 0.0]
     assert pk.index.tolist() == [1, 5, 3, 2, 6] + [0, 4, 7, 8, 9]
     assert pk.index[pk.order].tolist() == list(range(10))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**16), p_reset=st.sampled_from([0.0, 0.2, 1.0]))
+def test_gru_unroll_many_equals_separate_unrolls(seed, p_reset):
+    """Groups of different T and B through one packed unroll: the same states and gradients
+    as one unroll per group (the policy's agent steps and demo-part encodings)."""
+    g = torch.Generator().manual_seed(seed)
+    cell = torch.nn.GRUCell(6, 7)
+    w = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
+    groups = []
+    for t, b in ((9, 3), (4, 5), (1, 2)):
+        x = torch.randn(t, b, 6, generator=g, requires_grad=True)
+        h0 = torch.randn(b, 7, generator=g, requires_grad=True)
+        groups.append((x, h0, torch.rand(t, b, generator=g) < p_reset))
+    groups[1] = (groups[1][0], groups[1][1], None)  # a group without resets
+    joint = gru_unroll_many(groups, *w)
+    alone = [gru_unroll(x, h0, *w, reset=r) for x, h0, r in groups]
+    leaves = [*w, *(x for x, _, _ in groups), *(h for _, h, _ in groups)]
+    d = [torch.randn(o.shape, generator=g) for o in joint]
+    got = torch.autograd.grad(joint, leaves, d)
+    want = torch.autograd.grad(alone, leaves, d)
+    for a, e in zip(joint, alone, strict=True):
+        torch.testing.assert_close(a, e, atol=1e-6, rtol=1e-5)
+    for a, e in zip(got, want, strict=True):
+        torch.testing.assert_close(a, e, atol=1e-5, rtol=1e-4)
 
 
 def test_gru_unroll_gradients_are_exact():
