@@ -106,10 +106,11 @@ def main() -> None:
         h = pol.initial_state(N)
 
         def collect_steps() -> None:
-            for t in range(T):  # the rollout's own parts: ~1 in 10 envs switches per step
-                d = batch.demo[t] if use_demo else None  # noqa: B023
-                mk = batch.demo_mask[t] if use_demo else None  # noqa: B023
-                pol.act(None, batch.emb[t], d, mk, batch.reset[t], h)  # noqa: B023
+            with pol.demo_cache():  # as the collector runs a rollout  # noqa: B023
+                for t in range(T):  # the rollout's own parts: ~1 in 10 envs switches per step
+                    d = batch.demo[t] if use_demo else None  # noqa: B023
+                    mk = batch.demo_mask[t] if use_demo else None  # noqa: B023
+                    pol.act(None, batch.emb[t], d, mk, batch.reset[t], h)  # noqa: B023
 
         secs = [x / T for x in timed(collect_steps, args.trials)]
         record(f"act_32_envs_{tag}", secs)
