@@ -51,6 +51,7 @@ from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.checkpoint import (
     Checkpoint,
+    CheckpointError,
     clone_state,
     dumps_state,
     load_checkpoint,
@@ -517,7 +518,15 @@ class FlatDTSIL:
         ckpt = load_checkpoint(path)
         cfg = from_dict(RunConfig, ckpt.config)
         agent = cls(cfg.task, cfg)
-        agent._restore(ckpt)
+        try:
+            agent._restore(ckpt)
+        except CheckpointError:
+            raise
+        except Exception as exc:  # unpickling or loading state written by other code
+            raise CheckpointError(
+                f"{path}: cannot restore its state ({type(exc).__name__}: {exc}); was it "
+                "written by an incompatible version of hdtsil?"
+            ) from exc
         return agent
 
     def _restore(self, ckpt: Checkpoint) -> None:

@@ -216,6 +216,8 @@ def _damage(kind: str, path: Path) -> None:
     ckpt = load_checkpoint(path)
     if kind == "state":
         ckpt.state = ckpt.state[: len(ckpt.state) // 2]
+    elif kind == "foreign":  # pickled by a version of the code with a function since removed
+        ckpt.state = b"chdtsil.checkpoint\n_helper_removed_since\n."  # a pickled global
     else:
         ckpt.config["task"] = "task_removed_since"
     save_checkpoint(path, ckpt)
@@ -225,7 +227,8 @@ def _damage(kind: str, path: Path) -> None:
     ("kind", "message"),
     [
         ("bytes", "cannot read checkpoint"),
-        ("state", "cannot resume"),
+        ("state", "cannot restore its state (UnpicklingError"),
+        ("foreign", "cannot restore its state (AttributeError"),
         ("task", "unknown task 'task_removed_since'"),
     ],
 )
