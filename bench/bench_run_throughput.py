@@ -40,7 +40,7 @@ def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
     d_time = np.diff(times, prepend=0.0)
     rate = d_steps / np.maximum(d_time, 1e-9)
     out: dict[str, object] = {
-        "run": str(run_dir),
+        "run": str(run_dir.relative_to(ROOT)) if run_dir.is_relative_to(ROOT) else str(run_dir),
         "env_steps": int(steps[-1]),
         "train_time_s": round(float(times[-1]), 1),
         "steps_per_s": round(float(steps[-1] / times[-1]), 1),
