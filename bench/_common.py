@@ -14,6 +14,7 @@ import platform
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from hdtsil.fileio import atomic_write_text
 
-__all__ = ["command_line", "machine_info", "write_json"]
+__all__ = ["command_line", "machine_info", "write_json", "write_record"]
 
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root."""
@@ -84,3 +85,22 @@ def machine_info(**extra: Any) -> dict[str, Any]:
 def write_json(path: str | os.PathLike[str], payload: dict[str, Any]) -> None:
     """Write ``payload`` as indented JSON to ``path``, atomically (parent created if missing)."""
     atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
+
+
+def write_record(
+    path: str | os.PathLike[str],
+    benchmark: str,
+    results: list[dict[str, Any]],
+    load_before: tuple[float, ...],
+) -> None:
+    """Write a benchmark's ``results`` with its name, command line, machine (with the load
+    averages from before it ran) and time, as :func:`write_json`; say where."""
+    record = {
+        "benchmark": benchmark,
+        "command": command_line(),
+        "machine": machine_info(load_average_before=[round(x, 2) for x in load_before]),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "results": results,
+    }
+    write_json(path, record)
+    print(f"wrote {path}")

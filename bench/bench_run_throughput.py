@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import ROOT, command_line, machine_info, write_json
+from _common import ROOT, write_record
 
 
 def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
@@ -85,15 +85,12 @@ def main() -> int:
             r["algo"] = algo
             print(r, flush=True)
             results.append(r)
-    record = {
-        "benchmark": "training throughput of whole runs on Apple-Gold (env steps/s)",
-        "command": command_line(),
-        "machine": machine_info(load_average_before=[round(x, 2) for x in load_before]),
-        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "results": results,
-    }
-    write_json(args.out, record)
-    print(f"wrote {args.out}")
+    write_record(
+        args.out,
+        "training throughput of whole runs on Apple-Gold (env steps/s)",
+        results,
+        load_before,
+    )
     return 0
 
 

@@ -24,7 +24,7 @@ import sys
 import time
 
 import torch
-from _common import command_line, machine_info, write_json
+from _common import write_record
 
 from hdtsil.agents.flat import FlatDTSIL
 from hdtsil.config import apply_overrides, default_config
@@ -123,15 +123,12 @@ def main() -> int:
         r["torch_threads"] = torch.get_num_threads()
         print(json.dumps(r), flush=True)
         results.append(r)
-    record = {
-        "benchmark": "training throughput on Apple-Gold (env steps/s, learning included)",
-        "command": command_line(),
-        "machine": machine_info(load_average_before=[round(x, 2) for x in load_before]),
-        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "results": results,
-    }
-    write_json(args.out, record)
-    print(f"wrote {args.out}")
+    write_record(
+        args.out,
+        "training throughput on Apple-Gold (env steps/s, learning included)",
+        results,
+        load_before,
+    )
     return 0
 
 
