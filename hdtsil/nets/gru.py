@@ -84,11 +84,11 @@ class _GRUUnroll(torch.autograd.Function):
         sizes = ctx.sizes
         n_rows, hsz = out.shape
         # The state each step started from: h0, then the previous step's first rows.
-        steps = out.split(sizes)
         if len(set(sizes)) == 1:
             hps = torch.cat([h0, out[: n_rows - sizes[0]]])
         else:
-            hps = torch.cat([h0, *(o[:k] for o, k in zip(steps[:-1], sizes[1:], strict=True))])
+            steps = out.split(sizes)[:-1]
+            hps = torch.cat([h0, *(o[:k] for o, k in zip(steps, sizes[1:], strict=True))])
         r, z = rzs[:, :hsz], rzs[:, hsz:]
         # Everything that does not depend on the incoming gradient, for all steps at once:
         # d_gi = dh * gain (per gate), d_gh = dh * gain_h.
@@ -177,13 +177,17 @@ def pack_segments(reset: Tensor) -> SegmentPacking:
     return _pack(*_starts(reset.cpu(), t_len, b, 0))
 
 
+def _reset_first(h0: Tensor, reset: Tensor | None) -> Tensor:
+    """h0 with the rows of environments reset at the first step zeroed."""
+    return h0 if reset is None else h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
+
+
 def _gru_inference(
     x: Tensor, h0: Tensor, params: tuple[Tensor, ...], reset: Tensor | None
 ) -> Tensor:
     """:func:`gru_unroll` without gradients or resets after the first step: torch's own GRU
     kernels (collection, demo encodings), which do the whole step, or sequence, in one call."""
-    if reset is not None:
-        h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
+    h0 = _reset_first(h0, reset)
     if x.shape[0] == 1:
         return torch.gru_cell(x[0], h0, *params).unsqueeze(0)
     return torch.gru(x, h0.unsqueeze(0), params, True, 1, 0.0, False, False, False)[0]
@@ -213,8 +217,7 @@ def gru_unroll_many(
     if len(groups) == 1 and not mid[0]:
         x, h0, reset = groups[0]
         t_len, b = x.shape[:2]
-        if reset is not None:
-            h0 = h0 * (~reset[0]).unsqueeze(1).to(h0.dtype)
+        h0 = _reset_first(h0, reset)
         gi = torch.nn.functional.linear(x.reshape(t_len * b, -1), weight_ih, bias_ih)
         return [_GRUUnroll.apply(gi, weight_hh, bias_hh, h0, [b] * t_len).view(t_len, b, -1)]
     starts, h0_rows, offset = [], [], 0
