@@ -48,7 +48,7 @@ from torch import Tensor, nn
 from hdtsil.nets.attention import additive_attention
 from hdtsil.nets.config import NetConfig
 from hdtsil.nets.encoders import make_encoder
-from hdtsil.nets.gru import gru_unroll, gru_unroll_many
+from hdtsil.nets.gru import GRUGroup, gru_unroll_many
 from hdtsil.nets.heads import ActionDist, CategoricalHead, GaussianHead
 
 
@@ -251,10 +251,19 @@ class TrajectoryPolicy(nn.Module):
 
     # ------------------------------------------------------------------ network
 
+    def _unroll_many(self, groups: list[GRUGroup]) -> list[Tensor]:
+        """The policy's GRU over groups of sequences in one packed unroll (``gru_unroll_many``)."""
+        g = self.gru
+        return gru_unroll_many(groups, g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh)
+
     def _unroll(self, x: Tensor, reset: Tensor | None, h0: Tensor) -> Tensor:
         """GRU over time with h zeroed before every step where ``reset``; (T, B, H)."""
-        g = self.gru
-        return gru_unroll(x, h0, g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh, reset)
+        return self._unroll_many([(x, h0, reset)])[0]
+
+    def _part_sequences(self, d: Tensor) -> GRUGroup:
+        """FC features (K, M, E) of K demo parts as GRU sequences: (M, K, E) from zero."""
+        x = d.transpose(0, 1)
+        return x, x.new_zeros(x.shape[1], self.hidden_size), None
 
     def _encode_parts(self, parts: Tensor, mask: Tensor) -> Tensor:
         """Encoder outputs (K, M, E) for K demo parts (K, M, D) with prefix masks (K, M).
@@ -265,9 +274,7 @@ class TrajectoryPolicy(nn.Module):
         d = F.relu(self.embed(parts))
         if self.config.demo_encoder == "fc":
             return d
-        x = d.transpose(0, 1)  # (M, K, E)
-        h0 = x.new_zeros(x.shape[1], self.hidden_size)
-        return self._unroll(x, None, h0).transpose(0, 1).contiguous()
+        return self._unroll_many([self._part_sequences(d)])[0].transpose(0, 1).contiguous()
 
     def _part_keys(self, parts: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Encoder outputs (K, M, E) and attention keys (K, M, A) of K demo parts."""
@@ -374,12 +381,8 @@ class TrajectoryPolicy(nn.Module):
         """Hidden states (T, B, H) and readouts (T, B, E): the agent's steps and the distinct
         demo parts (each from a zero state) in one packed GRU unroll."""
         demo_u, mask_u, ids, mask_bt = self._unique_parts(demo, mask)
-        d = F.relu(self.embed(demo_u)).transpose(0, 1)  # (M, K, E)
-        g = self.gru
-        hs, enc = gru_unroll_many(
-            [(x, h0, reset), (d, d.new_zeros(d.shape[1], self.hidden_size), None)],
-            g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh,
-        )  # fmt: skip
+        d = F.relu(self.embed(demo_u))  # (K, M, E)
+        hs, enc = self._unroll_many([(x, h0, reset), self._part_sequences(d)])
         enc_u = enc.transpose(0, 1).contiguous()  # (K, M, E)
         return hs, self._readout(hs, enc_u, self.att_key(enc_u), ids, mask_bt)
 
