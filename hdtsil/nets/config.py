@@ -7,6 +7,7 @@ from typing import Literal
 
 ENCODERS = ("none", "mlp", "cnn")
 DEMO_ENCODERS = ("gru", "fc")
+GRU_BACKENDS = ("packed", "torch")
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,8 @@ class NetConfig:
     """Output units of the CNN encoder's fully-connected layer after the three convolutions."""
     init_log_std: float = 0.0
     """Initial log standard deviation of the Gaussian action head."""
+    gru_backend: Literal["packed", "torch"] = "packed"
+    """GRU unroll with gradients: packed (hand-written backward) or torch (torch's own GRU)."""
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -38,6 +41,10 @@ class NetConfig:
         if self.demo_encoder not in DEMO_ENCODERS:
             raise ValueError(
                 f"NetConfig.demo_encoder {self.demo_encoder!r} is not one of {DEMO_ENCODERS}"
+            )
+        if self.gru_backend not in GRU_BACKENDS:
+            raise ValueError(
+                f"NetConfig.gru_backend {self.gru_backend!r} is not one of {GRU_BACKENDS}"
             )
         for name in ("embed_units", "hidden_size", "attention_units", "cnn_units"):
             if getattr(self, name) <= 0:

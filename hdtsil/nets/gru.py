@@ -28,11 +28,24 @@ not arithmetic. Three things cut the number of sequential steps and operations:
 
 ``tests/hdtsil/test_nets.py`` checks it against an ``nn.GRUCell`` loop (with resets) and with
 ``torch.autograd.gradcheck``.
+
+Backends (``backend=`` of :func:`gru_unroll_many` / :func:`gru_unroll`, the policy's
+``NetConfig.gru_backend``), used only where gradients are needed or resets fall in
+mid-sequence (otherwise both run torch's fused kernels on the unpacked sequence):
+
+- ``"packed"``: the hand-written recurrence above (:class:`_GRUUnroll`).
+- ``"torch"``: the same segment packing handed to torch's own GRU over a packed sequence
+  (``torch.gru(data, batch_sizes, hx, params, ...)``, what ``nn.GRU`` calls for a
+  ``PackedSequence``), with torch's autograd for the backward.
+
+Both give the same values and gradients to float rounding
+(``tests/hdtsil/test_gru_backends.py``); ``bench/bench_learning.py --mode gru`` times them
+(``bench/results/gru_backends.json``).
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import torch
 from torch import Tensor
@@ -190,7 +203,33 @@ def _gru_inference(
     h0 = _reset_first(h0, reset)
     if x.shape[0] == 1:
         return torch.gru_cell(x[0], h0, *params).unsqueeze(0)
-    return torch.gru(x, h0.unsqueeze(0), params, True, 1, 0.0, False, False, False)[0]
+    return _torch_gru_sequence(x, h0, params, train=False)
+
+
+# torch's own GRU kernels, called positionally as nn.GRU does (undocumented signatures:
+# tests/hdtsil/test_gru_torch_ops.py calls each exactly so and compares with a reference).
+
+
+def _torch_gru_sequence(x: Tensor, h0: Tensor, params: tuple[Tensor, ...], train: bool) -> Tensor:
+    """torch.gru, input overload: one layer over x (T, B, E) from h0 (B, H) -> (T, B, H).
+    Arguments: input, hx (1, B, H), params, has_biases, num_layers, dropout, train,
+    bidirectional, batch_first."""
+    return torch.gru(x, h0.unsqueeze(0), params, True, 1, 0.0, train, False, False)[0]
+
+
+def _torch_gru_packed(
+    data: Tensor, batch_sizes: Tensor, h0: Tensor, params: tuple[Tensor, ...]
+) -> Tensor:
+    """torch.gru, packed overload (``nn.GRU`` on a ``PackedSequence``): ``data`` (N, E) and
+    ``batch_sizes`` (P,) int64 on the CPU, in the packed layout, h0 (batch_sizes[0], H) ->
+    (N, H). Arguments: data, batch_sizes, hx (1, S, H), params, has_biases, num_layers,
+    dropout, train, bidirectional. ``train=True``: cuDNN keeps what its backward needs."""
+    return torch.gru(data, batch_sizes, h0.unsqueeze(0), params, True, 1, 0.0, True, False)[0]
+
+
+GRUBackend = Literal["packed", "torch"]
+GRU_BACKENDS: tuple[str, ...] = ("packed", "torch")
+"""Names of the GRU backends (module docstring)."""
 
 
 GRUGroup = tuple[Tensor, Tensor, "Tensor | None"]
@@ -203,10 +242,15 @@ def gru_unroll_many(
     weight_hh: Tensor,
     bias_ih: Tensor,
     bias_hh: Tensor,
+    backend: GRUBackend = "packed",
 ) -> list[Tensor]:
     """:func:`gru_unroll` of several groups of sequences (each its own T and B) through the
     same GRU, as one packed unroll: one loop over the longest segment of any group, not one
-    per group (the policy's agent sequences and its demo-part encodings)."""
+    per group (the policy's agent sequences and its demo-part encodings). ``backend``:
+    ``"packed"`` (hand-written recurrence) or ``"torch"`` (torch's GRU on the same packing);
+    see the module docstring."""
+    if backend not in GRU_BACKENDS:
+        raise ValueError(f"GRU backend {backend!r} is not one of {GRU_BACKENDS}")
     params = (weight_ih, weight_hh, bias_ih, bias_hh)
     needs_grad = torch.is_grad_enabled() and any(
         t.requires_grad for t in (*params, *(x for x, _, _ in groups), *(h for _, h, _ in groups))
@@ -218,6 +262,8 @@ def gru_unroll_many(
         x, h0, reset = groups[0]
         t_len, b = x.shape[:2]
         h0 = _reset_first(h0, reset)
+        if backend == "torch":
+            return [_torch_gru_sequence(x, h0, params, train=True)]
         gi = torch.nn.functional.linear(x.reshape(t_len * b, -1), weight_ih, bias_ih)
         return [_GRUUnroll.apply(gi, weight_hh, bias_hh, h0, [b] * t_len).view(t_len, b, -1)]
     starts, h0_rows, offset = [], [], 0
@@ -231,10 +277,16 @@ def gru_unroll_many(
     device = groups[0][0].device
     index, order, env = pk.index.to(device), pk.order.to(device), pk.env.to(device)
     rows = torch.cat([x.transpose(0, 1).reshape(-1, x.shape[-1]) for x, _, _ in groups])
-    gi = torch.nn.functional.linear(rows.index_select(0, order), weight_ih, bias_ih)
     h0_all = torch.cat([h0 for _, h0, _ in groups])
     h0_seg = h0_all.index_select(0, env) * pk.from_h0.to(device)
-    out = _GRUUnroll.apply(gi, weight_hh, bias_hh, h0_seg, pk.sizes).index_select(0, index)
+    packed_rows = rows.index_select(0, order)
+    if backend == "torch":
+        batch_sizes = torch.tensor(pk.sizes, dtype=torch.int64)
+        packed_out = _torch_gru_packed(packed_rows, batch_sizes, h0_seg, params)
+    else:
+        gi = torch.nn.functional.linear(packed_rows, weight_ih, bias_ih)
+        packed_out = _GRUUnroll.apply(gi, weight_hh, bias_hh, h0_seg, pk.sizes)
+    out = packed_out.index_select(0, index)
     results, start = [], 0
     for x, _, _ in groups:
         t_len, b = x.shape[:2]
@@ -252,6 +304,7 @@ def gru_unroll(
     bias_ih: Tensor,
     bias_hh: Tensor,
     reset: Tensor | None = None,
+    backend: GRUBackend = "packed",
 ) -> Tensor:
     """Hidden states (T, B, H) of a GRU over inputs x (T, B, E) from h0 (B, H).
 
@@ -259,6 +312,6 @@ def gru_unroll(
     Without gradients (``torch.no_grad()`` or no input that requires them) and without resets
     after the first step, torch's fused GRU kernels compute the same values (to float
     rounding). Parameters use the ``nn.GRUCell`` layout: ``weight_ih`` (3H, E), ``weight_hh``
-    (3H, H), biases (3H,).
+    (3H, H), biases (3H,). ``backend``: see :func:`gru_unroll_many`.
     """
-    return gru_unroll_many([(x, h0, reset)], weight_ih, weight_hh, bias_ih, bias_hh)[0]
+    return gru_unroll_many([(x, h0, reset)], weight_ih, weight_hh, bias_ih, bias_hh, backend)[0]

@@ -253,8 +253,8 @@ class TrajectoryPolicy(nn.Module):
 
     def _unroll_many(self, groups: list[GRUGroup]) -> list[Tensor]:
         """The policy's GRU over groups of sequences in one packed unroll (``gru_unroll_many``)."""
-        g = self.gru
-        return gru_unroll_many(groups, g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh)
+        g, backend = self.gru, self.config.gru_backend
+        return gru_unroll_many(groups, g.weight_ih, g.weight_hh, g.bias_ih, g.bias_hh, backend)
 
     def _unroll(self, x: Tensor, reset: Tensor | None, h0: Tensor) -> Tensor:
         """GRU over time with h zeroed before every step where ``reset``; (T, B, H)."""

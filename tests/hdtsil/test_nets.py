@@ -18,7 +18,7 @@ from hdtsil.nets import (
     make_encoder,
 )
 from hdtsil.nets.attention import additive_attention, additive_attention_reference
-from hdtsil.nets.gru import _GRUUnroll, gru_unroll, gru_unroll_many, pack_segments
+from hdtsil.nets.gru import GRU_BACKENDS, _GRUUnroll, gru_unroll, gru_unroll_many, pack_segments
 
 torch.set_num_threads(1)
 
@@ -71,6 +71,7 @@ def grucell_reference(cell, x, h0, reset):
     return torch.stack(ref)
 
 
+@pytest.mark.parametrize("backend", GRU_BACKENDS)
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**16),
@@ -78,18 +79,19 @@ def grucell_reference(cell, x, h0, reset):
     b=st.integers(1, 5),
     p_reset=st.sampled_from([0.0, 0.1, 0.4, 1.0]),
 )
-def test_gru_unroll_matches_grucell_loop_with_resets(seed, t, b, p_reset):
+def test_gru_unroll_matches_grucell_loop_with_resets(backend, seed, t, b, p_reset):
     g = torch.Generator().manual_seed(seed)
     cell = torch.nn.GRUCell(6, 7)
     x = torch.randn(t, b, 6, generator=g, requires_grad=True)
     h0 = torch.randn(b, 7, generator=g, requires_grad=True)
     reset = torch.rand(t, b, generator=g) < p_reset
     w = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
-    out = gru_unroll(x, h0, *w, reset=reset)
+    out = gru_unroll(x, h0, *w, reset=reset, backend=backend)
     ref = grucell_reference(cell, x, h0, reset)
     torch.testing.assert_close(out, ref, atol=1e-6, rtol=1e-5)
     with torch.no_grad():  # the inference path (torch's fused kernels)
-        torch.testing.assert_close(gru_unroll(x, h0, *w, reset=reset), ref, atol=1e-6, rtol=1e-5)
+        got = gru_unroll(x, h0, *w, reset=reset, backend=backend)
+        torch.testing.assert_close(got, ref, atol=1e-6, rtol=1e-5)
     # Gradients of every input and parameter agree too (packing routes them back).
     d = torch.randn(out.shape, generator=g)
     got = torch.autograd.grad(out, (x, h0, *w), d)
@@ -113,9 +115,10 @@ def test_segment_packing_on_a_hand_made_case():
     assert pk.index[pk.order].tolist() == list(range(10))
 
 
+@pytest.mark.parametrize("backend", GRU_BACKENDS)
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**16), p_reset=st.sampled_from([0.0, 0.2, 1.0]))
-def test_gru_unroll_many_equals_separate_unrolls(seed, p_reset):
+def test_gru_unroll_many_equals_separate_unrolls(backend, seed, p_reset):
     """Groups of different T and B through one packed unroll: the same states and gradients
     as one unroll per group (the policy's agent steps and demo-part encodings)."""
     g = torch.Generator().manual_seed(seed)
@@ -127,8 +130,11 @@ def test_gru_unroll_many_equals_separate_unrolls(seed, p_reset):
         h0 = torch.randn(b, 7, generator=g, requires_grad=True)
         groups.append((x, h0, torch.rand(t, b, generator=g) < p_reset))
     groups[1] = (groups[1][0], groups[1][1], None)  # a group without resets
-    joint = gru_unroll_many(groups, *w)
-    alone = [gru_unroll(x, h0, *w, reset=r) for x, h0, r in groups]
+    joint = gru_unroll_many(groups, *w, backend=backend)
+    # The reference: each group alone through the plain autograd nn.GRUCell loop.
+    no_reset = [torch.zeros(x.shape[:2], dtype=torch.bool) for x, _, _ in groups]
+    alone = [grucell_reference(cell, x, h0, n if r is None else r)
+             for (x, h0, r), n in zip(groups, no_reset, strict=True)]  # fmt: skip
     leaves = [*w, *(x for x, _, _ in groups), *(h for _, h, _ in groups)]
     d = [torch.randn(o.shape, generator=g) for o in joint]
     got = torch.autograd.grad(joint, leaves, d)
@@ -139,12 +145,13 @@ def test_gru_unroll_many_equals_separate_unrolls(seed, p_reset):
         torch.testing.assert_close(a, e, atol=1e-5, rtol=1e-4)
 
 
-def test_gru_unroll_gradients_are_exact():
+@pytest.mark.parametrize("backend", GRU_BACKENDS)
+def test_gru_unroll_gradients_are_exact(backend):
     g = torch.Generator().manual_seed(2)
     t, b, h = 5, 3, 4
     w_hh = torch.randn(3 * h, h, generator=g, dtype=torch.double, requires_grad=True)
     b_hh = torch.randn(3 * h, generator=g, dtype=torch.double, requires_grad=True)
-    for sizes in ([b] * t, [3, 3, 2, 1, 1]):
+    for sizes in ([b] * t, [3, 3, 2, 1, 1]) if backend == "packed" else ():
         args = (
             torch.randn(sum(sizes), 3 * h, generator=g, dtype=torch.double).requires_grad_(),
             w_hh,
@@ -159,10 +166,28 @@ def test_gru_unroll_gradients_are_exact():
     reset = torch.tensor([[0, 1, 0], [1, 0, 0], [0, 0, 0], [0, 1, 1], [0, 0, 0], [1, 0, 0]])
     assert torch.autograd.gradcheck(
         lambda x, h0, w_ih, w_hh, b_ih, b_hh: gru_unroll(
-            x, h0, w_ih, w_hh, b_ih, b_hh, reset=reset.bool()
+            x, h0, w_ih, w_hh, b_ih, b_hh, reset=reset.bool(), backend=backend
         ),
         (x, h0, w_ih, w_hh, b_hh, b_hh.detach().clone().requires_grad_()),
     )
+    # Without resets after the first step (one sequence, no packing), double precision.
+    reset[1:] = 0
+    assert torch.autograd.gradcheck(
+        lambda x, h0, w_ih, w_hh, b_ih, b_hh: gru_unroll(
+            x, h0, w_ih, w_hh, b_ih, b_hh, reset=reset.bool(), backend=backend
+        ),
+        (x, h0, w_ih, w_hh, b_hh, b_hh.detach().clone().requires_grad_()),
+    )
+
+
+def test_gru_backend_names_are_checked():
+    cell = torch.nn.GRUCell(2, 3)
+    w = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
+    with pytest.raises(ValueError, match="GRU backend 'cudnn'"):
+        gru_unroll(torch.zeros(2, 1, 2), torch.zeros(1, 3), *w, backend="cudnn")
+    with pytest.raises(ValueError, match="NetConfig.gru_backend"):
+        NetConfig(gru_backend="cudnn")
+    assert NetConfig().gru_backend in GRU_BACKENDS
 
 
 # ----------------------------------------------------------------------------- attention
@@ -325,9 +350,10 @@ def test_policy_initialisation_is_seeded():
     assert not torch.equal(a.embed.weight, c.embed.weight)
 
 
+@pytest.mark.parametrize("gru_backend", GRU_BACKENDS)
 @pytest.mark.parametrize("demo_encoder", ["gru", "fc"])
-def test_reset_mid_sequence_equals_fresh_start(demo_encoder):
-    pol = tiny_policy(demo_encoder=demo_encoder)
+def test_reset_mid_sequence_equals_fresh_start(demo_encoder, gru_backend):
+    pol = tiny_policy(demo_encoder=demo_encoder, gru_backend=gru_backend)
     obs, emb, demo, mask, reset, h0 = inputs(7, 3, seed=5)
     reset[3] = True
     full = pol(obs, emb, demo, mask, reset, h0)
@@ -339,6 +365,30 @@ def test_reset_mid_sequence_equals_fresh_start(demo_encoder):
     reset[3] = False
     carried = pol(obs, emb, demo, mask, reset, h0)
     assert not torch.allclose(carried.value[3:], fresh.value, atol=1e-4)
+
+
+@pytest.mark.parametrize("use_demo", [True, False])
+def test_gru_backends_give_the_same_policy_outputs_and_gradients(use_demo):
+    """NetConfig.gru_backend changes how the GRU is computed, not what: same parameters,
+    values, logits and gradients (resets in mid-sequence and a demo-part switch)."""
+    pols = [tiny_policy(use_demo=use_demo, gru_backend=b) for b in GRU_BACKENDS]
+    obs, emb, demo, mask, reset, h0 = inputs(9, 3, seed=13, switch_at=4)
+    reset[4, 0] = reset[2, 2] = reset[0, 1] = True
+    if not use_demo:
+        demo = mask = None
+    outs, grads = [], []
+    for pol in pols:
+        out = pol(obs, emb, demo, mask, reset, h0)
+        (out.value.sum() + out.dist.logits.square().sum()).backward()
+        outs.append(out)
+        grads.append({n: p.grad for n, p in pol.named_parameters()})
+    for out in outs[1:]:
+        torch.testing.assert_close(out.value, outs[0].value, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(out.dist.logits, outs[0].dist.logits, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(out.h, outs[0].h, atol=1e-6, rtol=1e-5)
+    for g in grads[1:]:
+        for name, grad in g.items():
+            torch.testing.assert_close(grad, grads[0][name], atol=1e-5, rtol=1e-4, msg=name)
 
 
 def test_reset_only_affects_its_own_environment():
