@@ -58,8 +58,23 @@ def _git_commit() -> str:
         return "unknown"
 
 
+def _git_changes() -> list[str] | None:
+    """Paths with uncommitted changes (``git status --porcelain`` lines, untracked files
+    included); None when git cannot say."""
+    try:
+        out = subprocess.run(
+            ["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return [line for line in out.splitlines() if line.strip()]
+
+
 def machine_info(**extra: Any) -> dict[str, Any]:
     """Where the numbers come from: CPU, platform, library versions, load, commit.
+
+    ``git_clean`` says whether the working tree matched ``git_commit`` (None: unknown), and
+    ``git_changes`` lists the changed paths as ``git status --porcelain`` does (at most 50).
 
     Torch's version and thread count are included only when the benchmark has imported torch
     (the numpy-only ones do not). The load averages (1, 5, 15 min) say how shared the machine
@@ -78,6 +93,10 @@ def machine_info(**extra: Any) -> dict[str, Any]:
         info["torch_threads"] = torch.get_num_threads()
     info["load_average"] = [round(x, 2) for x in os.getloadavg()]
     info["git_commit"] = _git_commit()
+    changes = _git_changes()
+    info["git_clean"] = None if changes is None else not changes
+    if changes:
+        info["git_changes"] = changes[:50]
     info.update(extra)
     return info
 

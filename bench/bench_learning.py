@@ -16,11 +16,29 @@ Times, on synthetic data shaped like an Apple-Gold DTSIL rollout (D = 3, m = 10,
 Writes ``bench/results/learning.json`` (command line, machine, median and per-trial seconds).
 
     .venv/bin/python bench/bench_learning.py [--trials 5]
+
+``--mode gru``: the GRU backends (``NetConfig.gru_backend``) at the shapes one minibatch of
+the Apple-Gold PPO update gives the GRU (8 envs x 128 steps, FC-64 inputs, H = 128), forward
++ backward of the GRU alone, for two cases: ``dtsil`` (resets at episode ends and part
+switches, plus the minibatch's distinct demo parts, m+1 = 11 steps each from zero, in the same
+call, as ``TrajectoryPolicy.forward`` does) and ``ppo`` (resets at episode ends only,
+segments of up to 45 steps). Compared: ``packed`` (the hand-written unroll), ``torch``
+(torch's GRU over the same packed segments), ``nn_gru_pack_sequence`` (``nn.GRU`` over
+``pack_sequence(segments, enforce_sorted=False)``, unpacked with ``pad_packed_sequence``) and
+``nn_gru_padded`` (the segments padded to the longest, one ``nn.GRU`` call). Then whole PPO
+updates (4 epochs x 4 minibatches) with each ``gru_backend``, DTSIL and plain PPO (whose
+resets are episode ends only). Trials of all variants are interleaved (round by round)
+so that load from other processes falls on all alike. Writes
+``bench/results/gru_backends.json`` (``_common.write_record``: command, commit, clean tree).
+
+    .venv/bin/python bench/bench_learning.py --mode gru [--trials 40]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -28,22 +46,30 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import torch
-from _common import command_line, machine_info, write_json
+from _common import command_line, machine_info, write_json, write_record
+from torch import Tensor
+from torch.nn.utils.rnn import pack_sequence, pad_packed_sequence, pad_sequence
 
 from hdtsil.nets import NetConfig, TrajectoryPolicy
-from hdtsil.nets.gru import gru_unroll
+from hdtsil.nets.gru import GRU_BACKENDS, GRUGroup, gru_unroll, gru_unroll_many
 from hdtsil.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_update
 from hdtsil.sil import SILBuffer, SILConfig, sil_update
 from hdtsil.sl import SLConfig, sl_update
 
 RESULTS = Path(__file__).resolve().parent / "results" / "learning.json"
+GRU_RESULTS = RESULTS.with_name("gru_backends.json")
 D, M, N, T, EPISODE = 3, 10, 32, 128, 45
 
 
-def rollout(policy: TrajectoryPolicy, rng: np.random.Generator) -> RolloutBatch:
+def rollout(
+    policy: TrajectoryPolicy, rng: np.random.Generator, part_resets: bool = True
+) -> RolloutBatch:
+    """Synthetic rollout; ``part_resets=False``: resets at episode starts only (no demo
+    follower, as for the PPO baselines)."""
     emb = torch.from_numpy(rng.random((T, N, D), dtype=np.float32))
     step = (np.arange(T)[:, None] + rng.integers(0, EPISODE, N)[None, :]) % EPISODE
-    reset = torch.from_numpy((step % M) == 0)  # episode starts and part switches
+    # Episode starts and part switches.
+    reset = torch.from_numpy((step % M) == 0 if part_resets else step == 0)
     parts = torch.from_numpy(rng.random((T, N, M + 1, D), dtype=np.float32))
     part_id = torch.from_numpy(np.cumsum(reset.numpy(), axis=0))
     demo = parts.gather(0, part_id.clamp(max=T - 1)[..., None, None].expand_as(parts))
@@ -75,11 +101,166 @@ def timed(fn: Callable[[], object], trials: int) -> list[float]:
     return out
 
 
+def interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
+    """Seconds per call of each function, ``rounds`` rounds that call every function once
+    (order reversed every other round), after one warm-up round."""
+    for fn in fns.values():
+        fn()
+    secs: dict[str, list[float]] = {name: [] for name in fns}
+    names = list(fns)
+    for r in range(rounds):
+        for name in names if r % 2 == 0 else names[::-1]:
+            t0 = time.perf_counter()
+            fns[name]()
+            secs[name].append(time.perf_counter() - t0)
+    return secs
+
+
+def _segments(groups: list[GRUGroup]) -> tuple[list[tuple[int, int, int, int]], list[int]]:
+    """The segments of the groups' sequences: (row of the first step in sequence-major rows,
+    length, h0 row or -1 for a zero start) each, and each group's row offset."""
+    segs, row, h0_row, offsets = [], 0, 0, []
+    for x, _, reset in groups:
+        t_len, b = x.shape[:2]
+        offsets.append(row)
+        r = torch.zeros(t_len, b, dtype=torch.bool) if reset is None else reset
+        for e in range(b):
+            starts = [0, *(torch.nonzero(r[1:, e]).squeeze(1) + 1).tolist(), t_len]
+            for a, c in zip(starts[:-1], starts[1:], strict=True):
+                from_h0 = a == 0 and not bool(r[0, e])
+                segs.append((row + e * t_len + a, c - a, h0_row + e if from_h0 else -1, e))
+        row += t_len * b
+        h0_row += b
+    return segs, offsets
+
+
+def _nn_gru_segments(gru: torch.nn.GRU, groups: list[GRUGroup], padded: bool) -> list[Tensor]:
+    """The groups through ``nn.GRU`` as a list of segments (the textbook route): packed with
+    ``pack_sequence(enforce_sorted=False)`` or padded to the longest (one call), then the
+    valid steps gathered back into each group's (T, B, H)."""
+    segs, _ = _segments(groups)
+    rows = torch.cat([x.transpose(0, 1).reshape(-1, x.shape[-1]) for x, _, _ in groups])
+    h0_all = torch.cat([h0 for _, h0, _ in groups])
+    lengths = [n for _, n, _, _ in segs]
+    pieces = rows.split(lengths)  # segments are contiguous in sequence-major rows, in order
+    zero = h0_all.new_zeros(1, h0_all.shape[1])
+    hx = torch.cat([h0_all[k : k + 1] if k >= 0 else zero for _, _, k, _ in segs]).unsqueeze(0)
+    if padded:
+        out, _ = gru(pad_sequence(list(pieces)), hx)  # (P, S, H)
+    else:
+        out, _ = pad_packed_sequence(gru(pack_sequence(list(pieces), enforce_sorted=False), hx)[0])
+    pos = torch.cat([torch.arange(n) for n in lengths])
+    col = torch.repeat_interleave(torch.arange(len(segs)), torch.tensor(lengths))
+    flat = out[pos, col]  # sequence-major rows
+    results, start = [], 0
+    for x, _, _ in groups:
+        t_len, b = x.shape[:2]
+        results.append(flat[start : start + t_len * b].view(b, t_len, -1).transpose(0, 1))
+        start += t_len * b
+    return results
+
+
+def gru_cases(rng: np.random.Generator) -> dict[str, tuple[list[GRUGroup], dict[str, int]]]:
+    """The GRU inputs of one PPO minibatch (N/4 envs x T steps): ``dtsil`` (the agent's
+    steps with resets at episode ends and part switches, and the distinct demo parts) and
+    ``ppo`` (resets at episode ends only)."""
+    pol = TrajectoryPolicy(D, gym.spaces.Discrete(5))
+    mb = rollout(pol, rng).select_envs(np.arange(N // 4))
+    _, _, _, _, _, h0 = pol._inputs(None, mb.emb, mb.demo, mb.demo_mask, mb.reset, mb.h0)
+    parts = pol._unique_parts(mb.demo, mb.demo_mask)[0]
+    e, b = pol.config.embed_units, N // 4
+    x = torch.rand(T, b, e)
+    h0 = torch.randn(b, pol.hidden_size) * 0.1
+    step = (np.arange(T)[:, None] + rng.integers(0, EPISODE, b)[None, :]) % EPISODE
+    episodes = torch.from_numpy(step == 0)
+    xp = torch.rand(M + 1, parts.shape[0], e)
+    hp = xp.new_zeros(parts.shape[0], pol.hidden_size)
+    cases = {
+        "dtsil": [(x, h0, mb.reset), (xp, hp, None)],
+        "ppo": [(x.clone(), h0.clone(), episodes)],
+    }
+    out = {}
+    for name, groups in cases.items():
+        segs, _ = _segments(groups)
+        lengths = [n for _, n, _, _ in segs]
+        shape = {"segments": len(segs), "longest": max(lengths), "rows": sum(lengths)}
+        if name == "dtsil":
+            shape["demo_parts"] = int(parts.shape[0])
+        out[name] = ([(g[0].requires_grad_(), g[1], g[2]) for g in groups], shape)
+    return out
+
+
+def bench_gru(args: argparse.Namespace) -> None:
+    """``--mode gru``: see the module docstring."""
+    torch.set_num_threads(1)
+    load_before = os.getloadavg()
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    cell = torch.nn.GRUCell(64, 128)
+    gru = torch.nn.GRU(64, 128)
+    with torch.no_grad():
+        for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+            getattr(gru, f"{name}_l0").copy_(getattr(cell, name))
+    w = (cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)
+    results: list[dict[str, object]] = []
+
+    def report(case: str, secs: dict[str, list[float]], **info: object) -> None:
+        for variant, s in secs.items():
+            med = float(np.median(s))
+            row = {"case": case, "variant": variant, "median_ms": med * 1e3,
+                   "min_ms": min(s) * 1e3, "trial_ms": [x * 1e3 for x in s], **info}  # fmt: skip
+            results.append(row)
+            print(f"{case:18s} {variant:22s} {med * 1e3:8.2f} ms (min {min(s) * 1e3:.2f})  "
+                  f"{info}", flush=True)  # fmt: skip
+
+    for case, (groups, shape) in gru_cases(rng).items():
+
+        def run(fn: Callable[[], list[Tensor]]) -> Callable[[], None]:
+            return lambda: sum(o.sum() for o in fn()).backward()
+
+        fns = {
+            **{
+                b: run(lambda b=b: gru_unroll_many(groups, *w, backend=b))  # noqa: B023
+                for b in GRU_BACKENDS
+            },
+            "nn_gru_pack_sequence": run(lambda: _nn_gru_segments(gru, groups, False)),  # noqa: B023
+            "nn_gru_padded": run(lambda: _nn_gru_segments(gru, groups, True)),  # noqa: B023
+        }
+        ref = [o.detach() for o in gru_unroll_many(groups, *w, backend="packed")]
+        for name in ("torch", "nn_gru_pack_sequence", "nn_gru_padded"):
+            fn = (lambda: gru_unroll_many(groups, *w, backend="torch")) if name == "torch" else (  # noqa: B023
+                lambda name=name: _nn_gru_segments(gru, groups, name == "nn_gru_padded")  # noqa: B023
+            )  # fmt: skip
+            for a, e in zip(fn(), ref, strict=True):
+                torch.testing.assert_close(a.detach(), e, atol=1e-5, rtol=1e-4)
+        report(f"gru_{case}", interleaved(fns, args.trials), **shape)
+
+    cfg = PPOConfig()
+    space = gym.spaces.Discrete(5)
+    for tag, net in (("dtsil", NetConfig()), ("ppo", NetConfig(use_demo=False))):
+        fns = {}
+        for b in GRU_BACKENDS:
+            pol = TrajectoryPolicy(D, space, config=dataclasses.replace(net, gru_backend=b))
+            opt = make_optimizer(pol, cfg)
+            batch = rollout(pol, np.random.default_rng(1), part_resets=net.use_demo)
+            fns[b] = lambda pol=pol, opt=opt, batch=batch: ppo_update(pol, opt, batch, cfg, rng)
+        report(f"ppo_update_{tag}", interleaved(fns, max(3, args.trials // 8)))
+
+    write_record(args.out or GRU_RESULTS, "gru_backends", results, load_before)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--trials", type=int, default=5)
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--mode", choices=("learning", "gru"), default="learning")
+    parser.add_argument("--trials", type=int, default=None, help="5 (learning), 40 (gru)")
+    parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
+    if args.mode == "gru":
+        args.trials = args.trials or 40
+        bench_gru(args)
+        return
+    args.trials = args.trials or 5
+    args.out = args.out or RESULTS
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)
     space = gym.spaces.Discrete(5)
