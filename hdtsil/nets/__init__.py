@@ -1,7 +1,14 @@
 """Networks: observation encoders, action heads and the trajectory-conditioned policy."""
 
 from hdtsil.nets.config import NetConfig
-from hdtsil.nets.encoders import MLPEncoder, NatureCNN, NoEncoder, ObsEncoder, make_encoder
+from hdtsil.nets.encoders import (
+    CNNEncoder,
+    MLPEncoder,
+    NatureCNN,
+    NoEncoder,
+    ObsEncoder,
+    make_encoder,
+)
 from hdtsil.nets.heads import (
     ActionDist,
     CategoricalDist,
@@ -16,6 +23,7 @@ __all__ = [
     "ActionDist",
     "CategoricalDist",
     "CategoricalHead",
+    "CNNEncoder",
     "DiagGaussianDist",
     "EvalOutput",
     "GaussianHead",

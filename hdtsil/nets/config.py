@@ -8,6 +8,7 @@ from typing import Literal
 ENCODERS = ("none", "mlp", "cnn")
 DEMO_ENCODERS = ("gru", "fc")
 GRU_BACKENDS = ("packed", "torch")
+CNN_TORSOS = ("auto", "nature", "small")
 
 
 @dataclass(frozen=True)
@@ -15,7 +16,7 @@ class NetConfig:
     """Sizes and switches of :class:`hdtsil.nets.TrajectoryPolicy`; defaults follow B.2."""
 
     encoder: Literal["none", "mlp", "cnn"] = "none"
-    """Observation encoder: none (flat Apple-Gold), mlp (vectors) or cnn (84x84x4 frames)."""
+    """Observation encoder: none (flat Apple-Gold), mlp (vectors) or cnn (image frames)."""
     embed_units: int = 64
     """Units of the fully-connected layer (ReLU) applied to every state embedding."""
     hidden_size: int = 128
@@ -30,6 +31,8 @@ class NetConfig:
     """Hidden layers (tanh) of the MLP observation encoder; the last is its output size."""
     cnn_units: int = 512
     """Output units of the CNN encoder's fully-connected layer after the three convolutions."""
+    cnn_torso: Literal["auto", "nature", "small"] = "auto"
+    """CNN convolutions: nature (frames >= 36x36), small (>= 7x7), auto: nature if it fits."""
     init_log_std: float = 0.0
     """Initial log standard deviation of the Gaussian action head."""
     gru_backend: Literal["packed", "torch"] = "packed"
@@ -42,6 +45,8 @@ class NetConfig:
             raise ValueError(
                 f"NetConfig.demo_encoder {self.demo_encoder!r} is not one of {DEMO_ENCODERS}"
             )
+        if self.cnn_torso not in CNN_TORSOS:
+            raise ValueError(f"NetConfig.cnn_torso {self.cnn_torso!r} is not one of {CNN_TORSOS}")
         if self.gru_backend not in GRU_BACKENDS:
             raise ValueError(
                 f"NetConfig.gru_backend {self.gru_backend!r} is not one of {GRU_BACKENDS}"

@@ -1,8 +1,19 @@
-"""Observation encoders, selected by name: none, MLP (vectors), CNN (Atari frames).
+"""Observation encoders, selected by name: none, MLP (vectors), CNN (image frames).
 
 Every encoder maps a flat batch ``(N, *obs_shape)`` to features ``(N, out_dim)``. The policy
 concatenates these features with the recurrent state and the attention readout before its
 heads (Appendix B.2). The flat Apple-Gold policy uses ``"none"``: it sees only embeddings.
+
+The CNN has two torsos (:data:`CNN_TORSOS`), each three ReLU convolutions before the FC layer:
+
+- ``"nature"`` (Nature DQN, 84x84 Atari frames): 32x8x8 stride 4, 64x4x4/2, 64x3x3/1; fits
+  frames of at least 36x36 (84x84 -> 7x7x64).
+- ``"small"`` (map-sized images such as Apple-Gold's 13x17 RGB map, one pixel per cell):
+  32x3x3 stride 1 padding 1, 64x3x3/2, 64x3x3/1; fits frames of at least 7x7
+  (13x17 -> 4x6x64, 7x7 -> 1x1x64).
+
+``torso="auto"`` (``NetConfig.cnn_torso``) takes the Nature torso when the frame fits it and
+the small one otherwise; a frame under 7x7 fits neither and is refused with a ValueError.
 """
 
 from __future__ import annotations
@@ -52,14 +63,60 @@ class MLPEncoder(ObsEncoder):
         return self.net(obs.reshape(obs.shape[0], -1).float())
 
 
-class NatureCNN(ObsEncoder):
-    """The Nature-DQN torso: conv 32x8x8/4, 64x4x4/2, 64x3x3/1 (ReLU), then FC ``units``.
+ConvSpec = tuple[int, int, int, int]
+"""One convolution: (out channels, kernel, stride, padding)."""
+
+CNN_TORSOS: dict[str, tuple[ConvSpec, ...]] = {
+    "nature": ((32, 8, 4, 0), (64, 4, 2, 0), (64, 3, 1, 0)),
+    "small": ((32, 3, 1, 1), (64, 3, 2, 0), (64, 3, 1, 0)),
+}
+"""The CNN encoder's torsos (module docstring), largest frames first."""
+
+
+def _conv_out(size: int, convs: Sequence[ConvSpec]) -> int:
+    """Side of the torso's output for an input side ``size`` (<= 0: the frame is too small)."""
+    for _, k, stride, pad in convs:
+        if size + 2 * pad < k:
+            return 0
+        size = (size + 2 * pad - k) // stride + 1
+    return size
+
+
+def min_frame_size(torso: str) -> int:
+    """The smallest frame side the torso accepts (36 for "nature", 7 for "small")."""
+    size = 1
+    while _conv_out(size, CNN_TORSOS[torso]) < 1:
+        size += 1
+    return size
+
+
+def select_torso(height: int, width: int, torso: str = "auto") -> str:
+    """The torso for (height, width) frames: ``torso`` itself when named (it must fit), or
+    with ``"auto"`` the first of :data:`CNN_TORSOS` that fits. ValueError naming the sizes
+    when the frame is too small."""
+    if torso != "auto" and torso not in CNN_TORSOS:
+        raise ValueError(f"cnn torso {torso!r} is not one of {('auto', *CNN_TORSOS)}")
+    names = list(CNN_TORSOS) if torso == "auto" else [torso]
+    for name in names:
+        if min(height, width) >= min_frame_size(name):
+            return name
+    need = ", ".join(f"{n} >= {min_frame_size(n)}x{min_frame_size(n)}" for n in names)
+    raise ValueError(
+        f"cnn encoder: a {height}x{width} frame is too small for the {' or '.join(names)} "
+        f"torso ({need})"
+    )
+
+
+class CNNEncoder(ObsEncoder):
+    """Three ReLU convolutions (a torso of :data:`CNN_TORSOS`), then FC ``units`` (ReLU).
 
     Takes ``(C, H, W)`` or ``(H, W, C)`` frames (channels-last when the last dimension is the
-    smallest, e.g. 84x84x4); uint8 frames are scaled by 1/255.
+    smallest, e.g. 84x84x4 or Apple-Gold's 13x17x3); uint8 frames are scaled by 1/255.
+    ``torso``: "nature", "small" or "auto" (the Nature torso when the frame fits it, 36x36
+    and up, else the small one, 7x7 and up); the chosen one is ``self.torso``.
     """
 
-    def __init__(self, obs_shape: Sequence[int], units: int = 512) -> None:
+    def __init__(self, obs_shape: Sequence[int], units: int = 512, torso: str = "auto") -> None:
         super().__init__()
         self.obs_shape = tuple(int(s) for s in obs_shape)
         if len(self.obs_shape) != 3:
@@ -70,17 +127,14 @@ class NatureCNN(ObsEncoder):
             if self.channels_last
             else self.obs_shape
         )
-        self.convs = nn.Sequential(
-            nn.Conv2d(c, 32, 8, stride=4),
-            nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
-        with torch.no_grad():
-            flat = self.convs(torch.zeros(1, c, h, w)).shape[1]
+        self.torso = select_torso(h, w, torso)
+        layers: list[nn.Module] = []
+        last = c
+        for out, k, stride, pad in CNN_TORSOS[self.torso]:
+            layers += [nn.Conv2d(last, out, k, stride=stride, padding=pad), nn.ReLU()]
+            last = out
+        self.convs = nn.Sequential(*layers, nn.Flatten())
+        flat = last * _conv_out(h, CNN_TORSOS[self.torso]) * _conv_out(w, CNN_TORSOS[self.torso])
         self.fc = nn.Sequential(nn.Linear(flat, units), nn.ReLU())
         self.out_dim = units
 
@@ -89,6 +143,13 @@ class NatureCNN(ObsEncoder):
         if self.channels_last:
             x = x.permute(0, 3, 1, 2)
         return self.fc(self.convs(x))
+
+
+class NatureCNN(CNNEncoder):
+    """:class:`CNNEncoder` with the Nature-DQN torso: conv 32x8x8/4, 64x4x4/2, 64x3x3/1."""
+
+    def __init__(self, obs_shape: Sequence[int], units: int = 512) -> None:
+        super().__init__(obs_shape, units, torso="nature")
 
 
 def make_encoder(
@@ -103,5 +164,5 @@ def make_encoder(
     if name == "mlp":
         return MLPEncoder(obs_shape, config.mlp_units)
     if name == "cnn":
-        return NatureCNN(obs_shape, config.cnn_units)
+        return CNNEncoder(obs_shape, config.cnn_units, config.cnn_torso)
     raise ValueError(f"unknown encoder {name!r}; expected one of 'none', 'mlp', 'cnn'")
