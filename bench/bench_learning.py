@@ -244,7 +244,7 @@ def bench_gru(args: argparse.Namespace) -> None:
             opt = make_optimizer(pol, cfg)
             batch = rollout(pol, np.random.default_rng(1), part_resets=net.use_demo)
             fns[b] = lambda pol=pol, opt=opt, batch=batch: ppo_update(pol, opt, batch, cfg, rng)
-        report(f"ppo_update_{tag}", interleaved(fns, max(3, args.trials // 8)))
+        report(f"ppo_update_{tag}", interleaved(fns, max(3, args.trials // 4)))
 
     write_record(args.out or GRU_RESULTS, "gru_backends", results, load_before)
 
