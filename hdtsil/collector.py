@@ -2,43 +2,73 @@
 
 :class:`Collector` runs Alg. 1's inner loop for a fixed number of steps on a vector env and
 returns a :class:`CollectResult`: the time-major :class:`Rollout` PPO learns from, the episodes
-that finished during it (already added to the trajectory buffer), and their statistics. It holds
-the state that lives across rollouts (current observations, recurrent state, demonstrations,
+that finished during it (already handed to the episode sinks, the trajectory buffer), and their
+statistics. It holds the state that lives across rollouts (current observations, demonstrations,
 unfinished episodes), so a rollout boundary changes nothing about what the agent does.
+
+What acts and what is learned are components (:mod:`hdtsil.control`): a controller (the
+policy, DTRA's replay-then-random, later the two-level controller), an optional demo source
+(buffer + DemoFollower) and a learning reward (imitation, env, env + count bonus). The
+collector itself has no branch on the method.
 
 One step, for all N environments at once (no loop over environments except over those whose
 episode just ended):
 
-1. the policy acts on (obs_t, e_t, demo part, reset_t, h) -> a_t, log pi, V (or DTRA's
-   replay-then-random rule picks a_t);
-2. the env steps; the DemoFollower scores the state reached, ``final_embedding``, giving the
-   imitation reward of Eq. 1 and whether the demo part switched;
-3. the learning reward is picked by the algorithm (imitation, env, env + count bonus);
-4. the step is appended to each env's running episode arrays;
-5. envs whose episode ended: the episode goes to the buffer, a new demonstration is sampled
-   for the new episode (explore or exploit, the buffer decides) and handed to the follower;
-6. ``reset_{t+1} = done_t | part_switched_t``: the recurrent state is zeroed before the next
+1. the controller acts on (obs_t, e_t, condition_t, reset_t) -> a_t (and log pi, V when it
+   learns); the condition is the demo part the demo source shows;
+2. the env steps; the demo source scores the state reached, ``final_embedding`` (Eq. 1), and
+   says whether the demo part switched;
+3. the learning reward component gives the reward PPO learns from;
+4. with ``bootstrap_truncated``, V of the state a time-limited episode arrived at
+   (``info["final_obs"]``) is recorded for GAE (``Rollout.final_values``);
+5. the step is appended to each env's running episode arrays;
+6. envs whose episode ended: the episode goes to the sinks, the demo source draws a new
+   demonstration for the new episode (explore or exploit, the buffer decides);
+7. ``reset_{t+1} = done_t | part_switched_t``: the recurrent state is zeroed before the next
    step of those envs (episode end, demo-part switch; B.2).
 
-Truncated episodes are treated as terminal by GAE (as the official release does: Apple-Gold's
-observation holds no clock, so bootstrapping from a time-limited state would be ill-defined).
+Without ``bootstrap_truncated`` a truncated episode is treated as terminal by GAE (as the
+official release does on Apple-Gold, whose observation holds no clock: the task declares it,
+``TaskSpec.time_limit_terminal``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import torch
 from gymnasium import spaces
 
-from hdtsil.agents.baselines import AlgoSpec
-from hdtsil.buffer import Episode, TrajectoryBuffer
+from hdtsil.buffer import Episode
+from hdtsil.control import (
+    NO_CONDITION,
+    CellCounter,
+    Controller,
+    DemoSource,
+    LearningReward,
+    StepOutcome,
+    action_layout,
+)
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.imitation import DemoFollower
-from hdtsil.nets import TrajectoryPolicy
+
+__all__ = [
+    "CellCounter",
+    "CollectResult",
+    "Collector",
+    "EpisodeRecorder",
+    "EpisodeSink",
+    "FinishedEpisode",
+    "Rollout",
+]
+
+
+class EpisodeSink(Protocol):
+    """Anything finished episodes are handed to (the trajectory buffer)."""
+
+    def add_episodes(self, episodes: Iterable[Episode]) -> None: ...
 
 
 class Rollout(NamedTuple):
@@ -72,6 +102,9 @@ class Rollout(NamedTuple):
     """(T, N) bool."""
     last_values: np.ndarray
     """(N,) float32 V of the state after the rollout (for GAE)."""
+    final_values: np.ndarray | None = None
+    """(T, N) float32 V of the state a truncated step arrived at (read where truncated and
+    not terminated, 0 elsewhere); None when truncation is treated as termination."""
 
 
 class FinishedEpisode(NamedTuple):
@@ -89,6 +122,10 @@ class FinishedEpisode(NamedTuple):
     """L of the demonstration it followed (0: none / empty)."""
     success_ratio: float
     """Fraction u / L of the demonstration followed (NaN when L = 0)."""
+    env_id: int = -1
+    """Index of the vector env's sub-env the episode ran in."""
+    structure: int = -1
+    """``info["maze_id"]`` of the episode (index of its structure in the env), -1 if none."""
 
 
 @dataclass
@@ -101,54 +138,6 @@ class CollectResult:
     """Episodes that finished in this rollout, in order of finishing (env id within a step)."""
     steps: int
     """Environment steps taken (T * N)."""
-
-
-class CellCounter:
-    """Exact visit counts N(cell) of cell-key rows, vectorised (the PPO+EXP bonus).
-
-    Keys are (..., D) int64 rows; each row is viewed as one fixed-size byte string, kept in a
-    sorted array next to its count. :meth:`visit` adds a batch of visits and returns every
-    row's count *after* the batch (two envs in one cell in one step both see both visits).
-    """
-
-    def __init__(self, dim: int) -> None:
-        self.dim = int(dim)
-        self._dtype = np.dtype((np.void, 8 * self.dim))
-        self._keys = np.empty(0, dtype=self._dtype)
-        self._counts = np.empty(0, dtype=np.int64)
-
-    def _rows(self, keys: np.ndarray) -> np.ndarray:
-        keys = np.ascontiguousarray(keys, dtype=np.int64)
-        if keys.shape[-1:] != (self.dim,):
-            raise ValueError(
-                f"CellCounter: keys have shape {keys.shape}, expected (..., {self.dim})"
-            )
-        return keys.reshape(-1, self.dim).view(self._dtype).ravel()
-
-    def __len__(self) -> int:
-        return int(self._keys.size)
-
-    def visit(self, keys: np.ndarray) -> np.ndarray:
-        """Count one visit per row of ``keys`` (N, D); returns (N,) counts after the visits."""
-        rows = self._rows(keys)
-        uniq, inverse, counts = np.unique(rows, return_inverse=True, return_counts=True)
-        pos = np.searchsorted(self._keys, uniq)
-        known = pos < self._keys.size
-        known[known] = self._keys[pos[known]] == uniq[known]
-        if not known.all():
-            self._keys = np.insert(self._keys, pos[~known], uniq[~known])
-            self._counts = np.insert(self._counts, pos[~known], 0)
-            pos = np.searchsorted(self._keys, uniq)
-        self._counts[pos] += counts
-        return self._counts[pos][inverse]
-
-    def count(self, keys: np.ndarray) -> np.ndarray:
-        """Current counts of the rows of ``keys`` (0 for unseen), without visiting."""
-        rows = self._rows(keys)
-        pos = np.minimum(np.searchsorted(self._keys, rows), max(self._keys.size - 1, 0))
-        if self._keys.size == 0:
-            return np.zeros(rows.size, dtype=np.int64)
-        return np.where(self._keys[pos] == rows, self._counts[pos], 0)
 
 
 class EpisodeRecorder:
@@ -244,153 +233,102 @@ class EpisodeRecorder:
         return ep, hidden
 
 
-def _action_layout(space: spaces.Space) -> tuple[tuple[int, ...], np.dtype]:
-    if isinstance(space, spaces.Discrete):
-        return (), np.dtype(np.int64)
-    if isinstance(space, spaces.Box) and len(space.shape) == 1:
-        return tuple(space.shape), np.dtype(np.float32)
-    raise ValueError(f"unsupported action space {space}; need Discrete or a 1-D Box")
-
-
 class Collector:
-    """Steps a vector env with the agent and records rollouts and finished episodes.
+    """Steps a vector env with a controller and records rollouts and finished episodes.
 
     Args:
         env: a vector env keeping docs/interfaces.md (same-step autoreset, info keys).
         spec: the task's embedding spec.
-        algo: the method (:mod:`hdtsil.agents.baselines`).
-        buffer: the trajectory buffer: demonstrations are sampled from it, finished episodes
-            added to it as they end.
-        policy: the network (None for DTRA, which does not use one).
-        follower: the DemoFollower (required when ``algo.uses_demo``).
+        controller: what acts (:mod:`hdtsil.control`).
+        reward: the learning reward component.
+        demos: the demo source (None for methods without demonstrations).
+        sinks: where finished episodes go (the trajectory buffer), in this order.
         num_steps: T, steps per env per rollout.
-        count_coef: λ of the PPO+EXP bonus.
-        record_obs: keep observations in the episodes (for an observation encoder).
+        record_obs: keep observations in the episodes (only when the buffer keeps them, for
+            an observation encoder's supervised imitation) and give them to the controller.
+        bootstrap_truncated: record V(final state) of truncated steps for GAE.
         env_seed: env i is reset with seed ``env_seed + i``.
-        action_seed: seed of the torch generator that samples actions.
-        random_seed: seed of the numpy generator of DTRA's random actions.
     """
 
     def __init__(
         self,
         env: Any,
         spec: EmbeddingSpec,
-        algo: AlgoSpec,
-        buffer: TrajectoryBuffer,
-        policy: TrajectoryPolicy | None,
-        follower: DemoFollower | None,
+        controller: Controller,
+        reward: LearningReward,
+        demos: DemoSource | None,
+        sinks: Sequence[EpisodeSink],
         num_steps: int,
-        count_coef: float = 0.0,
         record_obs: bool = False,
+        bootstrap_truncated: bool = False,
         env_seed: int = 0,
-        action_seed: int = 0,
-        random_seed: int = 0,
     ) -> None:
-        if algo.uses_demo and follower is None:
-            raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
-        if algo.actor == "policy" and policy is None:
-            raise ValueError(f"algo {algo.name} acts with a policy: none given")
         self.env = env
         self.spec = spec
-        self.algo = algo
-        self.buffer = buffer
-        self.policy = policy
-        self.follower = follower
-        self.num_envs = int(env.num_envs)
+        self.controller = controller
+        self.reward = reward
+        self.demos = demos
+        self.sinks = list(sinks)
+        self.num_envs = n = int(env.num_envs)
         self.num_steps = int(num_steps)
-        self.count_coef = float(count_coef)
         self.record_obs = bool(record_obs)
+        self.bootstrap_truncated = bool(bootstrap_truncated) and controller.learns
         self.action_space = env.single_action_space
-        action_shape, action_dtype = _action_layout(self.action_space)
-        self.action_shape, self.action_dtype = action_shape, action_dtype
-        self.generator = torch.Generator().manual_seed(int(action_seed))
-        self.random = np.random.default_rng(random_seed)
-        self.counter = CellCounter(spec.dim) if algo.reward == "env_count" else None
-        hidden_size = policy.hidden_size if policy is not None else 0
-        self.hidden_size = hidden_size
+        self.action_shape, self.action_dtype = action_layout(self.action_space)
         obs_space = env.single_observation_space
         self.recorder = EpisodeRecorder(
-            self.num_envs,
+            n,
             spec.dim,
-            action_shape,
-            action_dtype,
+            self.action_shape,
+            self.action_dtype,
             obs_shape=tuple(obs_space.shape) if record_obs else None,
             obs_dtype=obs_space.dtype if record_obs else None,
-            hidden_size=hidden_size if algo.sil else 0,
+            hidden_size=0,
         )
-        n = self.num_envs
-        self.exploit = np.zeros(n, dtype=bool)
-        self._demo_actions = np.zeros((n, 64, *action_shape), dtype=action_dtype)
-        self._demo_len = np.zeros(n, dtype=np.int64)
-        self._rows = np.arange(n)
         self.progress = 0.0
 
         obs, info = env.reset(seed=int(env_seed))
         self.obs = obs
         self.emb = np.asarray(info["embedding"], dtype=np.float32)
         self.reset = np.ones(n, dtype=bool)
-        self.h = policy.initial_state(n) if policy is not None else torch.zeros(n, 0)
+        self.structure = np.full(n, -1, dtype=np.int64)
+        if "maze_id" in info:
+            self.structure[:] = info["maze_id"]
+        controller.start(n)
         all_ids = np.arange(n)
         self.recorder.start(all_ids, self.emb, obs if record_obs else None)
         self._new_demos(all_ids, self.emb)
+
+    def record_hidden(self) -> None:
+        """Also record the recurrent state fed into each step (for the SIL replay)."""
+        r = self.recorder
+        if r.hidden is None and self.controller.hidden_size:
+            r.hidden = np.zeros(
+                (r.num_envs, r.capacity, self.controller.hidden_size), dtype=np.float32
+            )
 
     # ------------------------------------------------------------------ demonstrations
 
     def _new_demos(self, ids: np.ndarray, start_emb: np.ndarray) -> None:
         """Sample demonstrations for the episodes starting in envs ``ids``."""
-        if not self.algo.uses_demo or ids.size == 0:
+        if self.demos is None or ids.size == 0:
             return
-        demos = self.buffer.sample(int(ids.size), self.progress, start_embeddings=start_emb)
-        assert self.follower is not None
-        self.follower.set_demo(ids, demos)
-        self.exploit[ids] = [bool(d.exploit) for d in demos]
-        if self.algo.actor == "replay_random":
-            longest = max(len(d.actions) for d in demos)
-            if longest > self._demo_actions.shape[1]:
-                grown = np.zeros(
-                    (self.num_envs, 2 * longest, *self.action_shape), dtype=self.action_dtype
-                )
-                grown[:, : self._demo_actions.shape[1]] = self._demo_actions
-                self._demo_actions = grown
-            for i, d in zip(ids.tolist(), demos, strict=True):
-                self._demo_actions[i, : len(d.actions)] = d.actions
-                self._demo_len[i] = len(d.actions)
+        demos = self.demos.start(ids, start_emb, self.progress)
+        self.controller.on_new_demos(ids, demos)
 
     def resample_demos(self, progress: float) -> None:
         """Replace every env's demonstration by a fresh sample at ``progress`` (the episodes
         in progress go on; used to start an evaluation in exploitation mode).
 
         Every env's demo part changes, so every recurrent state is reset before the next step
-        (B.2: the hidden state resets exactly when the episode or the part changes); an algo
+        (B.2: the hidden state resets exactly when the episode or the part changes); a method
         without demonstrations is left untouched.
         """
         self.progress = float(progress)
-        if not self.algo.uses_demo:
+        if self.demos is None:
             return
         self._new_demos(np.arange(self.num_envs), self.emb)
         self.reset[:] = True
-
-    # ------------------------------------------------------------------ acting
-
-    def _random_actions(self) -> np.ndarray:
-        space = self.action_space
-        if isinstance(space, spaces.Discrete):
-            return space.start + self.random.integers(0, space.n, size=self.num_envs)
-        low, high = space.low, space.high
-        return self.random.uniform(low, high, size=(self.num_envs, *space.shape)).astype(np.float32)
-
-    def _replay_actions(self) -> np.ndarray:
-        """DTRA: the demo's stored action at this step of the episode, then uniform random."""
-        t = self.recorder.t
-        random = self._random_actions()
-        stored = self._demo_actions[self._rows, np.minimum(t, self._demo_actions.shape[1] - 1)]
-        replay = t < self._demo_len
-        if self.action_shape:
-            replay = replay[:, None]
-        return np.where(replay, stored, random).astype(self.action_dtype)
-
-    def _policy_obs(self, obs: np.ndarray) -> np.ndarray | None:
-        return obs if self.record_obs else None
 
     # ------------------------------------------------------------------ the loop
 
@@ -398,28 +336,33 @@ class Collector:
         """Run ``num_steps`` steps of every env; ``progress`` in [0, 1] drives the buffer's
         explore/exploit schedule for demonstrations sampled during this rollout. The policy
         keeps its demo encodings between steps (``TrajectoryPolicy.demo_cache``)."""
-        if self.policy is None:
+        policy = getattr(self.controller, "policy", None)
+        if policy is None or not hasattr(policy, "demo_cache"):
             return self._collect(progress)
-        with self.policy.demo_cache():
+        with policy.demo_cache():
             return self._collect(progress)
+
+    def _condition(self) -> Any:
+        return self.demos.condition() if self.demos is not None else NO_CONDITION
 
     def _collect(self, progress: float) -> CollectResult:
         self.progress = float(progress)
         T, n = self.num_steps, self.num_envs
-        algo = self.algo
-        learns = algo.learns
-        sees_demo = algo.policy_sees_demo
-        m1 = self.follower.part_len + 1 if self.follower is not None else 0
+        ctrl = self.controller
+        learns = ctrl.learns
+        sees = ctrl.sees_condition and self.demos is not None
+        m1 = self.demos.part_len + 1 if self.demos is not None else 0
         d = self.spec.dim
+        obs_in = self.record_obs
 
         emb_buf = np.empty((T, n, d), dtype=np.float32)
         obs_buf = (
             np.empty((T, n, *self.obs.shape[1:]), dtype=self.obs.dtype)
-            if (learns and self.record_obs)
+            if (learns and obs_in)
             else None
         )
-        demo_buf = np.empty((T, n, m1, d), dtype=np.float32) if sees_demo else None
-        mask_buf = np.empty((T, n, m1), dtype=bool) if sees_demo else None
+        demo_buf = np.empty((T, n, m1, d), dtype=np.float32) if sees else None
+        mask_buf = np.empty((T, n, m1), dtype=bool) if sees else None
         reset_buf = np.empty((T, n), dtype=bool)
         act_buf = np.empty((T, n, *self.action_shape), dtype=self.action_dtype)
         logp_buf = np.zeros((T, n), dtype=np.float32)
@@ -428,7 +371,8 @@ class Collector:
         env_rew_buf = np.empty((T, n), dtype=np.float32)
         term_buf = np.empty((T, n), dtype=bool)
         trunc_buf = np.empty((T, n), dtype=bool)
-        h0 = self.h.clone()
+        final_val_buf = np.zeros((T, n), dtype=np.float32) if self.bootstrap_truncated else None
+        h0 = ctrl.hidden.clone()
         finished: list[FinishedEpisode] = []
         record_hidden = self.recorder.hidden is not None
 
@@ -437,69 +381,56 @@ class Collector:
             reset_buf[t] = self.reset
             if obs_buf is not None:
                 obs_buf[t] = self.obs
-            demo = mask = None
-            if sees_demo:
-                assert self.follower is not None
-                demo = self.follower.part()
-                mask = self.follower.part_mask
-                demo_buf[t] = demo  # type: ignore[index]
-                mask_buf[t] = mask  # type: ignore[index]
+            cond = self._condition()
+            if sees:
+                demo_buf[t] = cond.demo  # type: ignore[index]
+                mask_buf[t] = cond.mask  # type: ignore[index]
             hidden_in = None
+            if record_hidden:
+                hidden_in = np.where(self.reset[:, None], 0.0, ctrl.hidden.cpu().numpy())
+            ctrl.on_step(self.recorder.t)
+            step = ctrl.act(self.obs if obs_in else None, self.emb, cond, self.reset)
+            actions = step.actions
             if learns:
-                assert self.policy is not None
-                if record_hidden:
-                    hidden_in = np.where(self.reset[:, None], 0.0, self.h.numpy())
-                out = self.policy.act(
-                    self._policy_obs(self.obs),
-                    self.emb,
-                    demo,
-                    mask,
-                    self.reset,
-                    self.h,
-                    generator=self.generator,
-                )
-                actions = out.action.numpy()
-                logp_buf[t] = out.log_prob.numpy()
-                val_buf[t] = out.value.numpy()
-                self.h = out.h
-            else:
-                actions = self._replay_actions()
+                logp_buf[t] = step.log_prob
+                val_buf[t] = step.value
             act_buf[t] = actions
-            env_actions = self._env_actions(actions)
 
-            obs, reward, terminated, truncated, info = self.env.step(env_actions)
+            obs, reward, terminated, truncated, info = self.env.step(self._env_actions(actions))
             reward = np.asarray(reward, dtype=np.float32)
             final_emb = np.asarray(info["final_embedding"], dtype=np.float32)
-            switched = None
-            if algo.uses_demo:
-                assert self.follower is not None
-                res = self.follower.step(final_emb, reward)
-                switched = res.reset_hidden
-                im_reward = res.reward
-            if algo.reward == "imitation":
-                learn_reward = im_reward
-            elif algo.reward == "env_count":
-                assert self.counter is not None
-                visits = self.counter.visit(self.spec.cell_keys(final_emb))
-                learn_reward = reward + self.count_coef / np.sqrt(visits)
-            else:
-                learn_reward = reward
-            rew_buf[t] = learn_reward
+            scored = self.demos.step(final_emb, reward) if self.demos is not None else None
+            switched = scored.reset_hidden if scored is not None else None
+            rew_buf[t] = self.reward(StepOutcome(reward, final_emb, scored))
             env_rew_buf[t] = reward
             term_buf[t] = terminated
             trunc_buf[t] = truncated
 
-            final_obs = None
-            if self.record_obs:
-                final_obs = info.get("final_obs", obs)
-            self.recorder.append(actions, reward, final_emb, final_obs, hidden_in)
-
             done = np.logical_or(terminated, truncated)
+            final_obs = (
+                info.get("final_obs", obs) if (obs_in or final_val_buf is not None) else None
+            )
+            if final_val_buf is not None:
+                cut = np.asarray(truncated) & ~np.asarray(terminated)
+                if cut.any():
+                    # V of the state the episode was cut at: the recurrent state after the
+                    # step, shown the part of that step (reset first where it switched).
+                    keep = np.zeros(n, dtype=bool) if switched is None else switched
+                    v = ctrl.value(
+                        final_obs if obs_in else None, final_emb, self._condition(), keep
+                    )
+                    final_val_buf[t] = np.where(cut, v, 0.0)
+            self.recorder.append(
+                actions, reward, final_emb, final_obs if obs_in else None, hidden_in
+            )
+
             emb = np.asarray(info["embedding"], dtype=np.float32)
             if done.any():
                 ids = np.flatnonzero(done)
                 finished.extend(self._finish(ids))
-                self.recorder.start(ids, emb[ids], obs[ids] if self.record_obs else None)
+                if "maze_id" in info:
+                    self.structure[ids] = np.asarray(info["maze_id"])[ids]
+                self.recorder.start(ids, emb[ids], obs[ids] if obs_in else None)
                 self._new_demos(ids, emb[ids])
             self.reset = done if switched is None else (done | switched)
             self.obs = obs
@@ -507,12 +438,9 @@ class Collector:
 
         rollout = None
         if learns:
-            assert self.policy is not None
-            demo = self.follower.part() if sees_demo else None  # type: ignore[union-attr]
-            mask = self.follower.part_mask if sees_demo else None  # type: ignore[union-attr]
-            last_values = self.policy.value(
-                self._policy_obs(self.obs), self.emb, demo, mask, self.reset, self.h
-            ).numpy()
+            last_values = ctrl.value(
+                self.obs if obs_in else None, self.emb, self._condition(), self.reset
+            )
             rollout = Rollout(
                 obs=obs_buf,
                 emb=emb_buf,
@@ -527,7 +455,8 @@ class Collector:
                 env_rewards=env_rew_buf,
                 terminated=term_buf,
                 truncated=trunc_buf,
-                last_values=last_values.astype(np.float32),
+                last_values=np.asarray(last_values, dtype=np.float32),
+                final_values=final_val_buf,
             )
         return CollectResult(rollout=rollout, episodes=finished, steps=T * n)
 
@@ -543,13 +472,13 @@ class Collector:
         return actions
 
     def _finish(self, ids: np.ndarray) -> Sequence[FinishedEpisode]:
-        """Close the episodes of envs ``ids``: to the buffer, and out as FinishedEpisode."""
-        if self.follower is not None and self.algo.uses_demo:
-            lengths = self.follower.length[ids]
-            ratios = self.follower.success_ratio[ids]
+        """Close the episodes of envs ``ids``: to the sinks, and out as FinishedEpisode."""
+        if self.demos is not None:
+            lengths, ratios, exploit = self.demos.finished(ids)
         else:
             lengths = np.zeros(ids.size, dtype=np.int64)
             ratios = np.zeros(ids.size)
+            exploit = np.zeros(ids.size, dtype=bool)
         out = []
         for k, i in enumerate(ids.tolist()):
             ep, hidden = self.recorder.episode(i)
@@ -559,49 +488,45 @@ class Collector:
                     episode=ep,
                     hidden=hidden,
                     env_return=float(self.recorder.returns[i]),
-                    exploit=bool(self.exploit[i]) and self.algo.uses_demo,
+                    exploit=bool(exploit[k]),
                     demo_len=length,
                     success_ratio=float(ratios[k]) if length > 0 else float("nan"),
+                    env_id=int(i),
+                    structure=int(self.structure[i]),
                 )
             )
-        # One vectorised buffer update for all episodes that ended on this step.
-        self.buffer.add_episodes(fe.episode for fe in out)
+        # One vectorised update per sink for all episodes that ended on this step.
+        for sink in self.sinks:
+            sink.add_episodes(fe.episode for fe in out)
         return out
 
     # ------------------------------------------------------------------ checkpoints
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything that lives across rollouts except the policy and the buffer."""
+        """Everything that lives across rollouts except the policy's weights and the buffer."""
         return {
             "env": self.env,
-            "follower": self.follower,
+            "demos": None if self.demos is None else self.demos.state_dict(),
+            "controller": self.controller.state_dict(),
+            "reward": self.reward.state_dict(),
             "recorder": self.recorder,
-            "counter": self.counter,
             "obs": self.obs,
             "emb": self.emb,
             "reset": self.reset,
-            "h": self.h.clone(),
-            "exploit": self.exploit,
-            "demo_actions": self._demo_actions,
-            "demo_len": self._demo_len,
-            "generator": self.generator.get_state(),
-            "random": self.random.bit_generator.state,
+            "structure": self.structure,
             "progress": self.progress,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (the env and follower objects are replaced)."""
+        """Restore :meth:`state_dict` (the env and recorder objects are replaced)."""
         self.env = state["env"]
-        self.follower = state["follower"]
+        if self.demos is not None:
+            self.demos.load_state_dict(state["demos"])
+        self.controller.load_state_dict(state["controller"])
+        self.reward.load_state_dict(state["reward"])
         self.recorder = state["recorder"]
-        self.counter = state["counter"]
         self.obs = state["obs"]
         self.emb = state["emb"]
         self.reset = state["reset"]
-        self.h = state["h"].clone()
-        self.exploit = state["exploit"]
-        self._demo_actions = state["demo_actions"]
-        self._demo_len = state["demo_len"]
-        self.generator.set_state(state["generator"])
-        self.random.bit_generator.state = state["random"]
+        self.structure = state["structure"]
         self.progress = state["progress"]

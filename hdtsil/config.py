@@ -163,6 +163,12 @@ class RunConfig:
     """Iterations between rows of metrics.csv."""
     window: int = 40
     """Episodes averaged by the reward and success-ratio metrics."""
+    task_options: dict[str, Any] = field(default_factory=dict)
+    """Options of the task's environments (``--set task.obs_type=rgb``), checked against
+    those the task declares (``tasks.TaskSpec.options``); unset ones take their defaults."""
+    device: str = "cpu"
+    """Torch device of the policy and the learner (``cuda``, ``cuda:1``); the collector
+    exchanges numpy arrays with the environments."""
     torch_threads: int = 1
     """torch.set_num_threads for the run (1 or 2 on a small machine)."""
     tune_allocator: bool = True
@@ -186,11 +192,32 @@ class RunConfig:
         _require(self.log_every >= 1, c, "log_every", "must be >= 1", self.log_every)
         _require(self.window >= 1, c, "window", "must be >= 1", self.window)
         _require(self.torch_threads >= 1, c, "torch_threads", "must be >= 1", self.torch_threads)
+        _require(
+            isinstance(self.task_options, Mapping)
+            and all(isinstance(k, str) and k.isidentifier() for k in self.task_options),
+            c,
+            "task_options",
+            "must map option names to values",
+            self.task_options,
+        )
+        _require(_valid_device(self.device), c, "device", "must be a torch device", self.device)
 
     @property
     def total_updates(self) -> int:
         """Collect-then-update iterations needed for ``total_steps``."""
         return math.ceil(self.total_steps / self.agent.batch_size)
+
+
+def _valid_device(name: Any) -> bool:
+    if not isinstance(name, str):
+        return False
+    import torch
+
+    try:
+        torch.device(name)
+    except (RuntimeError, ValueError):
+        return False
+    return True
 
 
 # ----------------------------------------------------------------------------- seeds
@@ -251,6 +278,8 @@ def _apple_gold(algo: str) -> AgentConfig:
             lr=2.5e-4,
             num_envs=32,
             num_steps=128,
+            # The release treats the 45-step time limit as the end of the task.
+            bootstrap_truncated=False,
         ),
         net=replace(NetConfig(), encoder="none", use_demo=uses_demo),
         sl=replace(
@@ -333,6 +362,10 @@ def convert(raw: Any, tp: Any, name: str) -> Any:
             if raw == opt or (isinstance(raw, str) and str(opt) == raw):
                 return opt
         raise ConfigError(f"{name} must be one of {list(options)}, got {raw!r}")
+    if origin is dict:
+        if not isinstance(raw, Mapping):
+            raise ConfigError(f"{name} must be a mapping, got {raw!r}")
+        return dict(raw)
     if origin in (tuple, list):
         args = get_args(tp)
         items = raw
@@ -478,7 +511,10 @@ def load_json(text: str, source: str = "config.json") -> RunConfig:
 
 
 def _resolve(cfg: RunConfig, path: list[str]) -> list[str]:
-    """The full path from RunConfig: a first component not in RunConfig is looked up in agent."""
+    """The full path from RunConfig: a first component not in RunConfig is looked up in agent;
+    ``task.NAME`` is the task option NAME (``task_options``)."""
+    if path[0] == "task" and len(path) > 1:
+        return ["task_options", *path[1:]]
     run_fields = {f.name for f in fields(RunConfig)}
     if path[0] in run_fields:
         return path
@@ -486,6 +522,12 @@ def _resolve(cfg: RunConfig, path: list[str]) -> list[str]:
 
 
 def _set(obj: Any, path: list[str], raw: str, full: str) -> Any:
+    if isinstance(obj, RunConfig) and path[0] == "task_options" and len(path) > 1:
+        if len(path) != 2:
+            raise ConfigError(f"{full}: a task option is one name (task.NAME=VALUE)")
+        # Checked and converted by the task itself (tasks.TaskSpec.check_options), which
+        # knows its options; the raw text is kept until then.
+        return replace(obj, task_options={**obj.task_options, path[1]: raw})
     if not is_dataclass(obj):
         raise ConfigError(f"{full}: {'.'.join(path)} is not a section")
     names = {f.name for f in fields(obj) if f.init}

@@ -11,7 +11,7 @@ delta = 0.1), exact dimensions equal. The trajectory buffer and the imitation re
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,6 +35,13 @@ class EmbeddingSpec:
     """Upper bound per location dimension (default 1.0)."""
     delta: float | tuple[float, ...] = 0.1
     """Cell side on normalised location dimensions, one value or one per location dim."""
+    net_dims: tuple[int, ...] | None = field(default=None, compare=False)
+    """Dimensions a policy network is given (None: all), in this order. Identifiers such as a
+    structure id are left out: a raw id fed as a number would make neighbouring ids look
+    alike. Not part of the cell definition (ignored by equality and by the buffer's file)."""
+    net_scale: float | tuple[float, ...] = field(default=1.0, compare=False)
+    """Factor applied to each of ``net_dims`` before the network (one value or one per dim),
+    e.g. to bring a cumulative reward of 0-12 near the range of the [0, 1] locations."""
 
     def __post_init__(self) -> None:
         n = len(self.location_dims)
@@ -63,6 +70,22 @@ class EmbeddingSpec:
         object.__setattr__(self, "low", low)
         object.__setattr__(self, "high", high)
         object.__setattr__(self, "delta", delta)
+        net_dims = tuple(range(self.dim)) if self.net_dims is None else tuple(self.net_dims)
+        if not net_dims or len(set(net_dims)) != len(net_dims):
+            raise ValueError(f"EmbeddingSpec.net_dims {self.net_dims} must be distinct indices")
+        if any(not 0 <= d < self.dim for d in net_dims):
+            raise ValueError(
+                f"EmbeddingSpec.net_dims {self.net_dims} must be indices in [0, {self.dim})"
+            )
+        scale = self.net_scale
+        k = len(net_dims)
+        scale = (float(scale),) * k if np.isscalar(scale) else tuple(float(v) for v in scale)
+        if len(scale) != k:
+            raise ValueError(f"EmbeddingSpec.net_scale has {len(scale)} values for {k} net dims")
+        if not all(np.isfinite(v) and v != 0 for v in scale):
+            raise ValueError(f"EmbeddingSpec.net_scale {scale} must be finite and non-zero")
+        object.__setattr__(self, "net_dims", net_dims)
+        object.__setattr__(self, "net_scale", scale)
         # Cached arrays for the hot path (not dataclass fields: equality and hashing use the
         # fields above only).
         loc = np.asarray(self.location_dims, dtype=np.intp)
@@ -72,6 +95,16 @@ class EmbeddingSpec:
         object.__setattr__(self, "_low_arr", np.asarray(low, dtype=np.float64))
         object.__setattr__(self, "_span_arr", np.asarray(high, dtype=np.float64) - np.asarray(low))
         object.__setattr__(self, "_delta_arr", np.asarray(delta, dtype=np.float64))
+
+    @property
+    def net_input_dim(self) -> int:
+        """Width of the embedding as a policy network sees it (``len(net_dims)``)."""
+        return len(self.net_dims)  # type: ignore[arg-type]
+
+    def net_input(self, e: np.ndarray) -> np.ndarray:
+        """``e[..., net_dims] * net_scale`` as float32: the network's view of embeddings."""
+        e = np.asarray(e, dtype=np.float32)
+        return e[..., list(self.net_dims)] * np.asarray(self.net_scale, dtype=np.float32)  # type: ignore[arg-type]
 
     @property
     def exact_dims(self) -> tuple[int, ...]:

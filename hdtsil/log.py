@@ -13,7 +13,8 @@ import csv
 import io
 import math
 import os
-from dataclasses import astuple, dataclass, fields
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -71,9 +72,23 @@ class Metrics:
     """Self-imitation loss (PPO+SIL), mean over the SIL updates."""
     buffer_bytes: int
     """Memory held by the trajectory buffer."""
+    extra: Mapping[str, float] = field(default_factory=dict)
+    """Columns the agent declares beyond these (``Agent.extra_columns``), by name."""
+
+    def values(self, extra_columns: Sequence[str] = ()) -> list[Any]:
+        """The row in column order: the core columns, then ``extra_columns`` (NaN if unset)."""
+        core = [getattr(self, name) for name in METRIC_NAMES]
+        return core + [self.extra.get(name, math.nan) for name in extra_columns]
+
+    def get(self, name: str) -> Any:
+        """A column by name, core or extra."""
+        if name in METRIC_NAMES:
+            return getattr(self, name)
+        return self.extra[name]
 
 
-METRIC_NAMES: tuple[str, ...] = tuple(f.name for f in fields(Metrics))
+METRIC_NAMES: tuple[str, ...] = tuple(f.name for f in fields(Metrics) if f.name != "extra")
+"""The core columns every agent writes, in order (NaN where one does not apply)."""
 _INT_COLUMNS = frozenset(f.name for f in fields(Metrics) if f.type in ("int", int))
 
 
@@ -112,7 +127,9 @@ class MetricsLogger:
     """Appends :class:`Metrics` rows to ``run_dir/metrics.csv`` (and TensorBoard if available).
 
     ``resume_steps``: when resuming, rows with ``env_steps`` above it are dropped first (they
-    were logged after the checkpoint the run continues from).
+    were logged after the checkpoint the run continues from). ``extra_columns``: the agent's
+    own columns after the core ones; on resume the file's header must be exactly the header
+    this logger would write, else ValueError naming the file.
     """
 
     def __init__(
@@ -120,13 +137,19 @@ class MetricsLogger:
         run_dir: str | os.PathLike[str],
         tensorboard: bool = True,
         resume_steps: int | None = None,
+        extra_columns: Sequence[str] = (),
     ) -> None:
         self.path = Path(run_dir) / METRICS_FILE
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.extra_columns = tuple(extra_columns)
+        clash = set(self.extra_columns) & set(METRIC_NAMES)
+        if clash or len(set(self.extra_columns)) != len(self.extra_columns):
+            raise ValueError(f"extra metric columns {self.extra_columns} repeat a column")
+        self.columns = METRIC_NAMES + self.extra_columns
         if resume_steps is not None and self.path.exists():
             self._truncate(resume_steps)
         else:
-            atomic_write_text(self.path, ",".join(METRIC_NAMES) + "\n")
+            atomic_write_text(self.path, ",".join(self.columns) + "\n")
         self._file = self.path.open("a", newline="")
         self._writer = csv.writer(self._file)
         self._tb = _tensorboard_writer(Path(run_dir) / "tb") if tensorboard else None
@@ -134,12 +157,12 @@ class MetricsLogger:
     def _truncate(self, steps: int) -> None:
         with self.path.open(newline="") as f:
             rows = list(csv.reader(f))
-        if not rows or tuple(rows[0]) != METRIC_NAMES:
+        if not rows or tuple(rows[0]) != self.columns:
             raise ValueError(
-                f"{self.path}: header does not match this version's metrics "
-                f"(expected {','.join(METRIC_NAMES)})"
+                f"{self.path}: header does not match the metrics this run writes "
+                f"(expected {','.join(self.columns)})"
             )
-        col = METRIC_NAMES.index("env_steps")
+        col = self.columns.index("env_steps")
         kept = [rows[0]] + [r for r in rows[1:] if int(float(r[col])) <= steps]
         buf = io.StringIO()
         csv.writer(buf).writerows(kept)
@@ -147,10 +170,11 @@ class MetricsLogger:
 
     def log(self, m: Metrics) -> None:
         """Append one row and flush it to disk."""
-        self._writer.writerow([_format(v) for v in astuple(m)])
+        values = m.values(self.extra_columns)
+        self._writer.writerow([_format(v) for v in values])
         self._file.flush()
         if self._tb is not None:
-            for name, value in zip(METRIC_NAMES, astuple(m), strict=True):
+            for name, value in zip(self.columns, values, strict=True):
                 if name != "env_steps" and not (isinstance(value, float) and math.isnan(value)):
                     self._tb.add_scalar(name, value, m.env_steps)
 

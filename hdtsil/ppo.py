@@ -62,6 +62,9 @@ class PPOConfig:
     """Clip the value prediction around the rollout's values (PPO2's value loss)."""
     norm_adv: bool = True
     """Normalise advantages to zero mean, unit std within each minibatch."""
+    bootstrap_truncated: bool = True
+    """GAE bootstraps a time-limit truncation from V of the state it arrived at; False treats
+    it as termination (the default of tasks whose time limit ends the task, Apple-Gold)."""
 
     def __post_init__(self) -> None:
         checks = {

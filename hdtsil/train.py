@@ -9,7 +9,13 @@ Options:
   ``--steps`` may raise the total; anything else that would change the run is an error);
 - config fields: ``--set ppo.lr=1e-4`` (repeatable), or one flag per field, ``--ppo.lr 1e-4``
   (``--help`` lists them all with their docstrings);
-- ``--config FILE``: start from a config.json instead of the task family's defaults.
+- ``--config FILE``: start from a config.json instead of the task family's defaults;
+- task options: ``--set task.obs_type=rgb`` (``task.sticky_prob=0.25``,
+  ``task.start_anywhere=true``, ...), checked against the options the task declares;
+- ``--set device=cuda``: policy and learner on a GPU (default cpu).
+
+The agent class is picked by ``--algo`` (:data:`hdtsil.agents.AGENTS`); without ``--algo`` the
+task's default method is trained.
 
 The run directory receives ``config.json``, ``metrics.csv`` (one row per iteration),
 ``checkpoint.pt`` and the buffer (every ``checkpoint_every`` steps and at the end; Ctrl-C
@@ -27,6 +33,7 @@ import pickle
 import sys
 import tempfile
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import NoReturn
 
@@ -44,7 +51,13 @@ from hdtsil.config import (
 EXIT_USAGE = 2
 
 # RunConfig fields that have their own named flag, and fields a resume may change.
-_NAMED = {"task": "--tasks", "total_steps": "--steps", "seed": "--seed", "agent.algo": "--algo"}
+_NAMED = {
+    "task": "--tasks",
+    "total_steps": "--steps",
+    "seed": "--seed",
+    "agent.algo": "--algo",
+    "task_options": "--set task.NAME=VALUE",
+}
 _RESUMABLE = {
     "total_steps",
     "checkpoint_every",
@@ -53,6 +66,7 @@ _RESUMABLE = {
     "progress",
     "torch_threads",
     "tune_allocator",
+    "device",
 }
 
 
@@ -68,7 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--tasks", default=None, help="task or suite name (default apple_gold)")
-    p.add_argument("--algo", default=None, choices=ALGOS, help="method (default dtsil)")
+    p.add_argument(
+        "--algo", default=None, choices=ALGOS, help="method (default: the task's, dtsil)"
+    )
     p.add_argument("--steps", default=None, help="total environment steps, e.g. 5e6")
     p.add_argument("--seed", default=None, help="run seed (default 0)")
     p.add_argument("--out", default=None, help="run directory (default runs/<task>_<algo>_s<seed>)")
@@ -79,7 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="PATH=VALUE",
-        help="override a config field, e.g. --set ppo.lr=1e-4 (repeatable)",
+        help="override a config field, e.g. --set ppo.lr=1e-4, or a task option, e.g. "
+        "--set task.obs_type=rgb (repeatable)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     fields_group = p.add_argument_group("config fields (same as --set PATH=VALUE)")
@@ -161,16 +178,21 @@ def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
             if args.algo is not None:
                 base = apply_overrides(base, [("algo", args.algo)])
         else:
-            base = default_config(task, args.algo or "dtsil", family=spec.family)
+            base = default_config(task, args.algo or spec.default_algo, family=spec.family)
         cfg = apply_overrides(base, overrides)
-        registry.get(cfg.task)
+        spec = registry.get(cfg.task)
         out = Path(args.out or f"runs/{cfg.task}_{cfg.agent.algo}_s{cfg.seed}")
         if (out / "checkpoint.pt").exists():
             raise ConfigError(
                 f"{out} already holds a run (checkpoint.pt); pass --resume to continue it or "
                 "choose another --out"
             )
-    return cfg, out
+    task = registry.get(cfg.task)
+    try:
+        options = task.check_options(cfg.task_options)
+    except registry.TaskOptionError as exc:
+        raise ConfigError(str(exc)) from None
+    return replace(cfg, task_options=options), out
 
 
 def _changed_fields(a: RunConfig, b: RunConfig) -> set[str]:
@@ -203,16 +225,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         _fail(parser, f"run directory {target} is not writable ({exc.strerror or exc})")
 
     from hdtsil import runtime
-    from hdtsil.agents.flat import CHECKPOINT_FILE, FlatDTSIL
+    from hdtsil.agents import agent_class
     from hdtsil.checkpoint import CheckpointError
+    from hdtsil.driver import CHECKPOINT_FILE
 
+    cls = agent_class(cfg.agent.algo)
     try:
         if args.resume:
-            agent = FlatDTSIL.load(out)  # built with the saved config's torch_threads
+            agent = cls.load(out)  # the checkpoint's task; built with its torch_threads
             agent.config = cfg
             runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it
         else:
-            agent = FlatDTSIL(cfg.task, cfg)
+            agent = cls(registry.get(cfg.task), cfg)
     except (
         CheckpointError,
         registry.UnknownTaskError,

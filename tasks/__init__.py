@@ -6,13 +6,25 @@ registers the gymnasium id ``hdtsil/AppleGold-v0``.
 """
 
 from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv
-from tasks.registry import REGISTRY, Registry, TaskSpec, UnknownTaskError, get, names, register
+from tasks.registry import (
+    REGISTRY,
+    Registry,
+    TaskOption,
+    TaskOptionError,
+    TaskSpec,
+    UnknownTaskError,
+    get,
+    names,
+    register,
+)
 
 __all__ = [
     "REGISTRY",
     "AppleGoldEnv",
     "AppleGoldVectorEnv",
     "Registry",
+    "TaskOption",
+    "TaskOptionError",
     "TaskSpec",
     "UnknownTaskError",
     "get",

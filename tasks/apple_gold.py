@@ -249,6 +249,12 @@ def _check_options(
         raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
 
 
+def _check_offset(offset: int) -> int:
+    if isinstance(offset, bool) or not isinstance(offset, int | np.integer) or offset < 0:
+        raise ValueError(f"maze_id_offset must be an integer >= 0, got {offset!r}")
+    return int(offset)
+
+
 def _observation_space(
     obs_type: str, shape: tuple[int, int], max_apples: int, scale: int
 ) -> spaces.Box:
@@ -280,8 +286,11 @@ class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
         start_anywhere: start uniformly on any FLOOR cell outside the gold region instead of the
             start region (the highly-random-initial-state variant).
         render_mode: None or ``"rgb_array"``.
-        embed_maze_id: append the episode's structure index to ``info["embedding"]`` as a 4th
-            (exact) dimension, ``(x/W, y/H, cumulative positive reward, maze_id)``.
+        embed_maze_id: append the episode's structure id to ``info["embedding"]`` as a 4th
+            (exact) dimension, ``(x/W, y/H, cumulative positive reward, structure id)``.
+        maze_id_offset: the structure id is ``maze_id_offset`` + the structure's index in
+            ``structures``, so that ids are global across suites (the registry gives test6
+            the ids 12-17 after train12's 0-11); ``info["maze_id"]`` stays the local index.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
@@ -295,10 +304,12 @@ class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
         start_anywhere: bool = False,
         render_mode: str | None = None,
         embed_maze_id: bool = False,
+        maze_id_offset: int = 0,
     ) -> None:
         _check_options(obs_type, rgb_scale, sticky_prob, render_mode)
         self.structures = as_structures(structures)
         self.embed_maze_id = bool(embed_maze_id)
+        self.maze_id_offset = _check_offset(maze_id_offset)
         self.obs_type = obs_type
         self.rgb_scale = int(rgb_scale)
         self.sticky_prob = float(sticky_prob)
@@ -429,7 +440,7 @@ class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
         row, col = self._agent
         values = [col / self.width, row / self.height, self._cum_positive]
         if self.embed_maze_id:
-            values.append(self._maze)
+            values.append(self._maze + self.maze_id_offset)
         return {"embedding": np.array(values, dtype=np.float32), "maze_id": self._maze}
 
 
@@ -458,7 +469,11 @@ class _Tables:
     """
 
     def __init__(
-        self, structures: tuple[Structure, ...], max_rows: int, embed_maze_id: bool = False
+        self,
+        structures: tuple[Structure, ...],
+        max_rows: int,
+        embed_maze_id: bool = False,
+        maze_id_offset: int = 0,
     ) -> None:
         h, w = structures[0].shape
         c = h * w
@@ -513,7 +528,7 @@ class _Tables:
             self.embedding_rows[:, :2] = self.obs_rows[:, :2]
             self.embedding_rows[:, 2] = np.tile(flags.sum(axis=1) + GOLD_REWARD * gold, m * c)
             if embed_maze_id:  # rows are ordered by global cell, structure by structure
-                self.embedding_rows[:, 3] = np.repeat(np.arange(m), c * per_cell)
+                self.embedding_rows[:, 3] = np.repeat(np.arange(m) + maze_id_offset, c * per_cell)
             fresh_apple = (apple_bit.reshape(-1, 1) & ~bits) != 0  # (M * C, per_cell)
             reward = np.where(fresh_apple, APPLE_REWARD, rock_cost[:, None])
             reward[:, bits & 1 == 1] = GOLD_REWARD
@@ -569,6 +584,7 @@ class AppleGoldVectorEnv(VectorEnv):
         render_mode: str | None = None,
         episodes_ahead: int = 64,
         embed_maze_id: bool = False,
+        maze_id_offset: int = 0,
     ) -> None:
         for arg, value in (("num_envs", num_envs), ("episodes_ahead", episodes_ahead)):
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
@@ -583,7 +599,10 @@ class AppleGoldVectorEnv(VectorEnv):
         self.render_mode = render_mode
         self.embed_maze_id = bool(embed_maze_id)
         self._embed_dim = 4 if self.embed_maze_id else 3
-        self._tables = tb = _Tables(self.structures, _ROW_TABLE_MAX_ROWS, self.embed_maze_id)
+        self.maze_id_offset = _check_offset(maze_id_offset)
+        self._tables = tb = _Tables(
+            self.structures, _ROW_TABLE_MAX_ROWS, self.embed_maze_id, self.maze_id_offset
+        )
         self.height, self.width, self.max_apples = tb.height, tb.width, tb.max_apples
         self._sampler = EpisodeSampler(self.structures, self.start_anywhere, self.sticky_prob > 0)
         self._vector_obs = obs_type == "vector"
@@ -641,6 +660,7 @@ class AppleGoldVectorEnv(VectorEnv):
         ``embed_maze_id`` existed had it off)."""
         state.setdefault("embed_maze_id", False)
         state.setdefault("_embed_dim", 3)
+        state.setdefault("maze_id_offset", 0)
         self.__dict__.update(state)
         self._bind_state_rows()
 
@@ -804,7 +824,8 @@ class AppleGoldVectorEnv(VectorEnv):
         embedding[:, :2] = obs[:, :2]
         embedding[:, 2] = obs[:, 2:-1].sum(axis=1) + GOLD_REWARD * obs[:, -1]
         if self.embed_maze_id:
-            embedding[:, 3] = k // (NUM_ACTIONS * tb.num_cells)  # key -> structure index
+            # key -> structure index -> global structure id
+            embedding[:, 3] = k // (NUM_ACTIONS * tb.num_cells) + self.maze_id_offset
         return embedding, obs
 
     def _refill(self, i: int) -> None:
@@ -821,7 +842,7 @@ class AppleGoldVectorEnv(VectorEnv):
         pre[_MAZE] = ep.maze
         self._pre_embedding[cols, :2] = self._pre_obs[cols, :2] = tb.xy[pre[_K]]
         if self.embed_maze_id:
-            self._pre_embedding[cols, 3] = ep.maze
+            self._pre_embedding[cols, 3] = ep.maze + self.maze_id_offset
         if ep.sticky_u is not None:
             tmax = self._sampler.max_time_limit
             self._pre_sticky[i * b * tmax : (i + 1) * b * tmax] = ep.sticky_u.reshape(-1)

@@ -8,17 +8,26 @@ Adding a task is one :func:`register` call::
     register(TaskSpec(name="deepsea30", description="...", family="deep_sea",
                       embedding_spec=..., env_factory=..., vector_env_factory=...))
 
+A task also declares the options a run may set (``--set task.obs_type=rgb``; each a
+:class:`TaskOption` with its type, default and allowed values, checked by
+:meth:`TaskSpec.check_options`), whether reaching its time limit ends the task
+(``time_limit_terminal``: the learner then does not bootstrap a truncated step) and the agent
+that trains on it by default. Agents take the :class:`TaskSpec` object itself; only the
+command line resolves names.
+
 Built in: ``apple_gold`` (the original structure, random start in the 3x3 block),
 ``apple_gold_fixed`` (original structure, fixed start S), and the procedural suites ``train12``
 and ``test6`` (structures from ``maze_generator.splits``, imported only when they are used).
-The suites' envs append the structure index to the embedding (``embed_maze_id``), so their
-embedding spec has 4 dimensions and a cell never spans two mazes.
+The suites' envs append a structure id to the embedding (``embed_maze_id``), so their
+embedding spec has 4 dimensions and a cell never spans two mazes. The ids are global across
+the suites (train12: 0-11, test6: 12-17), so a test maze is never taken for a training one, and
+the policy networks are not given the id (``EmbeddingSpec.net_dims``).
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,7 +38,17 @@ from hdtsil.embedding import EmbeddingSpec
 from maze_generator.structure import Structure, builtin
 from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv
 
-__all__ = ["Registry", "TaskSpec", "UnknownTaskError", "get", "names", "register", "REGISTRY"]
+__all__ = [
+    "REGISTRY",
+    "Registry",
+    "TaskOption",
+    "TaskOptionError",
+    "TaskSpec",
+    "UnknownTaskError",
+    "get",
+    "names",
+    "register",
+]
 
 
 class UnknownTaskError(KeyError):
@@ -41,6 +60,74 @@ class UnknownTaskError(KeyError):
 
 def _no_structures() -> tuple[Structure, ...]:
     return ()
+
+
+class TaskOptionError(ValueError):
+    """A task option that the task does not declare, or a value it does not accept."""
+
+
+_TRUE = {"1", "true", "yes", "on"}
+_FALSE = {"0", "false", "no", "off"}
+
+
+@dataclass(frozen=True)
+class TaskOption:
+    """One option a task's environments take, as a run's config may set it."""
+
+    name: str
+    """Keyword of the env factories (``obs_type``)."""
+    type: type
+    """bool, int, float or str; values from the command line are converted to it."""
+    default: Any
+    """Value when the run does not set it."""
+    doc: str
+    """One line on what it does."""
+    choices: tuple[Any, ...] = ()
+    """Allowed values (empty: any value of ``type``)."""
+    low: float | None = None
+    """Smallest allowed value of a number."""
+    high: float | None = None
+    """Largest allowed value of a number."""
+
+    def convert(self, raw: Any, task: str) -> Any:
+        """``raw`` (a string from the command line, or JSON data) as a checked value."""
+        where = f"task {task!r}: option {self.name}"
+        tp = self.type
+        value: Any
+        try:
+            if tp is bool:
+                if isinstance(raw, bool):
+                    value = raw
+                elif isinstance(raw, str) and raw.lower() in _TRUE | _FALSE:
+                    value = raw.lower() in _TRUE
+                else:
+                    raise ValueError
+            elif tp is int:
+                if isinstance(raw, bool):
+                    raise ValueError
+                f = float(raw)
+                if not f.is_integer():
+                    raise ValueError
+                value = int(f)
+            elif tp is float:
+                if isinstance(raw, bool):
+                    raise ValueError
+                value = float(raw)
+                if value != value:  # NaN
+                    raise ValueError
+            else:
+                if not isinstance(raw, str):
+                    raise ValueError
+                value = raw
+        except (TypeError, ValueError):
+            raise TaskOptionError(f"{where} must be a {tp.__name__}, got {raw!r}") from None
+        if self.choices and value not in self.choices:
+            raise TaskOptionError(f"{where} must be one of {list(self.choices)}, got {raw!r}")
+        if self.low is not None and value < self.low:
+            raise TaskOptionError(f"{where} must be >= {self.low}, got {raw!r}")
+        if self.high is not None and value > self.high:
+            raise TaskOptionError(f"{where} must be <= {self.high}, got {raw!r}")
+        return value
 
 
 @dataclass(frozen=True)
@@ -61,6 +148,34 @@ class TaskSpec:
     """``vector_env_factory(num_envs, **kw)`` -> a vector env keeping docs/interfaces.md."""
     structures_factory: Callable[[], tuple[Structure, ...]] = field(default=_no_structures)
     """Zero-argument loader of the task's maze structures (empty for non-maze tasks)."""
+    options: tuple[TaskOption, ...] = ()
+    """Options a run may set (``task_options`` of the run config, ``--set task.NAME=V``)."""
+    time_limit_terminal: bool = False
+    """Reaching the time limit ends the task (its observation may hold no clock): the learner
+    treats a truncated step as terminal, the default of ``ppo.bootstrap_truncated``."""
+    default_algo: str = "dtsil"
+    """The method ``python -m hdtsil.train --tasks NAME`` trains when ``--algo`` is not given."""
+    structure_ids: tuple[int, ...] = ()
+    """Global id of each structure (``structures`` order), the same across suites."""
+
+    def option(self, name: str) -> TaskOption:
+        """The declared option ``name``; :class:`TaskOptionError` lists the declared ones."""
+        for opt in self.options:
+            if opt.name == name:
+                return opt
+        known = ", ".join(o.name for o in self.options) or "none"
+        raise TaskOptionError(f"task {self.name!r} has no option {name!r}; its options: {known}")
+
+    def check_options(self, options: Mapping[str, Any] | None) -> dict[str, Any]:
+        """Options converted and checked against the declarations (unset ones left out);
+        :class:`TaskOptionError` names the first bad one."""
+        return {k: self.option(k).convert(v, self.name) for k, v in (options or {}).items()}
+
+    def resolved_options(self, options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """Every declared option's value: the given ones checked, the rest their defaults."""
+        out = {o.name: o.default for o in self.options}
+        out.update(self.check_options(options))
+        return out
 
     def make_env(self, **kw: Any) -> gymnasium.Env:
         """One environment of the task; ``kw`` goes to the env (e.g. ``obs_type="rgb"``)."""
@@ -123,14 +238,38 @@ APPLE_GOLD_SHAPE = (13, 17)
 """(H, W) of every Apple-Gold task: the original structure and the generated ones."""
 
 
+SUITE_REWARD_SCALE = 0.1
+"""Factor on the cumulative reward (0-12 on the generated mazes) before a policy network."""
+
+
 def apple_gold_embedding_spec(height: int, width: int, maze_id: bool = False) -> EmbeddingSpec:
     """``(x/W, y/H, cumulative positive reward)``: one cell per grid square, reward exact.
 
-    With ``maze_id`` the embedding has a 4th dimension, the structure index, also exact (the
-    embedding of an env built with ``embed_maze_id=True``).
+    With ``maze_id`` the embedding has a 4th dimension, the structure id, also exact (the
+    embedding of an env built with ``embed_maze_id=True``); networks then see the first three
+    dimensions only, the reward scaled by :data:`SUITE_REWARD_SCALE`. The single-maze tasks
+    give the network the embedding unchanged (the verified flat-agent results were made so).
     """
-    dim = 4 if maze_id else 3
-    return EmbeddingSpec(dim=dim, location_dims=(0, 1), delta=(1.0 / width, 1.0 / height))
+    if maze_id:
+        return EmbeddingSpec(
+            dim=4,
+            location_dims=(0, 1),
+            delta=(1.0 / width, 1.0 / height),
+            net_dims=(0, 1, 2),
+            net_scale=(1.0, 1.0, SUITE_REWARD_SCALE),
+        )
+    return EmbeddingSpec(dim=3, location_dims=(0, 1), delta=(1.0 / width, 1.0 / height))
+
+
+APPLE_GOLD_OPTIONS = (
+    TaskOption("obs_type", str, "vector", "observation: vector or rgb image", ("vector", "rgb")),
+    TaskOption("rgb_scale", int, 1, "pixels per cell side of the rgb observation", low=1),
+    TaskOption(
+        "sticky_prob", float, 0.0, "repeat the previous action with this probability", (), 0, 1
+    ),
+    TaskOption("start_anywhere", bool, False, "start on any floor cell outside the gold region"),
+)
+"""Options of every Apple-Gold task (tasks/apple_gold.py documents their semantics)."""
 
 
 def _checked(structures: tuple[Structure, ...], task: str) -> tuple[Structure, ...]:
@@ -161,15 +300,18 @@ def _register_apple_gold(
     description: str,
     structures: Callable[[], tuple[Structure, ...]],
     embed_maze_id: bool = False,
+    first_id: int = 0,
+    count: int = 1,
 ) -> None:
-    """Register an Apple-Gold task; ``embed_maze_id`` for suites of several structures."""
+    """Register an Apple-Gold task; ``embed_maze_id`` for suites of several structures, whose
+    ids are ``first_id`` .. ``first_id + count - 1``."""
+    fixed = {"embed_maze_id": embed_maze_id, "maze_id_offset": first_id}
 
     def env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
-        # The task's embedding spec fixes the embedding's width: the option is not the caller's.
-        if kw.setdefault("embed_maze_id", embed_maze_id) != embed_maze_id:
-            raise ValueError(
-                f"task {name!r}: embed_maze_id is fixed to {embed_maze_id} by its embedding spec"
-            )
+        # The task's embedding spec fixes the embedding's width and its ids: not the caller's.
+        for key, value in fixed.items():
+            if kw.setdefault(key, value) != value:
+                raise ValueError(f"task {name!r}: {key} is fixed to {value} by the task")
         return kw
 
     def make_env(**kw: Any) -> AppleGoldEnv:
@@ -187,6 +329,12 @@ def _register_apple_gold(
             env_factory=make_env,
             vector_env_factory=make_vector_env,
             structures_factory=structures,
+            options=APPLE_GOLD_OPTIONS,
+            # The release treats the 45-step limit as the end of the task (the observation
+            # holds no clock); the learner's default follows (ppo.bootstrap_truncated).
+            time_limit_terminal=True,
+            default_algo="dtsil",
+            structure_ids=tuple(range(first_id, first_id + count)),
         )
     )
 
@@ -206,10 +354,14 @@ _register_apple_gold(
     "the 12 procedural training structures of maze_generator.splits",
     functools.partial(_split_structures, "train12"),
     embed_maze_id=True,
+    first_id=0,
+    count=12,
 )
 _register_apple_gold(
     "test6",
     "the 6 held-out procedural structures of maze_generator.splits",
     functools.partial(_split_structures, "test6"),
     embed_maze_id=True,
+    first_id=12,
+    count=6,
 )

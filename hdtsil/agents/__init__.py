@@ -4,13 +4,29 @@
   ppo_sil, dtra);
 - :mod:`hdtsil.agents.loop`: the update half (:class:`Learner`) and episode statistics;
 - :mod:`hdtsil.agents.flat`: :class:`FlatDTSIL`, the agent on one task.
+
+Every agent is trained by the shared run driver (:mod:`hdtsil.driver`); :data:`AGENTS` says
+which agent class trains each method (the CLI's ``--algo``).
 """
 
 from hdtsil.agents.baselines import ALGO_SPECS, AlgoSpec, algo_spec
 from hdtsil.agents.flat import EvalResult, FlatDTSIL
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
 
+AGENTS: dict[str, type] = {name: FlatDTSIL for name in ALGO_SPECS}
+"""The agent class of each method (``--algo``); the hierarchical agent adds its own."""
+
+
+def agent_class(algo: str) -> type:
+    """The agent class that trains ``algo``; ValueError listing the known methods."""
+    try:
+        return AGENTS[algo]
+    except KeyError:
+        raise ValueError(f"unknown algo {algo!r}; known: {', '.join(sorted(AGENTS))}") from None
+
+
 __all__ = [
+    "AGENTS",
     "ALGO_SPECS",
     "AlgoSpec",
     "EpisodeWindow",
@@ -18,5 +34,6 @@ __all__ = [
     "FlatDTSIL",
     "LearnStats",
     "Learner",
+    "agent_class",
     "algo_spec",
 ]

@@ -15,37 +15,37 @@ episode into the buffer), then the :class:`~hdtsil.agents.loop.Learner` updates 
 
 The horizon of the explore/exploit schedule (Alg. 2: p rises with training progress
 ``env_steps / total_steps``) is ``config.total_steps``: set it with ``total_steps=`` (or in the
-config) to the length of the run; the default config's 10M steps are the paper's. A
+config) to the length of the run. The default config's 10M steps are this project's Apple-Gold
+budget (the paper and its release train for 40M; DTSIL reaches the optimum within 10M here,
+docs/training.md). A
 ``train(steps)`` whose target passes it extends it to the target, as ``--resume --steps``
 does; a shorter ``train(steps)`` is a chunk of the planned run.
 
-Given a run directory, :meth:`FlatDTSIL.train` writes ``config.json``, appends to
-``metrics.csv`` every ``log_every`` iterations and writes ``checkpoint.pt`` (and the buffer)
-every ``checkpoint_every`` steps and when it stops, so a run continues exactly where it stopped
-(:meth:`FlatDTSIL.resume`). Checkpoints are taken only at iteration boundaries: Ctrl-C
-finishes the current iteration, saves, then raises KeyboardInterrupt; any other exception saves
-nothing (the last good checkpoint stays).
+:meth:`FlatDTSIL.train` is the shared run driver (:func:`hdtsil.driver.train`): given a run
+directory it writes ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and the buffer, so a
+run continues exactly where it stopped (:meth:`FlatDTSIL.resume`); Ctrl-C finishes the current
+iteration, saves, then raises KeyboardInterrupt. The agent itself is wiring (which controller,
+demo source and learning reward the method uses, :mod:`hdtsil.control`), one iteration,
+evaluation and persistence.
+
+The task is a :class:`tasks.TaskSpec` object (a registered name is resolved for convenience);
+its options come from ``config.task_options``, checked against those it declares.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import signal
-import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from types import FrameType, TracebackType
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
-import tasks.registry as registry
-from hdtsil import runtime
+from hdtsil import driver, runtime
 from hdtsil.agents.baselines import AlgoSpec, algo_spec
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
 from hdtsil.buffer import TrajectoryBuffer
@@ -66,89 +66,134 @@ from hdtsil.config import (
     component_seeds,
     default_config,
     from_dict,
-    save_json,
     to_dict,
 )
-from hdtsil.fileio import atomic_write_text
+from hdtsil.control import (
+    CountBonusReward,
+    DemoSource,
+    EnvReward,
+    ImitationReward,
+    LearningReward,
+    PolicyController,
+    ReplayRandomController,
+)
+from hdtsil.embedding import EmbeddingSpec
 from hdtsil.imitation import DemoFollower, atari_reward, identity
-from hdtsil.log import Metrics, MetricsLogger, Progress
+from hdtsil.log import Metrics
 from hdtsil.nets import TrajectoryPolicy
 from hdtsil.ppo import make_optimizer
 from hdtsil.sil import SILBuffer
 
-CHECKPOINT_FILE = "checkpoint.pt"
-CONFIG_FILE = "config.json"
-BUFFER_FILE = "buffer"
+CHECKPOINT_FILE = driver.CHECKPOINT_FILE
+CONFIG_FILE = driver.CONFIG_FILE
+BUFFER_FILE = driver.BUFFER_FILE
 
 _REWARD_FNS = {"identity": identity, "atari": atari_reward}
 
 
 class EvalResult(NamedTuple):
-    """Episodes run by :meth:`FlatDTSIL.evaluate`."""
+    """Episodes run by :meth:`FlatDTSIL.evaluate`, in env order (env 0's episodes first)."""
 
     returns: np.ndarray
     """(k,) environment returns."""
     success_ratio: np.ndarray
     """(k,) fraction of the demonstration followed (NaN where it was empty)."""
+    structure: np.ndarray
+    """(k,) global structure id of each episode's maze (-1 for tasks without structures)."""
+    lengths: np.ndarray
+    """(k,) episode lengths."""
+
+    def per_structure(self) -> dict[int, np.ndarray]:
+        """Returns grouped by structure id (for suites of mazes)."""
+        return {int(s): self.returns[self.structure == s] for s in np.unique(self.structure)}
 
 
-class _StopRequest:
-    """Turns Ctrl-C (SIGINT) during :meth:`FlatDTSIL.train` into a request to stop at the next
-    iteration boundary, so that the checkpoint written then is a whole iteration's state.
+def resolve_task(task: Any) -> Any:
+    """A task object from a :class:`tasks.TaskSpec` or a registered name (the one place the
+    library looks a name up; ``tasks`` is imported only then)."""
+    if isinstance(task, str):
+        import tasks.registry as registry
 
-    The first SIGINT sets :attr:`requested`; a second one raises KeyboardInterrupt at once (no
-    checkpoint: the last good one is kept). The handler is installed only in the main thread
-    (the only one Python delivers signals to) and the previous one is restored on exit.
+        return registry.get(task)
+    for attr in ("name", "family", "embedding_spec", "make_vector_env"):
+        if not hasattr(task, attr):
+            raise TypeError(f"task must be a TaskSpec or a task name, got {type(task).__name__}")
+    return task
+
+
+def learning_reward(algo: AlgoSpec, spec: EmbeddingSpec, count_coef: float) -> LearningReward:
+    """The learning-reward component of a method."""
+    if algo.reward == "imitation":
+        return ImitationReward()
+    if algo.reward == "env_count":
+        return CountBonusReward(spec, count_coef)
+    return EnvReward()
+
+
+def build_collector(
+    env: Any,
+    spec: EmbeddingSpec,
+    algo: AlgoSpec,
+    buffer: TrajectoryBuffer,
+    policy: TrajectoryPolicy | None,
+    follower: DemoFollower | None,
+    num_steps: int,
+    count_coef: float = 0.0,
+    record_obs: bool = False,
+    bootstrap_truncated: bool = False,
+    env_seed: int = 0,
+    action_seed: int = 0,
+    random_seed: int = 0,
+) -> Collector:
+    """The collector of a flat method: its controller, demo source and learning reward.
+
+    The policy acts for every method that learns (conditioned on the demo part when the method
+    is demo-conditioned); DTRA replays the demo's actions, then acts at random. Every method
+    hands its finished episodes to the buffer.
     """
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._installed = False
-        self._previous: Callable[[int, FrameType | None], object] | int | None = None
-
-    def __enter__(self) -> _StopRequest:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-            self._installed = True
-        return self
-
-    def _handle(self, signum: int, frame: FrameType | None) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print(
-            "interrupt: finishing this iteration, then saving and stopping (Ctrl-C again to "
-            "abort without saving)",
-            file=sys.stderr,
+    if algo.uses_demo and follower is None:
+        raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
+    if algo.actor == "policy":
+        if policy is None:
+            raise ValueError(f"algo {algo.name} acts with a policy: none given")
+        controller: Any = PolicyController(
+            policy, action_seed, use_obs=record_obs, sees_condition=algo.policy_sees_demo
         )
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        if self._installed:
-            previous = self._previous if self._previous is not None else signal.SIG_DFL
-            signal.signal(signal.SIGINT, previous)
-            self._installed = False
+    else:
+        controller = ReplayRandomController(env.single_action_space, random_seed)
+    demos = DemoSource(buffer, follower) if algo.uses_demo and follower is not None else None
+    col = Collector(
+        env,
+        spec,
+        controller,
+        learning_reward(algo, spec, count_coef),
+        demos,
+        sinks=[buffer],
+        num_steps=num_steps,
+        record_obs=record_obs,
+        bootstrap_truncated=bootstrap_truncated,
+        env_seed=env_seed,
+    )
+    if algo.sil:
+        col.record_hidden()
+    return col
 
 
 def _resolve_config(
-    task: str,
+    task: Any,
     config: RunConfig | AgentConfig | None,
     algo: str | None,
     seed: int | None,
     total_steps: int | None = None,
 ) -> RunConfig:
-    spec = registry.get(task)
+    name = task.name
     if config is None:
-        cfg = default_config(task, algo or "dtsil", family=spec.family)
+        cfg = default_config(name, algo or task.default_algo, family=task.family)
     elif isinstance(config, AgentConfig):
-        cfg = RunConfig(task=task, agent=config)
+        cfg = RunConfig(task=name, agent=config)
     elif isinstance(config, RunConfig):
-        if config.task != task:
-            raise ConfigError(f"RunConfig.task is {config.task!r} but the agent's task is {task!r}")
+        if config.task != name:
+            raise ConfigError(f"RunConfig.task is {config.task!r} but the agent's task is {name!r}")
         cfg = config
     else:
         raise TypeError(f"config must be a RunConfig or AgentConfig, got {type(config).__name__}")
@@ -161,56 +206,53 @@ def _resolve_config(
         cfg = replace(cfg, seed=int(seed))
     if total_steps is not None:
         cfg = replace(cfg, total_steps=int(total_steps))  # ConfigError when negative
-    return cfg
+    try:
+        options = task.check_options(cfg.task_options)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return replace(cfg, task_options=options)
 
 
 class FlatDTSIL:
     """DTSIL (or a baseline, by ``config.agent.algo``) on one task, with its own components.
 
     Args:
-        task: a task name from the registry (``tasks.registry.names()``).
+        task: the task, a :class:`tasks.TaskSpec` (or a registered name, resolved once).
         config: a :class:`RunConfig` or :class:`AgentConfig`; default: the Table-1 defaults of
             the task's family (:func:`hdtsil.config.default_config`) for ``algo``.
         algo: method when ``config`` is not given (dtsil, ppo, ppo_exp, ppo_sil, dtra).
         seed: overrides ``config.seed``.
         total_steps: overrides ``config.total_steps``, the length of the run and the horizon
             of the explore/exploit schedule (p reaches 1 at 87.5 % of it with the Apple-Gold
-            defaults); the default config's 10M suits the paper's runs, not a short one.
+            defaults); the default config's 10M suits a full run, not a short one.
     """
+
+    extra_columns: tuple[str, ...] = ()
+    """Metric columns beyond the core ones (none: the core columns are DTSIL's)."""
 
     def __init__(
         self,
-        task: str = "apple_gold",
+        task: Any = "apple_gold",
         config: RunConfig | AgentConfig | None = None,
         algo: str | None = None,
         seed: int | None = None,
         total_steps: int | None = None,
     ) -> None:
-        self.config = cfg = _resolve_config(task, config, algo, seed, total_steps)
-        self.task = registry.get(cfg.task)
+        self.task = resolve_task(task)
+        self.config = cfg = _resolve_config(self.task, config, algo, seed, total_steps)
         self.algo: AlgoSpec = algo_spec(cfg.agent.algo)
         a = cfg.agent
         runtime.configure(cfg.torch_threads, cfg.tune_allocator)
+        self.device = torch.device(cfg.device)
         self.seeds = seeds = component_seeds(cfg.seed)
         spec = self.task.embedding_spec
         self.spec = spec
-        env = self.task.make_vector_env(a.num_envs)
+        env = self._make_env(self.task, a.num_envs)
         obs_space = env.single_observation_space
         obs_shape = None if a.net.encoder == "none" else tuple(obs_space.shape)
 
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
-        follower = None
-        if self.algo.uses_demo:
-            im = a.imitation
-            follower = DemoFollower(
-                spec,
-                a.num_envs,
-                part_len=im.part_len,
-                lookahead=im.lookahead,
-                r_im=im.r_im,
-                reward_fn=_REWARD_FNS[im.reward_fn],
-                switch_margin=im.switch_margin,
-            )
+        follower = self._make_follower(a.num_envs) if self.algo.uses_demo else None
         self.policy: TrajectoryPolicy | None = None
         self.optimizer: torch.optim.Optimizer | None = None
         sil_buffer = None
@@ -222,7 +264,9 @@ class FlatDTSIL:
                 obs_shape=obs_shape,
                 config=net,
                 seed=seeds.policy_init,
-            )
+                input_dims=spec.net_dims,
+                input_scale=spec.net_scale,
+            ).to(self.device)
             self.optimizer = make_optimizer(self.policy, a.ppo)
             if self.algo.sil:
                 sil_buffer = SILBuffer(
@@ -234,7 +278,10 @@ class FlatDTSIL:
                     seed=seeds.sil,
                     obs_dtype=obs_space.dtype,
                 )
-        self.collector = Collector(
+        # Observations are recorded only where they are used: an observation encoder acts on
+        # them, and the buffer keeps them for its supervised imitation.
+        self.record_obs = obs_shape is not None
+        self.collector = build_collector(
             env,
             spec,
             self.algo,
@@ -243,7 +290,8 @@ class FlatDTSIL:
             follower,
             num_steps=a.rollout_steps,
             count_coef=a.exploration.coef,
-            record_obs=obs_shape is not None,
+            record_obs=self.record_obs,
+            bootstrap_truncated=a.ppo.bootstrap_truncated,
             env_seed=seeds.env,
             action_seed=seeds.action,
             random_seed=seeds.explore,
@@ -267,6 +315,22 @@ class FlatDTSIL:
         """Seconds spent in :meth:`train` so far (over resumes)."""
         self.history: list[Metrics] = []
         """Metrics of every iteration trained by this object (not restored by load)."""
+
+    def _make_env(self, task: Any, num_envs: int) -> Any:
+        """A vector env of ``task`` with the run's task options."""
+        return task.make_vector_env(num_envs, **task.check_options(self.config.task_options))
+
+    def _make_follower(self, num_envs: int) -> DemoFollower:
+        im = self.config.agent.imitation
+        return DemoFollower(
+            self.spec,
+            num_envs,
+            part_len=im.part_len,
+            lookahead=im.lookahead,
+            r_im=im.r_im,
+            reward_fn=_REWARD_FNS[im.reward_fn],
+            switch_margin=im.switch_margin,
+        )
 
     # ------------------------------------------------------------------ training
 
@@ -328,69 +392,10 @@ class FlatDTSIL:
         progress: bool | None = None,
         callback: Callable[[Metrics], None] | None = None,
     ) -> list[Metrics]:
-        """Train for ``steps`` more environment steps (default: up to ``config.total_steps``).
-
-        The exploitation schedule's horizon is ``config.total_steps`` (set it when building
-        the agent, ``total_steps=``). When ``env_steps + steps`` passes it, it is first raised
-        to that target, as ``--resume --steps`` does, and the run's config.json records it; a
-        smaller ``steps`` trains a chunk of the planned run and leaves the horizon alone.
-
-        Whole iterations only: training stops at the first iteration boundary at or past the
-        target. With ``run_dir``, writes config, metrics, checkpoints and buffer there (see
-        the module docstring); checkpoints are written at iteration boundaries only: every
-        ``checkpoint_every`` steps and when training stops. Ctrl-C (SIGINT, main thread) lets
-        the current iteration finish, writes the checkpoint and then raises
-        KeyboardInterrupt (a second Ctrl-C aborts at once without saving). Any other
-        exception, raised mid-iteration or not, writes nothing, so the last good checkpoint
-        stays, and propagates. ``progress`` shows a bar (default: the config's ``progress``
-        when a run directory is given, else off). Returns this call's metrics.
-        """
-        cfg = self.config
-        target = cfg.total_steps if steps is None else self.env_steps + int(steps)
-        if target > cfg.total_steps:
-            self.config = cfg = replace(cfg, total_steps=target)
-        out = Path(run_dir) if run_dir is not None else None
-        logger = None
-        if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(out / CONFIG_FILE, save_json(cfg))
-            logger = MetricsLogger(
-                out,
-                tensorboard=cfg.tensorboard,
-                resume_steps=self.env_steps if self.env_steps > 0 else None,
-            )
-        show = (cfg.progress and out is not None) if progress is None else progress
-        batch = self.config.agent.batch_size
-        end = self.env_steps + max(math.ceil((target - self.env_steps) / batch), 0) * batch
-        bar = Progress(total=end, initial=self.env_steps, enabled=show)
-        rows: list[Metrics] = []
-        last_ckpt = self.env_steps
-        stop = _StopRequest()
-        try:
-            with stop:
-                while self.env_steps < target and not stop.requested:
-                    m = self.iterate()
-                    rows.append(m)
-                    if self.updates % cfg.log_every == 0:
-                        if logger is not None:
-                            logger.log(m)
-                        bar.update(m)
-                    if callback is not None:
-                        callback(m)
-                    if out is not None and self.env_steps - last_ckpt >= cfg.checkpoint_every:
-                        self.save_run(out)
-                        last_ckpt = self.env_steps
-                # Only reached at an iteration boundary (target reached or Ctrl-C requested):
-                # an exception skips this, and the last checkpoint on disk is kept.
-                if out is not None and self.env_steps != last_ckpt:
-                    self.save_run(out)
-        finally:
-            bar.close()
-            if logger is not None:
-                logger.close()
-        if stop.requested:
-            raise KeyboardInterrupt(f"training stopped by Ctrl-C at {self.env_steps} steps")
-        return rows
+        """Train for ``steps`` more environment steps (default: up to ``config.total_steps``)
+        through the shared run driver (:func:`hdtsil.driver.train`, which documents targets,
+        run directories, checkpoints and Ctrl-C). Returns this call's metrics."""
+        return driver.train(self, steps, run_dir=run_dir, progress=progress, callback=callback)
 
     # ------------------------------------------------------------------ acting
 
@@ -437,24 +442,51 @@ class FlatDTSIL:
             generator=generator,
             deterministic=deterministic,
         )
-        return out.action.numpy(), out.h
+        return out.action.cpu().numpy(), out.h
 
     def evaluate(
-        self, num_episodes: int = 32, exploit: bool = True, seed: int = 1_000_003
+        self,
+        num_episodes: int = 32,
+        exploit: bool = True,
+        seed: int = 1_000_003,
+        task: Any = None,
     ) -> EvalResult:
-        """Run episodes in a fresh vector env on copies of the buffer and generators.
+        """Run ``num_episodes`` episodes in a fresh vector env, on copies of the buffer and the
+        demo follower; training state is left untouched.
 
-        With ``exploit``, every episode follows an exploitation demonstration (the buffer's
-        schedule at progress 1); otherwise demonstrations are sampled at the current
-        progress. Training state is left untouched.
+        Every env runs the same number of episodes (the envs are as many as the largest
+        divisor of ``num_episodes`` not above ``ppo.num_envs``), so short episodes are not
+        favoured over long ones. With ``exploit``, every episode follows an exploitation
+        demonstration (the buffer's schedule at progress 1); otherwise demonstrations are
+        sampled at the current progress. ``task``: another task with the same embedding
+        width and action space (e.g. ``test6`` for an agent trained on ``train12``), run with
+        this run's task options; default the training task. Results come in env order, with
+        each episode's structure id (:meth:`EvalResult.per_structure`).
         """
+        if num_episodes < 1:
+            raise ValueError(f"evaluate: num_episodes must be >= 1, got {num_episodes}")
         a = self.config.agent
+        task = self.task if task is None else resolve_task(task)
+        if task.embedding_spec.dim != self.spec.dim:
+            raise ValueError(
+                f"evaluate: task {task.name!r} has {task.embedding_spec.dim}-dim embeddings, "
+                f"the agent was built for {self.spec.dim} ({self.task.name!r})"
+            )
+        num_envs = max(
+            k for k in range(1, min(a.num_envs, num_episodes) + 1) if num_episodes % k == 0
+        )
+        per_env = num_episodes // num_envs
         if self.policy is not None:
             self.policy.clear_demo_cache()
-        env = self.task.make_vector_env(a.num_envs)
-        follower = clone_state(self.collector.follower)
+        env = self._make_env(task, num_envs)
+        if env.single_action_space != self.collector.action_space:
+            raise ValueError(
+                f"evaluate: task {task.name!r} acts in {env.single_action_space}, the agent in "
+                f"{self.collector.action_space}"
+            )
+        follower = self._make_follower(num_envs) if self.algo.uses_demo else None
         buffer = clone_state(self.buffer)
-        col = Collector(
+        col = build_collector(
             env,
             self.spec,
             self.algo,
@@ -463,22 +495,34 @@ class FlatDTSIL:
             follower,
             num_steps=a.rollout_steps,
             count_coef=0.0,
-            record_obs=self.collector.record_obs,
+            record_obs=self.record_obs,
             env_seed=seed,
             action_seed=seed + 1,
             random_seed=seed + 2,
         )
-        returns: list[float] = []
-        success: list[float] = []
+        col.sinks = []  # evaluation episodes do not enter even the copied buffer
+        ids = tuple(getattr(task, "structure_ids", ()) or ())
+        per: list[list[tuple[float, float, int, int]]] = [[] for _ in range(num_envs)]
         prog = 1.0 if exploit else self.progress
         col.resample_demos(prog)
-        while len(returns) < num_episodes:
+        while any(len(p) < per_env for p in per):
             res = col.collect(prog)
-            returns.extend(fe.env_return for fe in res.episodes)
-            success.extend(fe.success_ratio for fe in res.episodes)
+            for fe in res.episodes:
+                if len(per[fe.env_id]) < per_env:
+                    sid = ids[fe.structure] if ids and fe.structure >= 0 else fe.structure
+                    per[fe.env_id].append(
+                        (fe.env_return, fe.success_ratio, int(sid), len(fe.episode.actions))
+                    )
         if self.policy is not None:
             self.policy.clear_demo_cache()
-        return EvalResult(np.asarray(returns[:num_episodes]), np.asarray(success[:num_episodes]))
+        rows = [r for p in per for r in p]
+        cols = list(zip(*rows, strict=True))
+        return EvalResult(
+            returns=np.asarray(cols[0], dtype=np.float64),
+            success_ratio=np.asarray(cols[1], dtype=np.float64),
+            structure=np.asarray(cols[2], dtype=np.int64),
+            lengths=np.asarray(cols[3], dtype=np.int64),
+        )
 
     # ------------------------------------------------------------------ persistence
 
@@ -510,14 +554,18 @@ class FlatDTSIL:
         self.buffer.save(run_dir / BUFFER_FILE)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> FlatDTSIL:
-        """Rebuild an agent from a checkpoint file (or a run directory holding one)."""
+    def load(cls, path: str | os.PathLike[str], task: Any = None) -> FlatDTSIL:
+        """Rebuild an agent from a checkpoint file (or a run directory holding one); ``task``
+        is the task object (default: the checkpoint's task name, looked up)."""
         path = Path(path)
         if path.is_dir():
             path = path / CHECKPOINT_FILE
         ckpt = load_checkpoint(path)
-        cfg = from_dict(RunConfig, ckpt.config)
-        agent = cls(cfg.task, cfg)
+        try:
+            cfg = from_dict(RunConfig, ckpt.config)
+        except ConfigError as exc:
+            raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
+        agent = cls(cfg.task if task is None else task, cfg)
         try:
             agent._restore(ckpt)
         except CheckpointError:
@@ -537,7 +585,9 @@ class FlatDTSIL:
             self.optimizer.load_state_dict(ckpt.optimizer)
         self.buffer = state["buffer"]
         self.collector.load_state_dict(state["collector"])
-        self.collector.buffer = self.buffer
+        self.collector.sinks = [self.buffer]
+        if self.collector.demos is not None:
+            self.collector.demos.buffer = self.buffer
         self.learner.buffer = self.buffer
         self.learner.load_state_dict(state["learner"])
         self.window = state["window"]

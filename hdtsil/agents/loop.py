@@ -51,12 +51,13 @@ class LearnStats(NamedTuple):
 NO_LEARNING = LearnStats(NAN, NAN, NAN, NAN, NAN, NAN, NAN, 0, NAN)
 
 
-def _tensor(a: np.ndarray | None) -> torch.Tensor | None:
-    return None if a is None else torch.from_numpy(np.ascontiguousarray(a))
+def rollout_batch(
+    rollout: Rollout, gamma: float, lam: float, device: torch.device | str = "cpu"
+) -> RolloutBatch:
+    """GAE advantages and returns, and the rollout as the tensors PPO takes (on ``device``).
 
-
-def rollout_batch(rollout: Rollout, gamma: float, lam: float) -> RolloutBatch:
-    """GAE advantages and returns, and the rollout as the tensors PPO takes."""
+    Truncated steps are bootstrapped from ``rollout.final_values`` when the collector
+    recorded them (``ppo.bootstrap_truncated``), else treated as terminal."""
     advantages, returns = gae(
         rollout.rewards,
         rollout.values,
@@ -65,14 +66,20 @@ def rollout_batch(rollout: Rollout, gamma: float, lam: float) -> RolloutBatch:
         rollout.last_values,
         gamma,
         lam,
+        final_values=rollout.final_values,
     )
+    dev = torch.device(device)
+
+    def _tensor(a: np.ndarray | None) -> torch.Tensor | None:
+        return None if a is None else torch.from_numpy(np.ascontiguousarray(a)).to(dev)
+
     return RolloutBatch(
         obs=_tensor(rollout.obs),
         emb=_tensor(rollout.emb),
         demo=_tensor(rollout.demo),
         demo_mask=_tensor(rollout.demo_mask),
         reset=_tensor(rollout.reset),
-        h0=rollout.h0,
+        h0=rollout.h0.to(dev),
         actions=_tensor(rollout.actions),
         log_probs=_tensor(rollout.log_probs),
         values=_tensor(rollout.values),
@@ -112,7 +119,8 @@ class Learner:
             return NO_LEARNING
         assert self.policy is not None and self.optimizer is not None
         cfg = self.config
-        batch = rollout_batch(result.rollout, cfg.ppo.gamma, cfg.ppo.lam)
+        device = getattr(self.policy, "device", "cpu")
+        batch = rollout_batch(result.rollout, cfg.ppo.gamma, cfg.ppo.lam, device)
         ppo = ppo_update(self.policy, self.optimizer, batch, cfg.ppo, self.ppo_rng)
 
         sl_loss = sl_acc = NAN

@@ -109,6 +109,11 @@ class TrajectoryPolicy(nn.Module):
         obs_shape: observation shape, required unless ``config.encoder == "none"``.
         config: architecture, :class:`NetConfig`.
         seed: seeds the parameter initialisation (its own ``torch.Generator``).
+        input_dims: the embedding dimensions the network sees, in order (default: all D);
+            the task's ``EmbeddingSpec.net_dims`` (a structure id is left out).
+        input_scale: factor per ``input_dims`` entry (or one for all), the spec's
+            ``net_scale``. Inputs are always full D-wide embeddings; the selection and scaling
+            happen here, once, for the agent's steps and the demonstration states alike.
     """
 
     def __init__(
@@ -118,6 +123,8 @@ class TrajectoryPolicy(nn.Module):
         obs_shape: tuple[int, ...] | None = None,
         config: NetConfig | None = None,
         seed: int = 0,
+        input_dims: tuple[int, ...] | list[int] | None = None,
+        input_scale: float | tuple[float, ...] | list[float] = 1.0,
     ) -> None:
         super().__init__()
         config = config or NetConfig()
@@ -125,12 +132,22 @@ class TrajectoryPolicy(nn.Module):
             raise ValueError(f"TrajectoryPolicy embed_dim must be positive, got {embed_dim}")
         self.config = config
         self.embed_dim = int(embed_dim)
+        dims = tuple(range(self.embed_dim)) if input_dims is None else tuple(input_dims)
+        if not dims or any(not 0 <= d < self.embed_dim for d in dims):
+            raise ValueError(f"input_dims {input_dims} must be indices in [0, {embed_dim})")
+        scale = np.broadcast_to(np.asarray(input_scale, dtype=np.float32), (len(dims),))
+        self.input_dims = dims
+        self._identity_input = dims == tuple(range(self.embed_dim)) and bool(np.all(scale == 1))
+        # Not persistent: they follow from the constructor's arguments, and checkpoints made
+        # before they existed keep loading.
+        self.register_buffer("_in_idx", torch.as_tensor(dims, dtype=torch.long), persistent=False)
+        self.register_buffer("_in_scale", torch.as_tensor(scale.copy()), persistent=False)
         self.hidden_size = config.hidden_size
         self.use_demo = config.use_demo
         self.encoder = make_encoder(config.encoder, obs_shape, config)
         self.obs_shape = None if config.encoder == "none" else tuple(obs_shape or ())
 
-        self.embed = nn.Linear(embed_dim, config.embed_units)
+        self.embed = nn.Linear(len(dims), config.embed_units)
         self.gru = nn.GRUCell(config.embed_units, config.hidden_size)
         feat = config.hidden_size + self.encoder.out_dim
         if self.use_demo:
@@ -247,7 +264,15 @@ class TrajectoryPolicy(nn.Module):
                 )
         else:
             demo = demo_mask = None
+        if not self._identity_input:
+            emb = self._net_view(emb)
+            if demo is not None:
+                demo = self._net_view(demo)
         return obs, emb, demo, demo_mask, reset, h0
+
+    def _net_view(self, e: Tensor) -> Tensor:
+        """The embedding dimensions the network sees, scaled (``input_dims``, ``input_scale``)."""
+        return e.index_select(-1, self._in_idx) * self._in_scale
 
     # ------------------------------------------------------------------ network
 

@@ -19,10 +19,12 @@ from hypothesis import strategies as st
 import tasks.registry as registry
 from hdtsil import FlatDTSIL, TrajectoryBuffer
 from hdtsil.agents.baselines import ALGO_SPECS, algo_spec
+from hdtsil.agents.flat import build_collector
 from hdtsil.buffer import BufferConfig, Episode
 from hdtsil.checkpoint import clone_state
-from hdtsil.collector import CellCounter, Collector, EpisodeRecorder
+from hdtsil.collector import EpisodeRecorder
 from hdtsil.config import ALGOS, apply_overrides, default_config, load_json
+from hdtsil.control import CellCounter
 from hdtsil.imitation import DemoFollower
 from hdtsil.nets import NetConfig, TrajectoryPolicy
 from hdtsil.schedules import ConstantSchedule
@@ -146,7 +148,7 @@ def make_collector(algo: str, num_envs=4, num_steps=16, buffer=None, coef=0.1, s
             config=NetConfig(use_demo=a.policy_sees_demo),
             seed=seed,
         )
-    col = Collector(
+    col = build_collector(
         env,
         spec,
         a,
@@ -218,12 +220,12 @@ def test_resample_demos_resets_the_hidden_state_with_the_part(algo):
     col, _ = make_collector(algo)
     for _ in range(4):  # 64 steps: episodes (45 steps at most) have reached the buffer
         col.collect(0.0)
-    assert len(col.buffer) > 0
+    assert len(col.sinks[0]) > 0
     before = col.reset.copy()
     assert not before.all()  # mid-episode envs keep their state
     col.resample_demos(1.0)
     if algo == "dtsil":
-        assert col.reset.all() and col.exploit.all()  # p = 1: every new demo exploits
+        assert col.reset.all() and col.demos.exploit.all()  # p = 1: every new demo exploits
     else:
         np.testing.assert_array_equal(col.reset, before)
     r = col.collect(1.0).rollout
@@ -448,4 +450,4 @@ def test_act_and_evaluate():
     assert res.returns.shape == (6,) and np.isfinite(res.returns).all()
     after = agent.collector.state_dict()
     np.testing.assert_array_equal(after["obs"], state_before["obs"])
-    assert torch.equal(after["generator"], state_before["generator"])
+    assert torch.equal(after["controller"]["generator"], state_before["controller"]["generator"])

@@ -121,11 +121,14 @@ def test_suites_take_their_structures_from_the_splits(name: str, count: int) -> 
 
 
 def test_suites_put_the_same_square_of_two_mazes_in_different_cells() -> None:
-    """train12 / test6 embed the structure index (exact dim 3): a grid square of one maze is
-    never the same cell as that square in another maze; single-structure tasks keep 3 dims."""
+    """train12 / test6 embed the structure id (exact dim 3): a grid square of one maze is
+    never the same cell as that square in another maze; single-structure tasks keep 3 dims.
+    The ids are global: train12 has 0-11, test6 12-17 (info["maze_id"] stays the index in the
+    suite); networks are not given the id."""
     pytest.importorskip("maze_generator.splits")
     assert tasks.get("apple_gold").embedding_spec.dim == 3
-    for name in ("train12", "test6"):
+    assert tasks.get("apple_gold").embedding_spec.net_dims == (0, 1, 2)
+    for name, first in (("train12", 0), ("test6", 12)):
         spec = tasks.get(name)
         es = spec.embedding_spec
         assert es == EmbeddingSpec(dim=4, location_dims=(0, 1), delta=(1 / 17, 1 / 13))
@@ -134,8 +137,12 @@ def test_suites_put_the_same_square_of_two_mazes_in_different_cells() -> None:
         _, info = vec.reset(seed=0)
         emb, maze = info["embedding"], info["maze_id"]
         assert emb.shape == (64, 4)
-        np.testing.assert_array_equal(emb[:, 3], maze)
-        assert spec.make_env().reset(seed=0)[1]["embedding"].shape == (4,)
+        np.testing.assert_array_equal(emb[:, 3], maze + first)
+        assert spec.structure_ids == tuple(range(first, first + len(spec.structures)))
+        assert es.net_dims == (0, 1, 2) and es.net_scale[2] < 1.0
+        single = spec.make_env()
+        e0, i0 = single.reset(seed=0)[1]["embedding"], single.reset(seed=0)[1]["maze_id"]
+        assert e0.shape == (4,) and e0[3] == i0 + first
         # Same square, same reward, two mazes: different cells.
         a = np.array([0.5, 0.5, 0.0, 0.0], dtype=np.float32)
         b = a.copy()
@@ -156,3 +163,5 @@ def test_suites_put_the_same_square_of_two_mazes_in_different_cells() -> None:
             assert not es.same_cell(emb[i], emb[j])
         with pytest.raises(ValueError, match="embed_maze_id is fixed"):
             spec.make_vector_env(2, embed_maze_id=False)
+        with pytest.raises(ValueError, match="maze_id_offset is fixed"):
+            spec.make_vector_env(2, maze_id_offset=first + 1)

@@ -1,0 +1,414 @@
+"""What acts in the collector and what it learns from: controllers, demo sources, rewards.
+
+The :class:`~hdtsil.collector.Collector` steps a vector env and records episodes; it does not
+know which method it serves. Three small components, chosen by the agent, say what happens at
+each step:
+
+- a **controller** picks the actions (:class:`PolicyController`: the trajectory-conditioned
+  or plain recurrent policy; :class:`ReplayRandomController`: DTRA's replay of the demo's
+  stored actions, then uniform random actions). A controller that learns also gives
+  ``log pi(a_t)`` and ``V(s_t)`` for PPO, and ``V`` of any state for bootstrapping;
+- a **demo source** (:class:`DemoSource`, optional): draws a demonstration from the trajectory
+  buffer for every episode that starts (explore or exploit, Alg. 2), tracks it with the
+  :class:`~hdtsil.imitation.DemoFollower` and shows the current part as the step's
+  *condition*;
+- a **learning reward** (:class:`EnvReward`, :class:`ImitationReward`,
+  :class:`CountBonusReward`): the reward PPO learns from, from the env reward and what the
+  demo source scored.
+
+A new kind of agent adds a component here (the hierarchy's two-level controller, a goal
+condition), not a branch in the collector. Each component exposes ``state_dict`` /
+``load_state_dict`` of plain values for checkpoints.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from hdtsil.embedding import EmbeddingSpec
+from hdtsil.imitation import DemoFollower, StepResult
+
+
+class Condition(NamedTuple):
+    """What a step is conditioned on, for all N envs: a demonstration part (or nothing)."""
+
+    demo: np.ndarray | None
+    """(N, m+1, D) float32 demo part shown to the policy, or None."""
+    mask: np.ndarray | None
+    """(N, m+1) bool mask of ``demo``."""
+
+
+NO_CONDITION = Condition(None, None)
+
+
+class ControlStep(NamedTuple):
+    """A controller's output for one step of N envs."""
+
+    actions: np.ndarray
+    """(N,) int64 or (N, A) float32 actions."""
+    log_prob: np.ndarray | None
+    """(N,) float32 log pi(a_t), None for a controller that does not learn."""
+    value: np.ndarray | None
+    """(N,) float32 V(s_t), None for a controller that does not learn."""
+
+
+# ----------------------------------------------------------------------------- controllers
+
+
+class Controller(Protocol):
+    """Picks actions for N envs; recurrent state, if any, lives in the controller."""
+
+    learns: bool
+    """Whether the collector records a PPO rollout from this controller."""
+    hidden_size: int
+    """Width of the recurrent state (0 when there is none)."""
+    sees_condition: bool
+    """Whether the demo part is an input (the collector then records it in the rollout)."""
+    device: torch.device
+    """Where the controller's tensors live (the collector exchanges numpy with the envs)."""
+
+    def start(self, num_envs: int) -> None: ...
+    def act(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> ControlStep: ...
+    def value(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> np.ndarray: ...
+    def on_new_demos(self, ids: np.ndarray, demos: Sequence[Any]) -> None: ...
+    def on_step(self, t_in_episode: np.ndarray) -> None: ...
+    @property
+    def hidden(self) -> torch.Tensor: ...
+    def state_dict(self) -> dict[str, Any]: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+class PolicyController:
+    """Acts with a recurrent policy (:class:`hdtsil.nets.TrajectoryPolicy` or alike).
+
+    Keeps the recurrent state ``h`` (N, H) on the policy's device and samples actions with its
+    own torch generator; observations are passed only when ``use_obs``.
+    """
+
+    learns = True
+
+    def __init__(self, policy: Any, seed: int, use_obs: bool, sees_condition: bool) -> None:
+        self.policy = policy
+        self.use_obs = bool(use_obs)
+        self.sees_condition = bool(sees_condition)
+        self.hidden_size = int(policy.hidden_size)
+        self.generator = torch.Generator(device=policy.device).manual_seed(int(seed))
+        self.h = torch.zeros(0, self.hidden_size)
+
+    @property
+    def device(self) -> torch.device:
+        return self.policy.device
+
+    @property
+    def hidden(self) -> torch.Tensor:
+        """(N, H) recurrent state carried into the next step (before its reset)."""
+        return self.h
+
+    def start(self, num_envs: int) -> None:
+        self.h = self.policy.initial_state(num_envs)
+
+    def _inputs(self, obs: np.ndarray | None, cond: Condition) -> tuple[Any, Any, Any]:
+        if self.sees_condition:
+            return (obs if self.use_obs else None), cond.demo, cond.mask
+        return (obs if self.use_obs else None), None, None
+
+    def act(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> ControlStep:
+        o, demo, mask = self._inputs(obs, cond)
+        out = self.policy.act(o, emb, demo, mask, reset, self.h, generator=self.generator)
+        self.h = out.h
+        return ControlStep(
+            out.action.cpu().numpy(), out.log_prob.cpu().numpy(), out.value.cpu().numpy()
+        )
+
+    def value(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> np.ndarray:
+        o, demo, mask = self._inputs(obs, cond)
+        return self.policy.value(o, emb, demo, mask, reset, self.h).cpu().numpy()
+
+    def on_new_demos(self, ids: np.ndarray, demos: Sequence[Any]) -> None:
+        pass
+
+    def on_step(self, t_in_episode: np.ndarray) -> None:
+        pass
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"h": self.h.detach().cpu().clone(), "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.h = state["h"].clone().to(self.device)
+        self.generator.set_state(state["generator"])
+
+
+class ReplayRandomController:
+    """DTRA (Sec. 5.1): the sampled demonstration's stored actions, then uniform random ones.
+
+    At step t of an episode the action is the demo's a_t while t < L (its length), else a
+    uniform draw from the action space (numpy generator of its own).
+    """
+
+    learns = False
+    hidden_size = 0
+    sees_condition = False
+    device = torch.device("cpu")
+
+    def __init__(self, action_space: spaces.Space, seed: int) -> None:
+        self.action_space = action_space
+        shape, dtype = action_layout(action_space)
+        self.action_shape, self.action_dtype = shape, dtype
+        self.random = np.random.default_rng(seed)
+        self.num_envs = 0
+        self._demo_actions = np.zeros((0, 64, *shape), dtype=dtype)
+        self._demo_len = np.zeros(0, dtype=np.int64)
+        self._t = np.zeros(0, dtype=np.int64)
+
+    @property
+    def hidden(self) -> torch.Tensor:
+        return torch.zeros(self.num_envs, 0)
+
+    def start(self, num_envs: int) -> None:
+        self.num_envs = n = int(num_envs)
+        self._demo_actions = np.zeros((n, 64, *self.action_shape), dtype=self.action_dtype)
+        self._demo_len = np.zeros(n, dtype=np.int64)
+        self._t = np.zeros(n, dtype=np.int64)
+
+    def on_step(self, t_in_episode: np.ndarray) -> None:
+        self._t = t_in_episode
+
+    def on_new_demos(self, ids: np.ndarray, demos: Sequence[Any]) -> None:
+        longest = max(len(d.actions) for d in demos)
+        if longest > self._demo_actions.shape[1]:
+            grown = np.zeros(
+                (self.num_envs, 2 * longest, *self.action_shape), dtype=self.action_dtype
+            )
+            grown[:, : self._demo_actions.shape[1]] = self._demo_actions
+            self._demo_actions = grown
+        for i, d in zip(ids.tolist(), demos, strict=True):
+            self._demo_actions[i, : len(d.actions)] = d.actions
+            self._demo_len[i] = len(d.actions)
+
+    def _random_actions(self) -> np.ndarray:
+        space = self.action_space
+        if isinstance(space, spaces.Discrete):
+            return space.start + self.random.integers(0, space.n, size=self.num_envs)
+        low, high = space.low, space.high
+        return self.random.uniform(low, high, size=(self.num_envs, *space.shape)).astype(np.float32)
+
+    def act(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> ControlStep:
+        t = self._t
+        random = self._random_actions()
+        rows = np.arange(self.num_envs)
+        stored = self._demo_actions[rows, np.minimum(t, self._demo_actions.shape[1] - 1)]
+        replay = t < self._demo_len
+        if self.action_shape:
+            replay = replay[:, None]
+        return ControlStep(np.where(replay, stored, random).astype(self.action_dtype), None, None)
+
+    def value(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> np.ndarray:
+        raise RuntimeError("ReplayRandomController has no value function")
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "random": self.random.bit_generator.state,
+            "demo_actions": self._demo_actions.copy(),
+            "demo_len": self._demo_len.copy(),
+            "t": np.asarray(self._t).copy(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.random.bit_generator.state = state["random"]
+        self._demo_actions = state["demo_actions"].copy()
+        self._demo_len = state["demo_len"].copy()
+        self._t = state["t"].copy()
+        self.num_envs = int(self._demo_len.size)
+
+
+def action_layout(space: spaces.Space) -> tuple[tuple[int, ...], np.dtype]:
+    """Per-env action shape and dtype of a Discrete or 1-D Box space."""
+    if isinstance(space, spaces.Discrete):
+        return (), np.dtype(np.int64)
+    if isinstance(space, spaces.Box) and len(space.shape) == 1:
+        return tuple(space.shape), np.dtype(np.float32)
+    raise ValueError(f"unsupported action space {space}; need Discrete or a 1-D Box")
+
+
+# ----------------------------------------------------------------------------- demo source
+
+
+class DemoSource:
+    """Demonstrations for every starting episode, tracked by a :class:`DemoFollower`.
+
+    ``start(ids, start_emb, progress)`` samples from the buffer (Alg. 2 / Alg. 4: explore or
+    exploit by the schedule at ``progress``) and hands the demos to the follower;
+    :meth:`condition` is the part the policy sees; :meth:`step` scores the state a step
+    arrived at (Eq. 1) and says which envs' parts changed.
+    """
+
+    def __init__(self, buffer: Any, follower: DemoFollower) -> None:
+        self.buffer = buffer
+        self.follower = follower
+        self.exploit = np.zeros(follower.num_envs, dtype=bool)
+
+    @property
+    def part_len(self) -> int:
+        return self.follower.part_len
+
+    def start(self, ids: np.ndarray, start_emb: np.ndarray, progress: float) -> list[Any]:
+        demos = self.buffer.sample(int(ids.size), progress, start_embeddings=start_emb)
+        self.follower.set_demo(ids, demos)
+        self.exploit[ids] = [bool(d.exploit) for d in demos]
+        return demos
+
+    def condition(self) -> Condition:
+        return Condition(self.follower.part(), self.follower.part_mask)
+
+    def step(self, final_emb: np.ndarray, env_reward: np.ndarray) -> StepResult:
+        return self.follower.step(final_emb, env_reward)
+
+    def finished(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(demo lengths, success ratios, exploit flags) of the episodes ending in ``ids``."""
+        return (
+            self.follower.length[ids].copy(),
+            self.follower.success_ratio[ids].copy(),
+            self.exploit[ids].copy(),
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"follower": self.follower, "exploit": self.exploit.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.follower = state["follower"]
+        self.exploit = state["exploit"].copy()
+
+
+# ----------------------------------------------------------------------------- rewards
+
+
+class StepOutcome(NamedTuple):
+    """What a learning reward may look at for one step of N envs."""
+
+    env_reward: np.ndarray
+    """(N,) float32 environment rewards r_t."""
+    final_emb: np.ndarray
+    """(N, D) embedding of the state the step arrived at (also where an episode ended)."""
+    imitation: StepResult | None
+    """The demo source's scoring of the step (None without one)."""
+
+
+class LearningReward(Protocol):
+    """The reward PPO learns from."""
+
+    def __call__(self, step: StepOutcome) -> np.ndarray: ...
+    def state_dict(self) -> dict[str, Any]: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+class EnvReward:
+    """The environment's reward (PPO, PPO+SIL)."""
+
+    def __call__(self, step: StepOutcome) -> np.ndarray:
+        return step.env_reward
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+class ImitationReward:
+    """Eq. 1's imitation reward, f(r) + r_im on reaching a demo state (DTSIL)."""
+
+    def __call__(self, step: StepOutcome) -> np.ndarray:
+        if step.imitation is None:
+            raise ValueError("ImitationReward needs a demo source (no imitation scoring given)")
+        return step.imitation.reward
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+class CountBonusReward:
+    """PPO+EXP: ``r + coef / sqrt(N(cell))``, N counted per cell after the visit."""
+
+    def __init__(self, spec: EmbeddingSpec, coef: float) -> None:
+        self.spec = spec
+        self.coef = float(coef)
+        self.counter = CellCounter(spec.dim)
+
+    def __call__(self, step: StepOutcome) -> np.ndarray:
+        visits = self.counter.visit(self.spec.cell_keys(step.final_emb))
+        return step.env_reward + self.coef / np.sqrt(visits)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"keys": self.counter._keys.copy(), "counts": self.counter._counts.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.counter._keys = state["keys"].copy()
+        self.counter._counts = state["counts"].copy()
+
+
+class CellCounter:
+    """Exact visit counts N(cell) of cell-key rows, vectorised (the PPO+EXP bonus).
+
+    Keys are (..., D) int64 rows; each row is viewed as one fixed-size byte string, kept in a
+    sorted array next to its count. :meth:`visit` adds a batch of visits and returns every
+    row's count *after* the batch (two envs in one cell in one step both see both visits).
+    """
+
+    def __init__(self, dim: int) -> None:
+        self.dim = int(dim)
+        self._dtype = np.dtype((np.void, 8 * self.dim))
+        self._keys = np.empty(0, dtype=self._dtype)
+        self._counts = np.empty(0, dtype=np.int64)
+
+    def _rows(self, keys: np.ndarray) -> np.ndarray:
+        keys = np.ascontiguousarray(keys, dtype=np.int64)
+        if keys.shape[-1:] != (self.dim,):
+            raise ValueError(
+                f"CellCounter: keys have shape {keys.shape}, expected (..., {self.dim})"
+            )
+        return keys.reshape(-1, self.dim).view(self._dtype).ravel()
+
+    def __len__(self) -> int:
+        return int(self._keys.size)
+
+    def visit(self, keys: np.ndarray) -> np.ndarray:
+        """Count one visit per row of ``keys`` (N, D); returns (N,) counts after the visits."""
+        rows = self._rows(keys)
+        uniq, inverse, counts = np.unique(rows, return_inverse=True, return_counts=True)
+        pos = np.searchsorted(self._keys, uniq)
+        known = pos < self._keys.size
+        known[known] = self._keys[pos[known]] == uniq[known]
+        if not known.all():
+            self._keys = np.insert(self._keys, pos[~known], uniq[~known])
+            self._counts = np.insert(self._counts, pos[~known], 0)
+            pos = np.searchsorted(self._keys, uniq)
+        self._counts[pos] += counts
+        return self._counts[pos][inverse]
+
+    def count(self, keys: np.ndarray) -> np.ndarray:
+        """Current counts of the rows of ``keys`` (0 for unseen), without visiting."""
+        rows = self._rows(keys)
+        pos = np.minimum(np.searchsorted(self._keys, rows), max(self._keys.size - 1, 0))
+        if self._keys.size == 0:
+            return np.zeros(rows.size, dtype=np.int64)
+        return np.where(self._keys[pos] == rows, self._counts[pos], 0)

@@ -1,0 +1,166 @@
+"""The run driver: one training loop around any agent (flat, hierarchical, baselines).
+
+An agent keeps the small :class:`Agent` protocol: ``iterate()`` runs one collect-then-update
+iteration and returns its :class:`~hdtsil.log.Metrics` row, ``save_run(dir)`` writes its
+checkpoint (and buffer) into a run directory, and it exposes its ``config``, ``env_steps``,
+``updates`` and the names of the metric columns it adds (``extra_columns``). :func:`train`
+does everything around that, the same way for every agent:
+
+- the target: ``steps`` more environment steps (default: up to ``config.total_steps``); a
+  target past ``config.total_steps`` raises it first (the exploitation schedule's horizon) and
+  config.json records it;
+- a run directory: ``config.json`` (atomically), ``metrics.csv`` (core columns plus the
+  agent's; on resume the rows after the checkpoint are dropped and the header is checked), a
+  checkpoint every ``checkpoint_every`` steps and when training stops;
+- a progress bar;
+- stop handling: Ctrl-C (SIGINT, main thread) lets the current iteration finish, writes the
+  checkpoint and raises KeyboardInterrupt; a second Ctrl-C aborts at once without saving. Any
+  other exception writes nothing, so the last good checkpoint stays, and propagates.
+
+Checkpoints are taken only at iteration boundaries, so a checkpoint is always a whole
+iteration's state.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import Any, Protocol, runtime_checkable
+
+from hdtsil.config import RunConfig, save_json
+from hdtsil.fileio import atomic_write_text
+from hdtsil.log import Metrics, MetricsLogger, Progress
+
+CONFIG_FILE = "config.json"
+CHECKPOINT_FILE = "checkpoint.pt"
+BUFFER_FILE = "buffer"
+
+
+@runtime_checkable
+class Agent(Protocol):
+    """What :func:`train` needs of an agent (FlatDTSIL and the hierarchical agent keep it)."""
+
+    config: RunConfig
+    env_steps: int
+    updates: int
+
+    @property
+    def extra_columns(self) -> Sequence[str]: ...
+    def iterate(self) -> Metrics: ...
+    def save_run(self, run_dir: str | os.PathLike[str]) -> None: ...
+    def evaluate(self, *args: Any, **kwargs: Any) -> Any: ...
+
+
+class StopRequest:
+    """Turns Ctrl-C (SIGINT) during :func:`train` into a request to stop at the next
+    iteration boundary, so that the checkpoint written then is a whole iteration's state.
+
+    The first SIGINT sets :attr:`requested`; a second one raises KeyboardInterrupt at once (no
+    checkpoint: the last good one is kept). The handler is installed only in the main thread
+    (the only one Python delivers signals to) and the previous one is restored on exit.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._installed = False
+        self._previous: Callable[[int, FrameType | None], object] | int | None = None
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+            self._installed = True
+        return self
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(
+            "interrupt: finishing this iteration, then saving and stopping (Ctrl-C again to "
+            "abort without saving)",
+            file=sys.stderr,
+        )
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if self._installed:
+            previous = self._previous if self._previous is not None else signal.SIG_DFL
+            signal.signal(signal.SIGINT, previous)
+            self._installed = False
+
+
+def train(
+    agent: Agent,
+    steps: int | None = None,
+    run_dir: str | os.PathLike[str] | None = None,
+    progress: bool | None = None,
+    callback: Callable[[Metrics], None] | None = None,
+) -> list[Metrics]:
+    """Train ``agent`` for ``steps`` more environment steps; see the module docstring.
+
+    Whole iterations only: training stops at the first iteration boundary at or past the
+    target. ``progress`` shows a bar (default: the config's ``progress`` when a run directory
+    is given, else off); ``callback`` is called with every iteration's metrics. Returns this
+    call's metrics rows.
+    """
+    cfg = agent.config
+    target = cfg.total_steps if steps is None else agent.env_steps + int(steps)
+    if target > cfg.total_steps:
+        agent.config = cfg = replace(cfg, total_steps=target)
+    out = Path(run_dir) if run_dir is not None else None
+    logger = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / CONFIG_FILE, save_json(cfg))
+        logger = MetricsLogger(
+            out,
+            tensorboard=cfg.tensorboard,
+            resume_steps=agent.env_steps if agent.env_steps > 0 else None,
+            extra_columns=tuple(agent.extra_columns),
+        )
+    show = (cfg.progress and out is not None) if progress is None else progress
+    batch = cfg.agent.batch_size
+    end = agent.env_steps + max(math.ceil((target - agent.env_steps) / batch), 0) * batch
+    bar = Progress(total=end, initial=agent.env_steps, enabled=show)
+    rows: list[Metrics] = []
+    last_ckpt = agent.env_steps
+    stop = StopRequest()
+    try:
+        with stop:
+            while agent.env_steps < target and not stop.requested:
+                m = agent.iterate()
+                rows.append(m)
+                if agent.updates % cfg.log_every == 0:
+                    if logger is not None:
+                        logger.log(m)
+                    bar.update(m)
+                if callback is not None:
+                    callback(m)
+                if out is not None and agent.env_steps - last_ckpt >= cfg.checkpoint_every:
+                    agent.save_run(out)
+                    last_ckpt = agent.env_steps
+            # Only reached at an iteration boundary (target reached or Ctrl-C requested): an
+            # exception skips this, and the last checkpoint on disk is kept.
+            if out is not None and agent.env_steps != last_ckpt:
+                agent.save_run(out)
+    finally:
+        bar.close()
+        if logger is not None:
+            logger.close()
+    if stop.requested:
+        raise KeyboardInterrupt(f"training stopped by Ctrl-C at {agent.env_steps} steps")
+    return rows
+
+
+__all__ = ["BUFFER_FILE", "CHECKPOINT_FILE", "CONFIG_FILE", "Agent", "StopRequest", "train"]
