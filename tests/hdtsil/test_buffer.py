@@ -15,6 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import hdtsil.buffer as buffer_mod
+import hdtsil.buffer.index as index_mod
+import hdtsil.buffer.store as store_mod
 from hdtsil.buffer import (
     FORMAT_VERSION,
     BufferConfig,
@@ -196,12 +198,12 @@ def test_grafts_match_reference(stream, include_start, obs_max_visits, compact_b
 def test_update_with_hash_collisions_matches_reference(stream, cfg):
     """Every row hashing alike forces the exact regrouping path: results unchanged."""
     eps, splits = stream
-    original = buffer_mod._row_hash
-    buffer_mod._row_hash = lambda keys: np.zeros(len(keys), dtype=np.uint64)
+    original = index_mod._row_hash
+    index_mod._row_hash = lambda keys: np.zeros(len(keys), dtype=np.uint64)
     try:
         buf, ref = run_both(eps, splits, cfg)
     finally:
-        buffer_mod._row_hash = original
+        index_mod._row_hash = original
     assert_same_as_reference(buf, ref)
 
 
@@ -215,9 +217,9 @@ def test_update_with_hash_collisions_matches_reference(stream, cfg):
 def test_key_index_matches_a_dict(batches, degenerate):
     """The vectorised hash table finds exactly what a dict of key tuples finds, including
     when every hash collides (all keys then live in the exact overflow dict)."""
-    original = buffer_mod._row_hash
+    original = index_mod._row_hash
     if degenerate:
-        buffer_mod._row_hash = lambda keys: np.full(len(keys), 7, dtype=np.uint64)
+        index_mod._row_hash = lambda keys: np.full(len(keys), 7, dtype=np.uint64)
     try:
         index = buffer_mod._KeyIndex()
         keys = np.zeros((0, 2), dtype=np.int64)
@@ -236,7 +238,7 @@ def test_key_index_matches_a_dict(batches, degenerate):
             want.get(tuple(r), -1) for r in probe.tolist()
         ]
     finally:
-        buffer_mod._row_hash = original
+        index_mod._row_hash = original
 
 
 def test_key_index_grows():
@@ -254,7 +256,7 @@ def test_key_index_grows():
 
 def test_automatic_compaction_keeps_results(monkeypatch):
     """With a tiny compaction threshold the store is compacted during updates, unchanged."""
-    monkeypatch.setattr(buffer_mod, "_MIN_CHECK", 8)
+    monkeypatch.setattr(store_mod, "_MIN_CHECK", 8)
     rng = np.random.default_rng(3)
     cfg = BufferConfig(random_initial=True, obs_max_visits=2)
     buf = TrajectoryBuffer(SPEC3, cfg)
@@ -661,7 +663,7 @@ def test_memory_grows_with_stored_steps_not_their_squares():
 
 
 def test_automatic_compaction_bounds_the_store(monkeypatch):
-    monkeypatch.setattr(buffer_mod, "_MIN_CHECK", 64)
+    monkeypatch.setattr(store_mod, "_MIN_CHECK", 64)
     buf = TrajectoryBuffer(SPEC2, BufferConfig())
     cells = [(i % 10, i // 10) for i in range(50)]
     for k in range(200):

@@ -1,0 +1,206 @@
+"""TrajectoryBuffer: the tables, reading entries back, statistics; the jobs come from mixins.
+
+Alg. 3 / Alg. 5 updates are in :mod:`hdtsil.buffer.update`, the episode store and compaction in
+:mod:`hdtsil.buffer.store`, sampling in :mod:`hdtsil.buffer.sampling`, the file format in
+:mod:`hdtsil.buffer.fileformat`; the layout of every parallel array in
+:mod:`hdtsil.buffer.table`.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from hdtsil.buffer.fileformat import _FileMixin
+from hdtsil.buffer.index import _KeyIndex
+from hdtsil.buffer.sampling import _SamplingMixin, _SamplingTables
+from hdtsil.buffer.store import _StoreMixin
+from hdtsil.buffer.table import (
+    Table,
+    entry_table,
+    episode_table,
+    obs_table,
+    row_table,
+    start_table,
+)
+from hdtsil.buffer.types import BufferConfig, BufferEntry, BufferStats, Demo
+from hdtsil.buffer.update import _UpdateMixin
+from hdtsil.embedding import EmbeddingSpec
+
+# Attributes of buffers pickled before the tables existed (one _Grow per array): table, column.
+_OLD_PICKLE_COLUMNS = {
+    "_e_key": ("_entries", "key"), "_e_start": ("_entries", "start"),
+    "_e_ep": ("_entries", "ep"), "_e_step": ("_entries", "step"),
+    "_e_count": ("_entries", "count"), "_e_ret": ("_entries", "ret"),
+    "_e_obs": ("_entries", "obs"), "_start_keys": ("_start_keys", "key"),
+    "_ep_off": ("_episodes", "off"), "_ep_len": ("_episodes", "len"),
+    "_ep_obs_off": ("_episodes", "obs_off"), "_ep_obs_len": ("_episodes", "obs_len"),
+    "_emb": ("_rows", "emb"), "_act": ("_rows", "act"), "_rew": ("_rows", "rew"),
+    "_obs": ("_obs", "obs"),
+}  # fmt: skip
+
+
+class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
+    """DTSIL's trajectory buffer (Alg. 2-5); the rules: :mod:`hdtsil.buffer`'s docstring."""
+
+    def __init__(
+        self, spec: EmbeddingSpec, config: BufferConfig | None = None, seed: int = 0
+    ) -> None:
+        if not isinstance(spec, EmbeddingSpec):
+            raise TypeError(f"spec must be an EmbeddingSpec, got {type(spec).__name__}")
+        self.spec = spec
+        self.config = BufferConfig() if config is None else config
+        self._rng = np.random.default_rng(seed)
+        self._init_storage()
+
+    # -- storage layout ------------------------------------------------------------------------
+
+    def _init_storage(self) -> None:
+        d = self.spec.dim
+        w = 2 * d if self.config.random_initial else d
+        # entry table
+        self._index = _KeyIndex()
+        self._entries = entry_table(w)
+        # start cells (one start, id 0, outside random-initial mode)
+        self._starts: dict[bytes, int] = {}
+        self._start_keys = start_table(d)
+        self._by_end: dict[bytes, list[int]] = {}  # end cell -> entries (random-initial only)
+        # episode store: per-episode offsets, per-state rows (actions: dtype and shape fixed by
+        # the first episode), observations
+        self._episodes = episode_table()
+        self._rows = row_table(d)
+        self._obs = obs_table()
+        self._reset_checks()
+        self._tables: _SamplingTables | None = None
+
+    def _storage(self) -> tuple[Table, ...]:
+        """Every table of parallel arrays, in file order."""
+        return (self._entries, self._start_keys, self._episodes, self._rows, self._obs)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickle; a buffer pickled by the single-module version is moved into tables."""
+        if "_e_key" in state:
+            state = dict(state)
+            spec, config = state["spec"], state["config"]
+            d = spec.dim
+            w = 2 * d if config.random_initial else d
+            tables = {
+                "_entries": entry_table(w),
+                "_start_keys": start_table(d),
+                "_episodes": episode_table(),
+                "_rows": row_table(d),
+                "_obs": obs_table(),
+            }
+            for old, (table, col) in _OLD_PICKLE_COLUMNS.items():
+                tables[table].grows[col] = state.pop(old)
+            state.update(tables)
+            state["_tables"] = None  # rebuilt on the next draw, identical
+        self.__dict__.update(state)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes the buffer holds: allocated arrays plus an estimate of its Python dicts."""
+        total = sum(t.nbytes for t in self._storage())
+        total += self._index.nbytes
+        total += sys.getsizeof(self._starts) + len(self._starts) * (sys.getsizeof(b"") + 8 * 4)
+        if self._by_end:
+            total += sys.getsizeof(self._by_end) + sum(
+                sys.getsizeof(v) + 64 for v in self._by_end.values()
+            )
+        return int(total)
+
+    # -- reading -------------------------------------------------------------------------------
+
+    def _demo(self, i: int, exploit: bool) -> Demo:
+        e, rows = self._entries, self._rows
+        ep, ln = int(e["ep"][i]), int(e["step"][i])
+        off = int(self._episodes["off"][ep])
+        assert rows.has("act")
+        obs = None
+        if e["obs"][i]:
+            assert self._obs.has("obs")
+            ooff = int(self._episodes["obs_off"][ep])
+            obs = self._obs["obs"][ooff : ooff + ln + 1].copy()
+        return Demo(
+            embeddings=rows["emb"][off : off + ln + 1].copy(),
+            actions=rows["act"][off : off + ln].copy(),
+            rewards=rows["rew"][off : off + ln].copy(),
+            obs=obs,
+            exploit=exploit,
+            total_reward=self._reward(int(e["ret"][i])),
+            visits=int(e["count"][i]),
+        )
+
+    def _reward(self, units: int) -> float:
+        """A total in reward_resolution units as a float (exact decimals for 1e-6)."""
+        inv = 1.0 / self.config.reward_resolution
+        if abs(inv - round(inv)) < 1e-6:
+            return units / round(inv)
+        return units * self.config.reward_resolution
+
+    def zero_demo(self) -> Demo:
+        """The all-zero demonstration of B.2: L = 0, one zero state."""
+        act = self._rows.grow("act")
+        tail = () if act is None else act.data.shape[1:]
+        dtype = np.int64 if act is None else act.data.dtype
+        return Demo(
+            embeddings=np.zeros((1, self.spec.dim), dtype=np.float32),
+            actions=np.zeros((0, *tail), dtype=dtype),
+            rewards=np.zeros(0, dtype=np.float32),
+            obs=None,
+            exploit=False,
+            is_zero=True,
+        )
+
+    def entries(self) -> Iterator[BufferEntry]:
+        """Every entry in creation order, with its trajectory (for tests, logs and export)."""
+        d = self.spec.dim
+        for i in range(len(self)):
+            key = tuple(int(v) for v in self._entries["key"][i])
+            count = int(self._entries["count"][i])
+            if self.config.random_initial:
+                yield BufferEntry(key[d:], key[:d], count, self._demo(i, False))
+            else:
+                yield BufferEntry(key, None, count, self._demo(i, False))
+
+    def lookup(self, end: np.ndarray, start: np.ndarray | None = None) -> BufferEntry | None:
+        """The entry of the cell of embedding ``end`` (and of ``start`` in random-initial mode)."""
+        k = self.spec.cell_keys(np.asarray(end).reshape(1, -1))
+        if self.config.random_initial:
+            if start is None:
+                raise ValueError("lookup in random-initial mode needs the start embedding")
+            k = np.concatenate([self.spec.cell_keys(np.asarray(start).reshape(1, -1)), k], 1)
+        i = int(self._index.find(k, self._entries["key"])[0][0])
+        if i < 0:
+            return None
+        d = self.spec.dim
+        key = tuple(int(v) for v in self._entries["key"][i])
+        return BufferEntry(
+            key[d:] if self.config.random_initial else key,
+            key[:d] if self.config.random_initial else None,
+            int(self._entries["count"][i]),
+            self._demo(i, False),
+        )
+
+    # -- statistics ----------------------------------------------------------------------------
+
+    def stats(self) -> BufferStats:
+        """Statistics for the logs."""
+        n = len(self)
+        return BufferStats(
+            num_cells=n,
+            num_starts=len(self._starts) if n else 0,
+            best_total_reward=self._reward(int(self._entries["ret"].max())) if n else math.nan,
+            mean_visit_count=float(self._entries["count"].mean()) if n else math.nan,
+            nbytes=self.nbytes,
+            num_stored_steps=len(self._rows),
+            num_obs_steps=len(self._obs),
+            num_episodes=len(self._episodes),
+        )

@@ -1,0 +1,101 @@
+"""The append-only episode store and its compaction (methods of TrajectoryBuffer).
+
+Finished episodes go into flat tables (:func:`~hdtsil.buffer.table.row_table`: embeddings,
+actions, rewards per stored state; :func:`~hdtsil.buffer.table.obs_table`: observations;
+:func:`~hdtsil.buffer.table.episode_table`: offset and length of every stored episode in
+both). An entry points at (episode, step): its trajectory is the prefix ``e_0 .. e_step`` of
+that episode. Only the prefix some entry needs is written. When the store has doubled since
+the last check, the rows entries still point into are counted; if that is less than half the
+store, it is compacted (live prefixes copied, episodes renumbered), so stored rows stay within
+a small constant of the live steps, amortised O(1) per step.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from hdtsil.buffer.table import _ranges
+
+if TYPE_CHECKING:
+    from hdtsil.buffer.table import Table
+
+_MIN_CHECK = 1 << 15  # stored rows below which compaction is never considered
+
+
+class _StoreMixin:
+    """Appending to the episode store and compacting it."""
+
+    _entries: Table
+    _episodes: Table
+    _rows: Table
+    _obs: Table
+    _check_rows: int
+    _check_obs_rows: int
+
+    def _reset_checks(self) -> None:
+        """Store sizes above which the next compaction check happens."""
+        self._check_rows = _MIN_CHECK
+        self._check_obs_rows = _MIN_CHECK
+
+    def _append_episodes(
+        self,
+        emb: np.ndarray,
+        act: np.ndarray,
+        rew: np.ndarray,
+        lengths: np.ndarray,
+        obs: np.ndarray | None,
+        obs_lengths: np.ndarray,
+    ) -> None:
+        offs = len(self._rows) + np.cumsum(lengths) - lengths
+        assert self._rows.has("act")
+        self._rows.extend(emb=emb, act=act, rew=rew)
+        if obs is not None and len(obs):
+            assert self._obs.has("obs")
+            obs_offs = len(self._obs) + np.cumsum(obs_lengths) - obs_lengths
+            self._obs.extend(obs=obs)
+        else:
+            obs_offs = np.zeros(len(lengths), dtype=np.int64)
+        self._episodes.extend(off=offs, len=lengths, obs_off=obs_offs, obs_len=obs_lengths)
+
+    # -- compaction ----------------------------------------------------------------------------
+
+    def _maybe_compact(self) -> None:
+        obs_rows = len(self._obs)
+        if len(self._rows) > self._check_rows or obs_rows > self._check_obs_rows:
+            need, need_obs = self._needed()
+            if len(self._rows) > 2 * need.sum() or obs_rows > 2 * need_obs.sum():
+                self._compact(need, need_obs)
+            self._check_rows = max(2 * len(self._rows), _MIN_CHECK)
+            self._check_obs_rows = max(2 * len(self._obs), _MIN_CHECK)
+
+    def _needed(self) -> tuple[np.ndarray, np.ndarray]:
+        """States (and observations) of each stored episode that some entry points into."""
+        n_eps = len(self._episodes)
+        e = self._entries
+        need = np.zeros(n_eps, dtype=np.int64)
+        np.maximum.at(need, e["ep"], e["step"] + 1)
+        need_obs = np.zeros(n_eps, dtype=np.int64)
+        held = e["obs"]
+        np.maximum.at(need_obs, e["ep"][held], e["step"][held] + 1)
+        return need, need_obs
+
+    def compact(self) -> None:
+        """Free stored episodes (and their parts) no entry points into; renumbers episodes."""
+        self._compact(*self._needed())
+
+    def _compact(self, need: np.ndarray, need_obs: np.ndarray) -> None:
+        if not self._rows.has("act"):  # nothing stored yet
+            return
+        live = np.flatnonzero(need)
+        remap = np.full(len(need), -1, dtype=np.int64)
+        remap[live] = np.arange(len(live))
+        ep = self._episodes
+        lens = need[live]
+        olens = need_obs[live]
+        self._rows.take(_ranges(ep["off"][live], lens))
+        self._obs.take(_ranges(ep["obs_off"][live], olens))
+        ep.assign(off=np.cumsum(lens) - lens, len=lens, obs_off=np.cumsum(olens) - olens,
+                  obs_len=olens)  # fmt: skip
+        self._entries["ep"][:] = remap[self._entries["ep"]]

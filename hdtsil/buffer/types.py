@@ -1,0 +1,178 @@
+"""Public records of the trajectory buffer: episodes in, demos out, entries, stats, settings."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from hdtsil.schedules import (
+    ExploitSchedule,
+    LinearSchedule,
+    schedule_from_dict,
+    schedule_to_dict,
+)
+
+
+class BufferFormatError(ValueError):
+    """A buffer file or state that cannot be loaded; the message names the file and problem."""
+
+
+@dataclass(frozen=True, eq=False)
+class Episode:
+    """A finished episode: states e_0 .. e_T, actions and rewards 0 .. T-1, optional obs."""
+
+    embeddings: np.ndarray
+    """(T+1, D) high-level state embeddings e_0 .. e_T."""
+    actions: np.ndarray
+    """(T, ...) actions a_0 .. a_{T-1} (integers, or vectors for continuous control)."""
+    rewards: np.ndarray
+    """(T,) environment rewards r_0 .. r_{T-1}, r_t received on the step from e_t."""
+    obs: np.ndarray | None = None
+    """(T+1, ...) observations aligned with the embeddings, or None."""
+
+    def __post_init__(self) -> None:
+        emb = np.asarray(self.embeddings)
+        act = np.asarray(self.actions)
+        rew = np.asarray(self.rewards)
+        if emb.ndim != 2 or emb.shape[0] < 1:
+            raise ValueError(f"Episode.embeddings must be (T+1, D) with T >= 0, got {emb.shape}")
+        t = emb.shape[0] - 1
+        if rew.shape != (t,):
+            raise ValueError(f"Episode.rewards has shape {rew.shape}, expected ({t},)")
+        if act.ndim == 0 or act.shape[0] != t:
+            raise ValueError(f"Episode.actions has shape {act.shape}, expected ({t}, ...)")
+        object.__setattr__(self, "embeddings", emb)
+        object.__setattr__(self, "actions", act)
+        object.__setattr__(self, "rewards", rew)
+        if self.obs is not None:
+            obs = np.asarray(self.obs)
+            if obs.ndim == 0 or obs.shape[0] != t + 1:
+                raise ValueError(f"Episode.obs has shape {obs.shape}, expected ({t + 1}, ...)")
+            object.__setattr__(self, "obs", obs)
+
+    @property
+    def length(self) -> int:
+        """Number of steps T."""
+        return self.embeddings.shape[0] - 1
+
+
+@dataclass(frozen=True, eq=False)
+class Demo:
+    """A demonstration handed to the DemoFollower: a stored trajectory, or the all-zero one."""
+
+    embeddings: np.ndarray
+    """(L+1, D) float32 states of the trajectory."""
+    actions: np.ndarray
+    """(L, ...) actions along it."""
+    rewards: np.ndarray
+    """(L,) float32 environment rewards along it."""
+    obs: np.ndarray | None
+    """(L+1, ...) observations, or None where not kept (B.3) or never given."""
+    exploit: bool
+    """Drawn as exploitation (top-K) rather than exploration; False for the all-zero demo."""
+    is_zero: bool = False
+    """The all-zero demonstration of B.2 (empty buffer, or no entry for this start)."""
+    total_reward: float = 0.0
+    """Total environment reward of the trajectory (in units of reward_resolution, exact)."""
+    visits: int = 0
+    """Visit count n of the entry it came from (0 for the all-zero demo)."""
+
+    @property
+    def length(self) -> int:
+        """Number of steps L."""
+        return self.embeddings.shape[0] - 1
+
+
+class BufferEntry(NamedTuple):
+    """One cell of the buffer as :meth:`TrajectoryBuffer.entries` reports it."""
+
+    key: tuple[int, ...]
+    """Cell key of the end state (:meth:`EmbeddingSpec.cell_keys` row)."""
+    start_key: tuple[int, ...] | None
+    """Cell key of the start state in random-initial mode, else None."""
+    visits: int
+    """Visit count n."""
+    demo: Demo
+    """The stored trajectory (``exploit`` False)."""
+
+
+@dataclass(frozen=True)
+class BufferStats:
+    """Numbers for the logs."""
+
+    num_cells: int
+    """Number of entries (cells, or (start, end) cell pairs in random-initial mode)."""
+    num_starts: int
+    """Number of distinct start cells seen (1 outside random-initial mode once non-empty)."""
+    best_total_reward: float
+    """Highest total reward of a stored trajectory (NaN when empty)."""
+    mean_visit_count: float
+    """Mean visit count n over entries (NaN when empty)."""
+    nbytes: int
+    """Memory the buffer holds: allocated arrays plus an estimate of its index dicts."""
+    num_stored_steps: int
+    """States held in the episode store (live and not yet compacted)."""
+    num_obs_steps: int
+    """Observations held in the episode store."""
+    num_episodes: int
+    """Episodes (or their kept prefixes) in the store."""
+
+
+@dataclass(frozen=True)
+class BufferConfig:
+    """Settings of a TrajectoryBuffer (Table 1, Appendix B.2-B.3 of the paper)."""
+
+    top_k: int = 1
+    """K: exploitation draws uniformly among the K best trajectories (official Apple-Gold: 1)."""
+    schedule: ExploitSchedule = LinearSchedule()
+    """Exploitation probability p(progress); LinearSchedule(0.875) is the official release's."""
+    random_initial: bool = False
+    """Key entries by (start cell, end cell) and graft rewarding episodes (Alg. 4, 5)."""
+    include_start: bool = True
+    """Offer the prefix of length 0 (e_0 alone) too; the official release starts at t = 1."""
+    store_obs: bool = True
+    """Keep observations of episodes that carry them (needed for SL with an obs encoder)."""
+    obs_max_visits: int | None = None
+    """Keep an entry's observations only while its visit count is below this (B.3); None: always."""
+    reward_resolution: float = 1e-6
+    """Totals are compared exactly as integer multiples of this (rewards rounded to it)."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.top_k, bool) or not isinstance(self.top_k, int) or self.top_k < 1:
+            raise ValueError(f"BufferConfig.top_k must be an int >= 1, got {self.top_k!r}")
+        if not callable(self.schedule):
+            raise ValueError(f"BufferConfig.schedule must be callable, got {self.schedule!r}")
+        if self.obs_max_visits is not None and (
+            isinstance(self.obs_max_visits, bool)
+            or not isinstance(self.obs_max_visits, int)
+            or self.obs_max_visits < 1
+        ):
+            raise ValueError(
+                f"BufferConfig.obs_max_visits must be None or an int >= 1, "
+                f"got {self.obs_max_visits!r}"
+            )
+        if not (math.isfinite(self.reward_resolution) and self.reward_resolution > 0):
+            raise ValueError(
+                f"BufferConfig.reward_resolution must be positive, got {self.reward_resolution}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (schedule through :func:`schedule_to_dict`)."""
+        out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["schedule"] = schedule_to_dict(self.schedule)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> BufferConfig:
+        """Inverse of :meth:`to_dict`; ValueError naming an unknown or bad field."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"BufferConfig has no fields {sorted(unknown)}")
+        kw = dict(data)
+        if "schedule" in kw:
+            kw["schedule"] = schedule_from_dict(kw["schedule"])
+        return cls(**kw)
