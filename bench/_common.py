@@ -111,14 +111,17 @@ def write_record(
     benchmark: str,
     results: list[dict[str, Any]],
     load_before: tuple[float, ...],
+    **fields: Any,
 ) -> None:
     """Write a benchmark's ``results`` with its name, command line, machine (with the load
-    averages from before it ran) and time, as :func:`write_json`; say where."""
+    averages from before it ran), time and any further ``fields`` (e.g. a ``note``), as
+    :func:`write_json`; say where."""
     record = {
         "benchmark": benchmark,
         "command": command_line(),
         "machine": machine_info(load_average_before=[round(x, 2) for x in load_before]),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        **fields,
         "results": results,
     }
     write_json(path, record)

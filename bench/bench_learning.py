@@ -246,7 +246,16 @@ def bench_gru(args: argparse.Namespace) -> None:
             fns[b] = lambda pol=pol, opt=opt, batch=batch: ppo_update(pol, opt, batch, cfg, rng)
         report(f"ppo_update_{tag}", interleaved(fns, max(3, args.trials // 4)))
 
-    write_record(args.out or GRU_RESULTS, "gru_backends", results, load_before)
+    note = (
+        f"{os.cpu_count()} CPU cores shared with other processes (see the load averages); "
+        "torch.set_num_threads(1); variants interleaved round by round; times are forward + "
+        "backward of the GRU alone (gru_*) or one whole PPO update (ppo_update_*)"
+    )
+    sizes = {"num_envs": N, "num_steps": T, "minibatch_envs": N // 4, "embed_units": 64,
+             "hidden_size": 128, "m": M, "episode": EPISODE}  # fmt: skip
+    write_record(
+        args.out or GRU_RESULTS, "gru_backends", results, load_before, note=note, sizes=sizes
+    )
 
 
 def main() -> None:
