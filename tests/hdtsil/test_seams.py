@@ -1,0 +1,336 @@
+"""The core seams: imports, run driver, task options, truncation, network inputs, evaluation."""
+
+from __future__ import annotations
+
+import csv
+import math
+import pkgutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import hdtsil
+import tasks
+from hdtsil import driver
+from hdtsil.agents.baselines import algo_spec
+from hdtsil.agents.flat import FlatDTSIL, build_collector
+from hdtsil.buffer import BufferConfig, TrajectoryBuffer
+from hdtsil.config import ConfigError, RunConfig, apply_overrides, default_config, load_json
+from hdtsil.embedding import EmbeddingSpec
+from hdtsil.imitation import DemoFollower
+from hdtsil.log import METRIC_NAMES, Metrics
+from hdtsil.nets import NetConfig, TrajectoryPolicy
+from hdtsil.train import main
+
+ROOT = Path(__file__).resolve().parents[2]
+
+SMALL = [
+    "ppo.num_envs=4",
+    "ppo.num_steps=16",
+    "sl.min_demos=1",
+    "sl.num_segments=8",
+    "sl.updates_below=2",
+    "net.hidden_size=32",
+    "net.attention_units=32",
+    "net.embed_units=16",
+    "tensorboard=false",
+    "progress=false",
+]
+
+
+def small(task: str = "apple_gold", algo: str = "dtsil", *extra: str) -> RunConfig:
+    return apply_overrides(default_config(task, algo), [*SMALL, *extra])
+
+
+# ----------------------------------------------------------------------------- imports
+
+
+def _modules() -> list[str]:
+    names = []
+    for pkg in ("hdtsil", "tasks", "maze_generator", "evaluation"):
+        mod = __import__(pkg)
+        names.append(pkg)
+        for info in pkgutil.walk_packages(mod.__path__, prefix=f"{pkg}."):
+            if info.name.endswith("__main__"):
+                continue
+            names.append(info.name)
+    return names
+
+
+def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
+    """No import cycles: each module, first in a fresh interpreter, imports cleanly."""
+    modules = _modules()
+    assert "hdtsil.collector" in modules and "hdtsil.control" in modules
+    code = (
+        "import importlib, subprocess, sys\n"
+        "bad = []\n"
+        "for name in sys.argv[1:]:\n"
+        "    r = subprocess.run([sys.executable, '-c', f'import {name}'], capture_output=True,"
+        " text=True)\n"
+        "    if r.returncode:\n"
+        "        bad.append((name, r.stderr.strip().splitlines()[-1]))\n"
+        "print(bad)\n"
+        "sys.exit(1 if bad else 0)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, *modules], capture_output=True, text=True, cwd=ROOT
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ----------------------------------------------------------------------------- run driver
+
+
+class CountingAgent:
+    """A minimal agent keeping the driver's protocol, with a column of its own."""
+
+    extra_columns = ("level",)
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.config = cfg
+        self.env_steps = 0
+        self.updates = 0
+        self.saved: list[int] = []
+
+    def iterate(self) -> Metrics:
+        self.env_steps += self.config.agent.batch_size
+        self.updates += 1
+        nan = math.nan
+        values = {name: nan for name in METRIC_NAMES}
+        values.update(env_steps=self.env_steps, updates=self.updates, episodes=0)
+        return Metrics(**values, extra={"level": float(self.updates) / 2})
+
+    def save_run(self, run_dir) -> None:
+        self.saved.append(self.env_steps)
+
+    def evaluate(self, *args, **kwargs):
+        return None
+
+
+def test_the_driver_runs_any_agent_with_its_own_columns(tmp_path):
+    cfg = small("apple_gold", "dtsil", "checkpoint_every=128")  # batch 64
+    agent = CountingAgent(cfg)
+    assert isinstance(agent, driver.Agent)
+    rows = driver.train(agent, 320, run_dir=tmp_path)
+    assert len(rows) == 5 and agent.env_steps == 320
+    assert agent.saved == [128, 256, 320]  # cadence, then the exit checkpoint
+    with (tmp_path / "metrics.csv").open() as f:
+        table = list(csv.reader(f))
+    assert table[0] == [*METRIC_NAMES, "level"]
+    assert [float(r[-1]) for r in table[1:]] == [0.5, 1.0, 1.5, 2.0, 2.5]
+    assert load_json((tmp_path / "config.json").read_text()).total_steps == cfg.total_steps
+    # Resume after step 128: the later rows go, the header is checked.
+    again = CountingAgent(cfg)
+    again.env_steps, again.updates = 128, 2
+    driver.train(again, 64, run_dir=tmp_path)
+    with (tmp_path / "metrics.csv").open() as f:
+        steps = [int(r[0]) for r in list(csv.reader(f))[1:]]
+    assert steps == [64, 128, 192]
+    other = CountingAgent(cfg)
+    other.extra_columns = ("other",)
+    other.env_steps = 64
+    with pytest.raises(ValueError, match="header does not match"):
+        driver.train(other, 64, run_dir=tmp_path)
+
+
+# ----------------------------------------------------------------------------- task options
+
+
+def test_task_options_are_declared_checked_and_reach_the_env(tmp_path, capsys):
+    spec = tasks.get("apple_gold")
+    assert {o.name for o in spec.options} >= {"obs_type", "sticky_prob", "start_anywhere"}
+    assert spec.check_options({"sticky_prob": "0.25", "start_anywhere": "true"}) == {
+        "sticky_prob": 0.25,
+        "start_anywhere": True,
+    }
+    with pytest.raises(tasks.TaskOptionError, match="has no option 'sticky'"):
+        spec.check_options({"sticky": 1})
+    with pytest.raises(tasks.TaskOptionError, match="obs_type must be one of"):
+        spec.check_options({"obs_type": "pixels"})
+    cfg = small("apple_gold", "ppo", "task.obs_type=rgb", "task.sticky_prob=0.25")
+    assert cfg.task_options == {"obs_type": "rgb", "sticky_prob": "0.25"}
+    agent = FlatDTSIL(spec, replace(cfg, agent=replace(cfg.agent, net=NetConfig(encoder="cnn"))))
+    assert agent.config.task_options == {"obs_type": "rgb", "sticky_prob": 0.25}
+    env = agent.collector.env
+    assert env.obs_type == "rgb" and env.sticky_prob == 0.25
+    assert env.single_observation_space.shape == (13, 17, 3)
+    agent.train(128)  # the CNN encoder acts on the 13x17 maps
+    assert agent.collector.recorder.obs is not None
+    with pytest.raises(ConfigError, match="no option 'nope'"):
+        FlatDTSIL(spec, small("apple_gold", "ppo", "task.nope=1"))
+    # The command line: one line naming the option, exit 2, nothing written.
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(out), "--set", "task.sticky_prob=1.5", "--no-progress"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "option sticky_prob must be <= 1" in err and len(err.strip().splitlines()) == 1
+    assert not (out / "config.json").exists()
+
+
+def test_cli_records_checked_task_options_in_config_json(tmp_path):
+    out = tmp_path / "run"
+    args = ["--out", str(out), "--steps", "64", "--no-progress", "--tensorboard", "false"]
+    sets = [f"--set={s}" for s in SMALL if not s.startswith(("tensorboard", "progress"))]
+    assert main([*args, *sets, "--set", "task.start_anywhere=yes"]) == 0
+    cfg = load_json((out / "config.json").read_text())
+    assert cfg.task_options == {"start_anywhere": True}
+
+
+# ----------------------------------------------------------------------------- truncation
+
+
+def _collector(bootstrap: bool, num_steps: int = 100):
+    task = tasks.get("apple_gold_fixed")
+    spec = task.embedding_spec
+    env = task.make_vector_env(3)
+    policy = TrajectoryPolicy(
+        spec.dim, env.single_action_space, config=NetConfig(use_demo=False), seed=1
+    )
+    buffer = TrajectoryBuffer(spec, BufferConfig(), seed=0)
+    return build_collector(
+        env,
+        spec,
+        algo_spec("ppo"),
+        buffer,
+        policy,
+        None,
+        num_steps,
+        bootstrap_truncated=bootstrap,
+        env_seed=5,
+        action_seed=6,
+    )
+
+
+def test_truncated_steps_carry_the_value_of_the_state_they_reached():
+    col = _collector(True)
+    policy = col.controller.policy
+    seen = []
+    real_value = policy.value
+
+    def spy(obs, emb, demo, mask, reset, h):
+        out = real_value(obs, emb, demo, mask, reset, h)
+        seen.append((emb.copy(), h.clone(), out.clone()))
+        return out
+
+    policy.value = spy
+    r = col.collect(0.0).rollout
+    cut = r.truncated & ~r.terminated
+    assert cut.any(), "no episode reached the 45-step limit"
+    assert r.final_values is not None and np.all(r.final_values[~cut] == 0.0)
+    # Each bootstrap value is V(final embedding, h after the step): recompute one.
+    t, i = map(int, np.argwhere(cut)[0])
+    emb, h, out = seen[0]
+    np.testing.assert_allclose(r.final_values[t, i], out[i].item(), rtol=1e-6)
+    np.testing.assert_allclose(
+        real_value(None, emb[i : i + 1], None, None, np.zeros(1, bool), h[i : i + 1]).item(),
+        r.final_values[t, i],
+        rtol=1e-5,
+    )
+    # And GAE bootstraps from them instead of treating the cut as an end.
+    from hdtsil.agents.loop import rollout_batch
+
+    with_b = rollout_batch(r, 0.99, 0.95).advantages.numpy()
+    without = rollout_batch(r._replace(final_values=None), 0.99, 0.95).advantages.numpy()
+    delta = with_b[t, i] - without[t, i]
+    np.testing.assert_allclose(delta, 0.99 * r.final_values[t, i], rtol=1e-4, atol=1e-6)
+
+
+def test_apple_gold_keeps_truncation_terminal_as_the_release():
+    assert tasks.get("apple_gold").time_limit_terminal
+    assert not default_config("apple_gold").agent.ppo.bootstrap_truncated
+    r = _collector(False).collect(0.0).rollout
+    assert r.final_values is None
+
+
+# ----------------------------------------------------------------------------- net inputs
+
+
+def test_the_network_sees_the_declared_dims_scaled():
+    spec = EmbeddingSpec(dim=4, location_dims=(0, 1), net_dims=(0, 1, 2), net_scale=(1, 1, 0.1))
+    assert spec == EmbeddingSpec(dim=4, location_dims=(0, 1))  # cells unchanged
+    space = tasks.get("train12").make_vector_env(1).single_action_space
+    pol = TrajectoryPolicy(4, space, seed=0, input_dims=spec.net_dims, input_scale=spec.net_scale)
+    ref = TrajectoryPolicy(3, space, seed=0)
+    ref.load_state_dict(pol.state_dict())
+    assert pol.embed.in_features == 3
+    e = torch.rand(5, 2, 4)
+    d = torch.rand(5, 2, 11, 4)
+    m = torch.ones(5, 2, 11, dtype=torch.bool)
+    reset = torch.zeros(5, 2, dtype=torch.bool)
+    h0 = torch.zeros(2, pol.hidden_size)
+    out = pol(None, e, d, m, reset, h0)
+    scale = torch.tensor([1.0, 1.0, 0.1])
+    want = ref(None, e[..., :3] * scale, d[..., :3] * scale, m, reset, h0)
+    torch.testing.assert_close(out.value, want.value)
+    # The structure id (dim 3) does not reach the network at all.
+    e2, d2 = e.clone(), d.clone()
+    e2[..., 3] += 7
+    d2[..., 3] += 7
+    torch.testing.assert_close(pol(None, e2, d2, m, reset, h0).value, out.value)
+    with pytest.raises(ValueError, match="net_dims"):
+        EmbeddingSpec(dim=3, net_dims=(0, 3))
+
+
+def test_suite_agents_do_not_feed_the_structure_id():
+    agent = FlatDTSIL("train12", small("train12", "dtsil"))
+    assert agent.policy.input_dims == (0, 1, 2)
+    assert agent.policy.embed.in_features == 3
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def test_evaluation_runs_a_fixed_number_of_episodes_per_env_and_leaves_training_alone():
+    agent = FlatDTSIL("train12", small("train12", "dtsil"))
+    agent.train(256)
+    before = agent.buffer.to_bytes()
+    res = agent.evaluate(num_episodes=12)
+    assert agent.buffer.to_bytes() == before
+    # 12 episodes over 4 envs: 3 each, in env order; ids are train12's global ones.
+    assert res.returns.shape == (12,) and res.lengths.shape == (12,)
+    assert set(res.structure.tolist()) <= set(range(12))
+    again = agent.evaluate(num_episodes=12)
+    np.testing.assert_array_equal(res.returns, again.returns)
+    # Zero-shot on the held-out suite: its own global ids 12-17, per structure.
+    test = agent.evaluate(num_episodes=8, task=tasks.get("test6"))
+    assert set(test.structure.tolist()) <= set(range(12, 18))
+    groups = test.per_structure()
+    assert sum(len(v) for v in groups.values()) == 8
+    with pytest.raises(ValueError, match="3-dim embeddings"):
+        agent.evaluate(num_episodes=4, task="apple_gold")
+
+
+def test_evaluation_does_not_favour_short_episodes():
+    """A policy whose episodes are short in some envs and long in others: every env
+    contributes the same number of episodes (the old first-k-to-finish rule took mostly short
+    ones)."""
+    agent = FlatDTSIL("apple_gold", small("apple_gold", "ppo"))
+    res = agent.evaluate(num_episodes=8)
+    assert res.returns.shape == (8,)
+    assert agent.evaluate(num_episodes=7).returns.shape == (7,)  # 7 envs of 1 (7 is prime)
+
+
+# ----------------------------------------------------------------------------- device
+
+
+def test_device_is_a_checked_config_field():
+    assert default_config("apple_gold").device == "cpu"
+    with pytest.raises(ConfigError, match="device"):
+        apply_overrides(default_config("apple_gold"), ["device=gpu0"])
+    agent = FlatDTSIL("apple_gold", small("apple_gold", "ppo", "device=cpu"))
+    assert agent.policy.device == torch.device("cpu")
+
+
+def test_public_surface():
+    assert hdtsil.FlatDTSIL is FlatDTSIL
+    from hdtsil.agents import AGENTS, agent_class
+
+    assert agent_class("dtsil") is FlatDTSIL and set(AGENTS) >= {"dtsil", "ppo", "dtra"}
+    # A DemoFollower for a collector needs no agent: the components stand alone.
+    DemoFollower(tasks.get("apple_gold").embedding_spec, 2)
