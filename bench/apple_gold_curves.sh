@@ -1,44 +1,55 @@
 #!/usr/bin/env bash
-# Learning curves on Apple-Gold (original structure, random initial location): DTSIL over
-# three seeds against PPO and PPO+SIL. Each run is one process on one torch thread; they run
-# side by side. Run directories go to runs/apple_gold/; their metrics and configs are copied to
-# bench/results/apple_gold/ with the commit they ran from, and the figures are drawn there.
+# Learning curves on Apple-Gold (original structure, random initial location): DTSIL against
+# PPO and PPO+SIL, each over the same seeds and the same budget. Each run is one process on one
+# torch thread; JOBS of them run side by side (default 2, one per core), DTSIL first. Run
+# directories go to runs/apple_gold/; as each run ends its metrics and config are copied to
+# bench/results/apple_gold/, and RUNS.txt records the commit, whether the tree was clean, and
+# when each run started and finished. At the end the figures and the reach tables are drawn.
 #
 #   bash bench/apple_gold_curves.sh            # all runs, then figures
 #   bash bench/apple_gold_curves.sh figures    # figures only, from finished runs
+#
+# Environment: STEPS (default 1e7, every method), SEEDS (default "0 1 2"), ALGOS (default
+# "dtsil ppo ppo_sil"), JOBS (default 2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
 RUNS=runs/apple_gold
 OUT=bench/results/apple_gold
-DTSIL_STEPS=${DTSIL_STEPS:-1e7}
-BASELINE_STEPS=${BASELINE_STEPS:-5e6}
+STEPS=${STEPS:-1e7}
+SEEDS=${SEEDS:-0 1 2}
+ALGOS=${ALGOS:-dtsil ppo ppo_sil}
+JOBS=${JOBS:-2}
 mkdir -p "$RUNS" "$OUT"
 
+one_run() {  # algo seed
+    local algo=$1 seed=$2 name="$1_s$2"
+    echo "$name started $(date -u +%FT%TZ)" >> "$OUT/RUNS.txt"
+    $PY -m hdtsil.train --tasks apple_gold --algo "$algo" --steps "$STEPS" --seed "$seed" \
+        --out "$RUNS/$name" --no-progress --log_every 2 > "$RUNS/$name.log" 2>&1
+    mkdir -p "$OUT/$name"
+    cp "$RUNS/$name/config.json" "$RUNS/$name/metrics.csv" "$OUT/$name/"
+    echo "$name finished $(date -u +%FT%TZ)" >> "$OUT/RUNS.txt"
+}
+export -f one_run
+export PY RUNS OUT STEPS
+
 if [ "${1:-all}" = "all" ]; then
-    commit=$(git rev-parse HEAD)
-    pids=()
-    for seed in 0 1 2; do
-        $PY -m hdtsil.train --tasks apple_gold --algo dtsil --steps "$DTSIL_STEPS" --seed "$seed" \
-            --out "$RUNS/dtsil_s$seed" --no-progress --log_every 2 > "$RUNS/dtsil_s$seed.log" 2>&1 &
-        pids+=($!)
-    done
-    for algo in ppo ppo_sil; do
-        $PY -m hdtsil.train --tasks apple_gold --algo "$algo" --steps "$BASELINE_STEPS" --seed 0 \
-            --out "$RUNS/${algo}_s0" --no-progress --log_every 2 > "$RUNS/${algo}_s0.log" 2>&1 &
-        pids+=($!)
-    done
-    echo "commit $commit" > "$OUT/RUNS.txt"
-    echo "started $(date -u +%FT%TZ) on $(nproc) cores: ${pids[*]}" >> "$OUT/RUNS.txt"
-    wait "${pids[@]}"
+    dirty=$(git status --porcelain --untracked-files=no | wc -l)
+    {
+        echo "commit $(git rev-parse HEAD) clean=$([ "$dirty" = 0 ] && echo true || echo false)"
+        echo "command: STEPS=$STEPS SEEDS=\"$SEEDS\" ALGOS=\"$ALGOS\" JOBS=$JOBS bash bench/apple_gold_curves.sh"
+        echo "started $(date -u +%FT%TZ) on $(nproc) cores, $JOBS runs at a time"
+    } > "$OUT/RUNS.txt"
+    for algo in $ALGOS; do for seed in $SEEDS; do echo "$algo $seed"; done; done |
+        xargs -P "$JOBS" -L 1 bash -c 'one_run "$0" "$1"'
     echo "finished $(date -u +%FT%TZ)" >> "$OUT/RUNS.txt"
 fi
 
-for run in "$RUNS"/*/; do
-    name=$(basename "$run")
-    mkdir -p "$OUT/$name"
-    cp "$run/config.json" "$run/metrics.csv" "$OUT/$name/"
-done
 $PY -m evaluation curves "$OUT"/*/ --out "$OUT/curves.png"
-$PY -m evaluation reach "$OUT"/dtsil_s*/ --metric avg_reward --threshold 8.4 | tee "$OUT/reach.txt"
-$PY -m evaluation trajectories "$RUNS/dtsil_s0" --out "$OUT/buffer_dtsil_s0.png"
+$PY -m evaluation reach "$OUT"/*/ --metric avg_reward --threshold 8.4 --last 1e6 | tee "$OUT/reach.txt"
+$PY -m evaluation reach "$OUT"/*/ --metric avg_exploit_reward --threshold 8.4 --last 1e6 \
+    | tee "$OUT/reach_exploit.txt"
+if [ -d "$RUNS/dtsil_s0" ]; then
+    $PY -m evaluation trajectories "$RUNS/dtsil_s0" --out "$OUT/buffer_dtsil_s0.png"
+fi

@@ -36,6 +36,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("runs", nargs="+", help="run directories")
     r.add_argument("--metric", default="avg_reward", help="metrics.csv column")
     r.add_argument("--threshold", type=float, required=True, help="value to reach")
+    r.add_argument(
+        "--last",
+        type=float,
+        default=1e6,
+        help="also report the fraction of points at or above the threshold over the last "
+        "LAST steps, and the step from which the metric stays there (default 1e6)",
+    )
     return p
 
 
@@ -63,7 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             out = plot_run_trajectories(args.run, args.out, maze=args.maze, limit=args.max)
             print(f"wrote {out}")
         else:
-            from evaluation.curves import load_run, steps_to_reach
+            from evaluation.curves import load_run, steps_to_reach, sustained
 
             for d in args.runs:
                 run = load_run(d)
@@ -72,7 +79,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 steps = steps_to_reach(run, args.metric, args.threshold)
                 last = int(run.steps[-1]) if run.steps.size else 0
                 shown = "never" if steps is None else str(steps)
-                print(f"{run.path}\t{run.algo}\tseed {run.seed}\t{shown}\t(ran {last} steps)")
+                held = sustained(run, args.metric, args.threshold, args.last)
+                stays = "never" if held.stays_from is None else str(held.stays_from)
+                print(
+                    f"{run.path}\t{run.algo}\tseed {run.seed}\tfirst {shown}\t"
+                    f"last {args.last:g} steps: {held.fraction:.3f} of {held.points} points\t"
+                    f"stays from {stays}\t(ran {last} steps)"
+                )
     except (OSError, ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -133,6 +135,38 @@ def steps_to_reach(run: RunData, column: str, threshold: float) -> int | None:
     y = run.columns[column]
     hit = np.flatnonzero(np.nan_to_num(y, nan=-np.inf) >= threshold)
     return int(run.steps[hit[0]]) if hit.size else None
+
+
+class Sustained(NamedTuple):
+    """How well a metric holds at or above a threshold at the end of a run."""
+
+    fraction: float
+    """Fraction of the logged points of the last ``last_steps`` at or above the threshold."""
+    points: int
+    """How many logged points that window holds."""
+    stays_from: int | None
+    """First logged step from which every later point is at or above it (None: the last
+    point is below)."""
+
+
+def sustained(run: RunData, column: str, threshold: float, last_steps: float) -> Sustained:
+    """Whether ``column`` stays at or above ``threshold``: over the last ``last_steps``
+    environment steps, and the step from which it never falls below again (NaN counts as
+    below)."""
+    y = np.nan_to_num(run.columns[column], nan=-np.inf)
+    steps = run.steps
+    if steps.size == 0:
+        return Sustained(math.nan, 0, None)
+    window = steps > steps[-1] - last_steps
+    above = y >= threshold
+    below = np.flatnonzero(~above)
+    if below.size == 0:
+        stays: int | None = int(steps[0])
+    elif below[-1] == steps.size - 1:
+        stays = None
+    else:
+        stays = int(steps[below[-1] + 1])
+    return Sustained(float(above[window].mean()), int(window.sum()), stays)
 
 
 def plot_curves(

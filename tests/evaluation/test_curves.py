@@ -18,6 +18,7 @@ from evaluation.curves import (
     plot_curves,
     smooth,
     steps_to_reach,
+    sustained,
 )
 
 
@@ -111,3 +112,17 @@ def test_plot_curves_writes_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no runs"):
         plot_curves([], tmp_path / "x.png")
+
+
+def test_sustained_by_hand():
+    def run(values):
+        steps = np.arange(1, len(values) + 1, dtype=float) * 100
+        return RunData(Path("r"), "t", "a", 0, {"env_steps": steps, "m": np.asarray(values)})
+
+    # Points at 100..800; the last 400 steps hold 500..800.
+    r = run([1, 9, 9, 1, 9, float("nan"), 9, 9])
+    s = sustained(r, "m", 8.4, 400)
+    assert s.points == 4 and s.fraction == 0.75 and s.stays_from == 700
+    assert steps_to_reach(r, "m", 8.4) == 200
+    assert sustained(run([9, 9, 9]), "m", 8.4, 1e9) == (1.0, 3, 100)
+    assert sustained(run([9, 9, 1]), "m", 8.4, 150).stays_from is None

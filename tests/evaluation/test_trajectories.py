@@ -56,7 +56,7 @@ def test_cli(run_dir, tmp_path, capsys):
     assert main(["reach", str(run_dir), "--threshold", "-100"]) == 0
     cols = read_metrics(run_dir / "metrics.csv")
     first = next(s for s, r in zip(cols["env_steps"], cols["avg_reward"], strict=True) if r == r)
-    assert f"\t{int(first)}\t" in capsys.readouterr().out  # first row with a finished episode
+    assert f"\tfirst {int(first)}\t" in capsys.readouterr().out  # first row with an episode
     assert main(["curves", str(tmp_path / "nowhere"), "--out", str(tmp_path / "c.png")]) == 2
     assert "config.json: missing" in capsys.readouterr().err
     assert (
