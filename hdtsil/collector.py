@@ -244,8 +244,10 @@ class Collector:
         demos: the demo source (None for methods without demonstrations).
         sinks: where finished episodes go (the trajectory buffer), in this order.
         num_steps: T, steps per env per rollout.
-        record_obs: keep observations in the episodes (only when the buffer keeps them, for
-            an observation encoder's supervised imitation) and give them to the controller.
+        obs_input: the controller acts on observations (they go into the rollout too).
+        record_obs: keep observations in the finished episodes: only where the sinks keep
+            them (the buffer's ``store_obs``, for an observation encoder's supervised
+            imitation); default ``obs_input``.
         bootstrap_truncated: record V(final state) of truncated steps for GAE.
         env_seed: env i is reset with seed ``env_seed + i``.
     """
@@ -259,9 +261,10 @@ class Collector:
         demos: DemoSource | None,
         sinks: Sequence[EpisodeSink],
         num_steps: int,
-        record_obs: bool = False,
+        obs_input: bool = False,
         bootstrap_truncated: bool = False,
         env_seed: int = 0,
+        record_obs: bool | None = None,
     ) -> None:
         self.env = env
         self.spec = spec
@@ -271,7 +274,9 @@ class Collector:
         self.sinks = list(sinks)
         self.num_envs = n = int(env.num_envs)
         self.num_steps = int(num_steps)
-        self.record_obs = bool(record_obs)
+        self.obs_input = bool(obs_input)
+        self.record_obs = self.obs_input if record_obs is None else bool(record_obs)
+        record_obs = self.record_obs
         self.bootstrap_truncated = bool(bootstrap_truncated) and controller.learns
         self.action_space = env.single_action_space
         self.action_shape, self.action_dtype = action_layout(self.action_space)
@@ -353,7 +358,8 @@ class Collector:
         sees = ctrl.sees_condition and self.demos is not None
         m1 = self.demos.part_len + 1 if self.demos is not None else 0
         d = self.spec.dim
-        obs_in = self.record_obs
+        obs_in = self.obs_input
+        obs_rec = self.record_obs
 
         emb_buf = np.empty((T, n, d), dtype=np.float32)
         obs_buf = (
@@ -408,7 +414,9 @@ class Collector:
 
             done = np.logical_or(terminated, truncated)
             final_obs = (
-                info.get("final_obs", obs) if (obs_in or final_val_buf is not None) else None
+                info.get("final_obs", obs)
+                if (obs_in or obs_rec or final_val_buf is not None)
+                else None
             )
             if final_val_buf is not None:
                 cut = np.asarray(truncated) & ~np.asarray(terminated)
@@ -421,7 +429,7 @@ class Collector:
                     )
                     final_val_buf[t] = np.where(cut, v, 0.0)
             self.recorder.append(
-                actions, reward, final_emb, final_obs if obs_in else None, hidden_in
+                actions, reward, final_emb, final_obs if obs_rec else None, hidden_in
             )
 
             emb = np.asarray(info["embedding"], dtype=np.float32)
@@ -430,7 +438,7 @@ class Collector:
                 finished.extend(self._finish(ids))
                 if "maze_id" in info:
                     self.structure[ids] = np.asarray(info["maze_id"])[ids]
-                self.recorder.start(ids, emb[ids], obs[ids] if obs_in else None)
+                self.recorder.start(ids, emb[ids], obs[ids] if obs_rec else None)
                 self._new_demos(ids, emb[ids])
             self.reset = done if switched is None else (done | switched)
             self.obs = obs

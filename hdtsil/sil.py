@@ -344,6 +344,9 @@ def sil_update(
     sums = np.zeros(3)
     for _ in range(config.num_updates):
         batch = buffer.sample(config.batch_size)
+        batch = type(batch)(
+            *(x.to(policy.device) if isinstance(x, torch.Tensor) else x for x in batch)
+        )
         terms = sil_loss(policy, batch, config)
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()

@@ -191,8 +191,13 @@ def sample_segments(
     return SLBatch(obs, emb_t, demo_t, mask_t, reset, act_t, valid_t)
 
 
+def _to(batch: SLBatch, device: torch.device) -> SLBatch:
+    """The batch's tensors on ``device`` (the policy's)."""
+    return SLBatch(*(None if x is None else x.to(device) for x in batch))
+
+
 def _select(batch: SLBatch, idx: np.ndarray) -> SLBatch:
-    ix = torch.as_tensor(idx, dtype=torch.long)
+    ix = torch.as_tensor(idx, dtype=torch.long, device=batch.emb.device)
     return SLBatch(*(None if x is None else x.index_select(1, ix) for x in batch))
 
 
@@ -251,6 +256,7 @@ def sl_update(
     try:
         for _ in range(updates):
             batch = sample_segments(demos, config.num_segments, part_len, rng, with_obs)
+            batch = _to(batch, policy.device)
             order = rng.permutation(config.num_segments)
             for idx in np.array_split(order, config.num_minibatches):
                 terms = sl_loss(policy, _select(batch, idx), config.continuous_tolerance)

@@ -139,11 +139,12 @@ def build_collector(
     follower: DemoFollower | None,
     num_steps: int,
     count_coef: float = 0.0,
-    record_obs: bool = False,
+    obs_input: bool = False,
     bootstrap_truncated: bool = False,
     env_seed: int = 0,
     action_seed: int = 0,
     random_seed: int = 0,
+    record_obs: bool | None = None,
 ) -> Collector:
     """The collector of a flat method: its controller, demo source and learning reward.
 
@@ -157,7 +158,7 @@ def build_collector(
         if policy is None:
             raise ValueError(f"algo {algo.name} acts with a policy: none given")
         controller: Any = PolicyController(
-            policy, action_seed, use_obs=record_obs, sees_condition=algo.policy_sees_demo
+            policy, action_seed, use_obs=obs_input, sees_condition=algo.policy_sees_demo
         )
     else:
         controller = ReplayRandomController(env.single_action_space, random_seed)
@@ -170,9 +171,10 @@ def build_collector(
         demos,
         sinks=[buffer],
         num_steps=num_steps,
-        record_obs=record_obs,
+        obs_input=obs_input,
         bootstrap_truncated=bootstrap_truncated,
         env_seed=env_seed,
+        record_obs=record_obs,
     )
     if algo.sil:
         col.record_hidden()
@@ -278,9 +280,11 @@ class FlatDTSIL:
                     seed=seeds.sil,
                     obs_dtype=obs_space.dtype,
                 )
-        # Observations are recorded only where they are used: an observation encoder acts on
-        # them, and the buffer keeps them for its supervised imitation.
-        self.record_obs = obs_shape is not None
+        # Observations go to the policy only with an observation encoder, and are kept in the
+        # finished episodes only where they are used: by the buffer (store_obs) for its
+        # supervised imitation, or by the SIL replay.
+        self.obs_input = obs_shape is not None
+        self.record_obs = self.obs_input and (a.buffer.store_obs or self.algo.sil)
         self.collector = build_collector(
             env,
             spec,
@@ -290,11 +294,12 @@ class FlatDTSIL:
             follower,
             num_steps=a.rollout_steps,
             count_coef=a.exploration.coef,
-            record_obs=self.record_obs,
+            obs_input=self.obs_input,
             bootstrap_truncated=a.ppo.bootstrap_truncated,
             env_seed=seeds.env,
             action_seed=seeds.action,
             random_seed=seeds.explore,
+            record_obs=self.record_obs,
         )
         self.learner = Learner(
             self.policy,
@@ -495,7 +500,8 @@ class FlatDTSIL:
             follower,
             num_steps=a.rollout_steps,
             count_coef=0.0,
-            record_obs=self.record_obs,
+            obs_input=self.obs_input,
+            record_obs=False,
             env_seed=seed,
             action_seed=seed + 1,
             random_seed=seed + 2,

@@ -159,8 +159,17 @@ def test_task_options_are_declared_checked_and_reach_the_env(tmp_path, capsys):
     env = agent.collector.env
     assert env.obs_type == "rgb" and env.sticky_prob == 0.25
     assert env.single_observation_space.shape == (13, 17, 3)
-    agent.train(128)  # the CNN encoder acts on the 13x17 maps
+    agent.train(256)  # the CNN encoder acts on the 13x17 maps (episodes end by step 45)
     assert agent.collector.recorder.obs is not None
+    assert agent.buffer.stats().num_obs_steps > 0
+    # Observations are kept in episodes only where the buffer keeps them.
+    lean = replace(
+        agent.config, agent=replace(agent.config.agent, buffer=BufferConfig(store_obs=False))
+    )
+    agent = FlatDTSIL(spec, lean)
+    agent.train(256)
+    assert agent.collector.obs_input and agent.collector.recorder.obs is None
+    assert agent.buffer.stats().num_obs_steps == 0
     with pytest.raises(ConfigError, match="no option 'nope'"):
         FlatDTSIL(spec, small("apple_gold", "ppo", "task.nope=1"))
     # The command line: one line naming the option, exit 2, nothing written.
