@@ -314,9 +314,21 @@ def default_agent_config(family: str, algo: str = "dtsil") -> AgentConfig:
     return make(algo)
 
 
-def default_config(task: str, algo: str = "dtsil", family: str | None = None) -> RunConfig:
-    """A run config for ``task`` with the defaults of its family (the task name if not given)."""
-    return RunConfig(task=task, agent=default_agent_config(family or task, algo))
+def default_config(
+    task: str,
+    algo: str = "dtsil",
+    family: str | None = None,
+    time_limit_terminal: bool | None = None,
+) -> RunConfig:
+    """A run config for ``task`` with the defaults of its family (the task name if not given).
+
+    ``time_limit_terminal`` (the task's declaration, when given) sets
+    ``ppo.bootstrap_truncated`` to its negation."""
+    agent = default_agent_config(family or task, algo)
+    if time_limit_terminal is not None:
+        ppo = replace(agent.ppo, bootstrap_truncated=not time_limit_terminal)
+        agent = replace(agent, ppo=ppo)
+    return RunConfig(task=task, agent=agent)
 
 
 # ----------------------------------------------------------------------------- overrides

@@ -178,7 +178,12 @@ def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
             if args.algo is not None:
                 base = apply_overrides(base, [("algo", args.algo)])
         else:
-            base = default_config(task, args.algo or spec.default_algo, family=spec.family)
+            base = default_config(
+                task,
+                args.algo or spec.default_algo,
+                family=spec.family,
+                time_limit_terminal=spec.time_limit_terminal,
+            )
         cfg = apply_overrides(base, overrides)
         spec = registry.get(cfg.task)
         out = Path(args.out or f"runs/{cfg.task}_{cfg.agent.algo}_s{cfg.seed}")

@@ -190,7 +190,12 @@ def _resolve_config(
 ) -> RunConfig:
     name = task.name
     if config is None:
-        cfg = default_config(name, algo or task.default_algo, family=task.family)
+        cfg = default_config(
+            name,
+            algo or task.default_algo,
+            family=task.family,
+            time_limit_terminal=getattr(task, "time_limit_terminal", None),
+        )
     elif isinstance(config, AgentConfig):
         cfg = RunConfig(task=name, agent=config)
     elif isinstance(config, RunConfig):

@@ -1,0 +1,40 @@
+"""A short learning check, outside the default suite: ``pytest -m slow``.
+
+DTSIL with the Apple-Gold defaults on the fixed-start maze must find the gold (a return of at
+least 10: the gold's +10, apples or not) within a small budget. The committed learning
+curves (bench/results/apple_gold/) are the learning claim; this check only guards against a
+change that breaks exploration outright. About 10 minutes on one core.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hdtsil import FlatDTSIL
+from hdtsil.config import apply_overrides, default_config
+
+BUDGET = 2_500_000
+"""Steps within which the gold must have been reached (the committed Apple-Gold runs first
+reach it after 0.9-1.7M steps)."""
+
+
+@pytest.mark.slow
+def test_dtsil_finds_the_gold_on_apple_gold_fixed():
+    cfg = apply_overrides(
+        default_config("apple_gold_fixed", "dtsil"),
+        [f"total_steps={BUDGET}", "tensorboard=false", "progress=false"],
+    )
+    agent = FlatDTSIL("apple_gold_fixed", cfg)
+    found_at = None
+
+    def watch(m):
+        nonlocal found_at
+        if found_at is None and m.best_reward >= 10.0:
+            found_at = m.env_steps
+
+    rows = agent.train(callback=watch)
+    assert math.isfinite(rows[-1].best_reward)
+    assert found_at is not None, f"no episode reached the gold in {BUDGET} steps"
+    print(f"gold first reached after {found_at} steps; best return {rows[-1].best_reward}")
