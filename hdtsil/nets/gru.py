@@ -92,7 +92,7 @@ class _GRUUnroll(torch.autograd.Function):
         return out
 
     @staticmethod
-    def backward(ctx: Any, d_out: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, None]:
+    def backward(ctx: Any, d_out: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None, None]:
         w_hh, h0, out, rzs, ns, ghs = ctx.saved_tensors
         sizes = ctx.sizes
         n_rows, hsz = out.shape
@@ -104,33 +104,47 @@ class _GRUUnroll(torch.autograd.Function):
             hps = torch.cat([h0, *(o[:k] for o, k in zip(steps, sizes[1:], strict=True))])
         r, z = rzs[:, :hsz], rzs[:, hsz:]
         # Everything that does not depend on the incoming gradient, for all steps at once:
-        # d_gi = dh * gain (per gate), d_gh = dh * gain_h.
-        dn_dh = (1.0 - z) * (1.0 - ns * ns)  # through n's tanh
-        gain = torch.stack(
-            [dn_dh * ghs[:, 2 * hsz :] * r * (1.0 - r), (hps - ns) * z * (1.0 - z), dn_dh],
-            dim=1,
-        )  # (N, 3, H)
-        gain_h = gain.clone()
-        gain_h[:, 2] *= r
+        # d_gh = dh * gain_h (per gate: reset, update, new), d_gi = the same but for the new
+        # gate, dh * dn_dh (no factor r). Written straight into the slots of one (N, 3, H)
+        # tensor, each product in the order it always had (the results do not change by a
+        # bit), so no temporaries are stacked or cloned.
+        one_minus_z = 1.0 - z
+        dn_dh = (1.0 - ns * ns).mul_(one_minus_z)  # through n's tanh
+        gain_h = out.new_empty(n_rows, 3, hsz)
+        g_r, g_z, g_n = gain_h.unbind(1)
+        torch.mul(dn_dh, ghs[:, 2 * hsz :], out=g_r).mul_(r).mul_(1.0 - r)
+        torch.sub(hps, ns, out=g_z).mul_(z).mul_(one_minus_z)
+        torch.mul(dn_dh, r, out=g_n)
         dhs = torch.empty_like(out)
+        flat_gh = torch.empty_like(gain_h)  # d_gh of every step, filled by the loop
+        dz = torch.empty_like(out)
         # d h_{t-1} for every sequence: the rows of sequences that end at step t-1 have never
         # been written (later steps have fewer rows), so they hold the zero they need.
         d_next = d_out.new_zeros(sizes[0], hsz)
         d_nexts = {k: d_next[:k] for k in set(sizes)}
-        for k, d_out_t, dh, dh3, gh_t, z_t in zip(
+        # The first step's d h_{t-1} is the gradient of h0: not computed when h0 needs none
+        # (the policy's h0 comes from the rollout).
+        last = len(sizes) - 1 if ctx.needs_input_grad[3] else len(sizes) - 2
+        for i, (k, d_out_t, dh, dh3, gh_t, z_t, d_gh, dz_t) in enumerate(zip(
             sizes[::-1], d_out.split(sizes)[::-1], dhs.split(sizes)[::-1],
             dhs.unsqueeze(1).split(sizes)[::-1], gain_h.split(sizes)[::-1],
-            z.split(sizes)[::-1], strict=True,
-        ):  # fmt: skip
+            z.split(sizes)[::-1], flat_gh.split(sizes)[::-1], dz.split(sizes)[::-1],
+            strict=True,
+        )):  # fmt: skip
             d_k = d_nexts[k]
             torch.add(d_out_t, d_k, out=dh)
-            d_gh = (dh3 * gh_t).view(k, 3 * hsz)
-            torch.addmm(dh * z_t, d_gh, w_hh, out=d_k)  # d h_{t-1} = dh * z + d_gh @ W_hh
-        d_gi = (dhs.unsqueeze(1) * gain).view(n_rows, 3 * hsz)
-        flat_gh = (dhs.unsqueeze(1) * gain_h).view(n_rows, 3 * hsz)
-        d_w = flat_gh.t() @ hps
-        d_b = flat_gh.sum(0)
-        return d_gi, d_w, d_b, d_next, None
+            torch.mul(dh3, gh_t, out=d_gh)
+            if i <= last:  # d h_{t-1} = dh * z + d_gh @ W_hh
+                torch.mul(dh, z_t, out=dz_t)
+                torch.addmm(dz_t, d_gh.view(k, 3 * hsz), w_hh, out=d_k)
+        flat = flat_gh.view(n_rows, 3 * hsz)
+        d_w = flat.t() @ hps
+        d_b = flat.sum(0)
+        # d_gi: d_gh with the new gate's slot overwritten (its d_gh is no longer needed).
+        torch.mul(dhs, dn_dh, out=flat_gh[:, 2])
+        d_gi = flat
+        d_h0 = d_next if ctx.needs_input_grad[3] else None
+        return d_gi, d_w, d_b, d_h0, None
 
 
 class SegmentPacking(NamedTuple):
