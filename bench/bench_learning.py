@@ -32,6 +32,17 @@ so that load from other processes falls on all alike. Writes
 ``bench/results/gru_backends.json`` (``_common.write_record``: command, commit, clean tree).
 
     .venv/bin/python bench/bench_learning.py --mode gru [--trials 40]
+
+``--mode profile``: where the time of one PPO update goes (DTSIL, the synthetic rollout
+above, 4 epochs x 4 minibatches of 8 envs x 128 steps): wall time per update of the GRU
+unroll's forward and backward passes, the attention's, the rest of the forward pass, the rest
+of the backward pass (the linear layers' products, the packing's gathers), the loss, gradient
+clipping and the Adam step, with the allocator settings training uses
+(``hdtsil.runtime``), measured with ``time.perf_counter`` around each (the torch
+profiler inflates some of the large element-wise operations several times over on this
+machine). Prints milliseconds per update; ``--out`` also writes them.
+
+    .venv/bin/python bench/bench_learning.py --mode profile [--trials 4]
 """
 
 from __future__ import annotations
@@ -258,15 +269,105 @@ def bench_gru(args: argparse.Namespace) -> None:
     )
 
 
+def bench_profile(args: argparse.Namespace) -> None:
+    """``--mode profile``: see the module docstring."""
+    import hdtsil.nets.attention as attention
+    import hdtsil.nets.gru as gru
+    import hdtsil.ppo as ppo
+    from hdtsil import runtime
+
+    runtime.configure(1, allocator=True)  # as training does (RunConfig.tune_allocator)
+    load_before = os.getloadavg()
+    secs: dict[str, float] = {}
+
+    def add(name: str, t0: float) -> None:
+        secs[name] = secs.get(name, 0.0) + time.perf_counter() - t0
+
+    def timing(fn: Callable[..., object], name: str) -> Callable[..., object]:
+        def wrapped(*a: object, **k: object) -> object:
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                add(name, t0)
+
+        return wrapped
+
+    patched = [
+        (gru._GRUUnroll, "forward", "gru_forward"),
+        (gru._GRUUnroll, "backward", "gru_backward"),
+        (attention._AdditiveAttention, "forward", "attention_forward"),
+        (attention._AdditiveAttention, "backward", "attention_backward"),
+    ]
+    saved = [(cls, meth, cls.__dict__[meth]) for cls, meth, _ in patched]
+    pol = TrajectoryPolicy(D, gym.spaces.Discrete(5))
+    cfg = PPOConfig()
+    opt = make_optimizer(pol, cfg)
+    batch = rollout(pol, np.random.default_rng(1))
+    rng = np.random.default_rng(0)
+    ppo_update(pol, opt, batch, cfg, rng)  # warm-up
+    wrapped_module = [
+        (pol, "evaluate_actions", "forward_total"),
+        (ppo, "ppo_loss", "loss"),
+        (torch.Tensor, "backward", "backward_total"),
+        (torch.nn.utils, "clip_grad_norm_", "clip_grad_norm"),
+        (opt, "step", "adam_step"),
+    ]
+    originals = [(obj, name, getattr(obj, name)) for obj, name, _ in wrapped_module]
+    try:
+        for cls, meth, name in patched:
+            setattr(cls, meth, staticmethod(timing(cls.__dict__[meth].__func__, name)))
+        for obj, attr, name in wrapped_module:
+            setattr(obj, attr, timing(getattr(obj, attr), name))
+        t0 = time.perf_counter()
+        for _ in range(args.trials):
+            ppo_update(pol, opt, batch, cfg, rng)
+        total = time.perf_counter() - t0
+    finally:
+        for cls, meth, fn in saved:
+            setattr(cls, meth, fn)
+        for obj, attr, fn in originals:
+            if obj is pol or obj is opt:
+                delattr(obj, attr)
+            else:
+                setattr(obj, attr, fn)
+    ms = {k: v / args.trials * 1e3 for k, v in secs.items()}
+    rows = {
+        "ppo_update": total / args.trials * 1e3,
+        "gru_forward": ms["gru_forward"],
+        "attention_forward": ms["attention_forward"],
+        "forward_rest": ms["forward_total"] - ms["gru_forward"] - ms["attention_forward"],
+        "gru_backward": ms["gru_backward"],
+        "attention_backward": ms["attention_backward"],
+        "backward_rest": ms["backward_total"] - ms["gru_backward"] - ms["attention_backward"],
+        "loss": ms["loss"],
+        "clip_grad_norm": ms["clip_grad_norm"],
+        "adam_step": ms["adam_step"],
+    }
+    rows["other"] = rows["ppo_update"] - sum(v for k, v in rows.items() if k != "ppo_update")
+    for name, value in rows.items():
+        print(f"{name:20s} {value:8.1f} ms per update", flush=True)
+    if args.out:
+        results = [{"part": k, "ms_per_update": round(v, 2)} for k, v in rows.items()]
+        note = "wall ms per PPO update (time.perf_counter), torch.set_num_threads(1)"
+        write_record(args.out, "ppo_update_profile", results, load_before, note=note)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--mode", choices=("learning", "gru"), default="learning")
-    parser.add_argument("--trials", type=int, default=None, help="5 (learning), 40 (gru)")
+    parser.add_argument("--mode", choices=("learning", "gru", "profile"), default="learning")
+    parser.add_argument(
+        "--trials", type=int, default=None, help="5 (learning), 40 (gru), 4 (profile)"
+    )
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     if args.mode == "gru":
         args.trials = args.trials or 40
         bench_gru(args)
+        return
+    if args.mode == "profile":
+        args.trials = args.trials or 4
+        bench_profile(args)
         return
     args.trials = args.trials or 5
     args.out = args.out or RESULTS

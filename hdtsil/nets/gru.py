@@ -24,7 +24,9 @@ not arithmetic. Three things cut the number of sequential steps and operations:
    autograd; the loop does one product per step.
 3. The backward loop only carries the gradient through time; every gradient that does not
    depend on it, and the recurrent weight's gradient (one product over all steps), are
-   computed outside the loop.
+   computed outside the loop, from the per-step gate gradients the loop writes into one
+   buffer (no stacked or cloned temporaries; ``tests/hdtsil/test_speed_gru_backward.py``
+   checks that this gives the same bits as the earlier, simpler version).
 
 ``tests/hdtsil/test_nets.py`` checks it against an ``nn.GRUCell`` loop (with resets) and with
 ``torch.autograd.gradcheck``.
