@@ -284,7 +284,6 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
 def test_cli_trains_a_multi_maze_suite_with_the_maze_id_in_the_embedding(tmp_path):
     """train12: the run's buffer keys its cells by maze too (4-dim embedding, exact maze id),
     so one grid square of several mazes is several cells."""
-    pytest.importorskip("maze_generator.splits")
     run = tmp_path / "run"
     assert main(["--tasks", "train12", "--steps", "512", "--out", str(run), *SMALL]) == 0
     agent = FlatDTSIL.load(run)

@@ -16,8 +16,7 @@ from maze_generator.render import (
     WALL_RGB,
 )
 from maze_generator.structure import Structure
-
-apple_gold = pytest.importorskip("tasks.apple_gold", reason="the Apple-Gold env is not present")
+from tasks import apple_gold
 
 
 def env_return(s: Structure, start, gold, actions) -> tuple[float, bool, int]:

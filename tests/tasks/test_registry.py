@@ -9,7 +9,7 @@ import pytest
 
 import tasks
 from hdtsil.embedding import EmbeddingSpec
-from maze_generator import ROCK, builtin
+from maze_generator import ROCK, builtin, splits
 from tasks import AppleGoldEnv, AppleGoldVectorEnv, Registry, TaskSpec, UnknownTaskError
 
 
@@ -105,7 +105,6 @@ def test_registry_register_get_and_duplicates() -> None:
 
 @pytest.mark.parametrize("name, count", [("train12", 12), ("test6", 6)])
 def test_suites_take_their_structures_from_the_splits(name: str, count: int) -> None:
-    splits = pytest.importorskip("maze_generator.splits")
     spec = tasks.get(name)
     structures = spec.structures
     assert len(structures) == count and list(structures) == list(splits.split(name))
@@ -125,7 +124,6 @@ def test_suites_put_the_same_square_of_two_mazes_in_different_cells() -> None:
     never the same cell as that square in another maze; single-structure tasks keep 3 dims.
     The ids are global: train12 has 0-11, test6 12-17 (info["maze_id"] stays the index in the
     suite); networks are not given the id."""
-    pytest.importorskip("maze_generator.splits")
     assert tasks.get("apple_gold").embedding_spec.dim == 3
     assert tasks.get("apple_gold").embedding_spec.net_dims == (0, 1, 2)
     for name, first in (("train12", 0), ("test6", 12)):
