@@ -20,6 +20,7 @@ from evaluation.curves import (
     steps_to_reach,
     sustained,
 )
+from tests.hypothesis_profiles import examples
 
 
 def write_run(root: Path, name: str, algo: str, seed: int, steps, reward, task="apple_gold"):
@@ -76,7 +77,7 @@ def test_group_runs_by_task_and_algo_sorted_by_seed(tmp_path):
     assert [r.seed for r in groups[("apple_gold", "ppo")]] == [0, 1]
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(
     st.lists(st.one_of(st.floats(-5, 5), st.just(float("nan"))), min_size=1, max_size=30),
     st.integers(1, 6),

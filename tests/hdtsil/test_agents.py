@@ -28,6 +28,7 @@ from hdtsil.control import CellCounter
 from hdtsil.imitation import DemoFollower
 from hdtsil.nets import NetConfig, TrajectoryPolicy
 from hdtsil.schedules import ConstantSchedule
+from tests.hypothesis_profiles import examples
 
 SMALL = [
     "ppo.num_envs=4",
@@ -52,7 +53,7 @@ def small_config(algo: str, *extra: str):
 # ----------------------------------------------------------------------------- CellCounter
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(
     st.lists(
         st.lists(st.tuples(st.integers(-2, 2), st.integers(0, 3)), min_size=1, max_size=6),

@@ -33,6 +33,7 @@ from hdtsil.schedules import (
     schedule_to_dict,
 )
 from tests.hdtsil.reference_buffer import ReferenceBuffer
+from tests.hypothesis_profiles import examples
 
 # Grid positions 0..4 are cells 0..4; the third dimension (cumulative positive reward) is exact.
 SPEC3 = EmbeddingSpec(dim=3, location_dims=(0, 1), low=(0.0, 0.0), high=(5.0, 5.0), delta=0.2)
@@ -158,7 +159,7 @@ configs = st.builds(
 )
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(stream=episode_streams(), cfg=configs, compact_between=st.booleans())
 def test_update_matches_reference(stream, cfg, compact_between):
     """Same cells, same stored trajectories (and obs), same counts as offering every prefix in
@@ -175,7 +176,7 @@ def test_update_matches_reference(stream, cfg, compact_between):
         ]
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     stream=episode_streams(max_episodes=14, graft_friendly=True),
     include_start=st.booleans(),
@@ -193,7 +194,7 @@ def test_grafts_match_reference(stream, include_start, obs_max_visits, compact_b
     assert_same_as_reference(buf, ref)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(stream=episode_streams(max_episodes=8, graft_friendly=True), cfg=configs)
 def test_update_with_hash_collisions_matches_reference(stream, cfg):
     """Every row hashing alike forces the exact regrouping path: results unchanged."""
@@ -207,7 +208,7 @@ def test_update_with_hash_collisions_matches_reference(stream, cfg):
     assert_same_as_reference(buf, ref)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(
     batches=st.lists(
         st.lists(st.tuples(st.integers(-3, 3), st.integers(-3, 3)), max_size=30), max_size=8

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hdtsil.embedding import EmbeddingSpec, key_rows_to_bytes
+from tests.hypothesis_profiles import examples
 
 
 def naive_key(spec: EmbeddingSpec, e) -> tuple[int, ...]:  # type: ignore[no-untyped-def]
@@ -52,7 +53,7 @@ embeddings = st.lists(
 )
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150), deadline=None)
 @given(spec=specs, rows=embeddings)
 def test_cell_keys_follow_the_formula(spec, rows):
     e = np.asarray(rows, dtype=np.float32)
@@ -63,7 +64,7 @@ def test_cell_keys_follow_the_formula(spec, rows):
     np.testing.assert_array_equal(spec.cell_keys(e[None])[0], keys)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=examples(150), deadline=None)
 @given(spec=specs, rows=embeddings, other=embeddings)
 def test_cell_ids_are_equal_exactly_for_same_cell(spec, rows, other):
     a = np.asarray(rows, dtype=np.float32)

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.imitation import DemoFollower, RewardFn, atari_reward, identity
+from tests.hypothesis_profiles import examples
 
 # One exact dimension: an embedding value is its own cell, which keeps hand-made demos legible.
 SPEC1 = EmbeddingSpec(dim=1)
@@ -333,7 +334,7 @@ def random_demo(rng: np.random.Generator, length: int) -> np.ndarray:
     return np.concatenate([loc, extra], axis=1)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
     n=st.integers(1, 6),

@@ -19,6 +19,7 @@ from hdtsil.nets import (
 )
 from hdtsil.nets.attention import additive_attention, additive_attention_reference
 from hdtsil.nets.gru import GRU_BACKENDS, _GRUUnroll, gru_unroll, gru_unroll_many, pack_segments
+from tests.hypothesis_profiles import examples
 
 torch.set_num_threads(1)
 
@@ -72,7 +73,7 @@ def grucell_reference(cell, x, h0, reset):
 
 
 @pytest.mark.parametrize("backend", GRU_BACKENDS)
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(
     seed=st.integers(0, 2**16),
     t=st.integers(1, 12),
@@ -116,7 +117,7 @@ def test_segment_packing_on_a_hand_made_case():
 
 
 @pytest.mark.parametrize("backend", GRU_BACKENDS)
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(seed=st.integers(0, 2**16), p_reset=st.sampled_from([0.0, 0.2, 1.0]))
 def test_gru_unroll_many_equals_separate_unrolls(backend, seed, p_reset):
     """Groups of different T and B through one packed unroll: the same states and gradients
@@ -206,7 +207,7 @@ def attention_inputs(seed, n, k, m, a, e, dtype=torch.float32, p_valid=0.7):
     return query, keys, values, v, ids, mask
 
 
-@settings(max_examples=30, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(
     seed=st.integers(0, 2**16),
     n=st.integers(1, 9),
@@ -402,7 +403,7 @@ def test_reset_only_affects_its_own_environment():
     assert not torch.allclose(out.value[2:, 1], base.value[2:, 1], atol=1e-5)
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=examples(15), deadline=None)
 @given(
     seed=st.integers(0, 2**16),
     resets=st.lists(st.booleans(), min_size=12, max_size=12),

@@ -22,6 +22,7 @@ from hdtsil.ppo import (
     ppo_loss,
     ppo_update,
 )
+from tests.hypothesis_profiles import examples
 
 torch.set_num_threads(1)
 
@@ -85,7 +86,7 @@ def slow_gae(rewards, values, term, trunc, last, gamma, lam, final):
     return adv
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(
     data=st.data(),
     t_len=st.integers(1, 9),

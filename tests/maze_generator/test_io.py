@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from maze_generator import builtin, generate_structure
 from maze_generator.io import StructureFormatError, dumps, load, load_csv, loads, save
 from maze_generator.structure import APPLE, FLOOR, ROCK, WALL, Structure
+from tests.hypothesis_profiles import examples
 
 SMALL = """\
 ; a small valid maze
@@ -91,7 +92,7 @@ def test_save_replaces_atomically(tmp_path: Path) -> None:
     assert sorted(os.listdir(tmp_path)) == ["m.txt"]
 
 
-@settings(max_examples=40, deadline=None, derandomize=True)
+@settings(max_examples=examples(40), deadline=None)
 @given(
     interior=st.lists(
         st.lists(st.sampled_from([FLOOR, ROCK, APPLE]), min_size=4, max_size=4),

@@ -25,6 +25,7 @@ from maze_generator.planner import (
     step_distances,
 )
 from maze_generator.structure import APPLE, FLOOR, ROCK, WALL, Structure, from_lines
+from tests.hypothesis_profiles import examples
 
 UP, DOWN, LEFT, RIGHT, NOOP = range(5)
 
@@ -206,7 +207,7 @@ def tiny_worlds(draw):
     return Structure("tiny", grid, (start,), (gold,), horizon), start, gold, horizon
 
 
-@settings(max_examples=60, deadline=None, derandomize=True)
+@settings(max_examples=examples(60), deadline=None)
 @given(world=tiny_worlds())
 def test_planner_equals_brute_force(world) -> None:
     s, start, gold, horizon = world
@@ -234,7 +235,7 @@ def test_planner_equals_brute_force(world) -> None:
     assert p.cells.tolist() == r.cells.tolist()
 
 
-@settings(max_examples=15, deadline=None, derandomize=True)
+@settings(max_examples=examples(15), deadline=None)
 @given(world=tiny_worlds())
 def test_all_start_values_equal_per_start_brute_force(world) -> None:
     s, _, gold, horizon = world

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 import tasks.apple_gold as ag
 from maze_generator import APPLE, FLOOR, ROCK, WALL, Structure, builtin, from_lines
 from tasks.apple_gold import PALETTE, AppleGoldEnv, AppleGoldVectorEnv
+from tests.hypothesis_profiles import examples
 
 UP, DOWN, LEFT, RIGHT, NOOP = range(5)
 
@@ -450,7 +451,7 @@ def compare_vector_with_singles(
             assert tuple(vec.gold_cells[i]) == env.gold_cell
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(
     seed=st.integers(0, 2**16),
     num_envs=st.integers(1, 5),
