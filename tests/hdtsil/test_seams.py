@@ -26,21 +26,12 @@ from hdtsil.imitation import DemoFollower
 from hdtsil.log import METRIC_NAMES, Metrics
 from hdtsil.nets import NetConfig, TrajectoryPolicy
 from hdtsil.train import main
+from tests.hdtsil.test_agents import SMALL as AGENT_SMALL
 
 ROOT = Path(__file__).resolve().parents[2]
 
-SMALL = [
-    "ppo.num_envs=4",
-    "ppo.num_steps=16",
-    "sl.min_demos=1",
-    "sl.num_segments=8",
-    "sl.updates_below=2",
-    "net.hidden_size=32",
-    "net.attention_units=32",
-    "net.embed_units=16",
-    "tensorboard=false",
-    "progress=false",
-]
+# The small agent of the agent tests (their sil.* settings do not matter here).
+SMALL = [s for s in AGENT_SMALL if not s.startswith("sil.")]
 
 
 def small(task: str = "apple_gold", algo: str = "dtsil", *extra: str) -> RunConfig:
