@@ -194,7 +194,7 @@ def test_grafts_match_reference(stream, include_start, obs_max_visits, compact_b
     assert_same_as_reference(buf, ref)
 
 
-@settings(max_examples=examples(25), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(stream=episode_streams(max_episodes=8, graft_friendly=True), cfg=configs)
 def test_update_with_hash_collisions_matches_reference(stream, cfg):
     """Every row hashing alike forces the exact regrouping path: results unchanged."""

@@ -117,7 +117,7 @@ def test_segment_packing_on_a_hand_made_case():
 
 
 @pytest.mark.parametrize("backend", GRU_BACKENDS)
-@settings(max_examples=examples(25), deadline=None)
+@settings(max_examples=examples(60), deadline=None)
 @given(seed=st.integers(0, 2**16), p_reset=st.sampled_from([0.0, 0.2, 1.0]))
 def test_gru_unroll_many_equals_separate_unrolls(backend, seed, p_reset):
     """Groups of different T and B through one packed unroll: the same states and gradients
@@ -403,7 +403,7 @@ def test_reset_only_affects_its_own_environment():
     assert not torch.allclose(out.value[2:, 1], base.value[2:, 1], atol=1e-5)
 
 
-@settings(max_examples=examples(15), deadline=None)
+@settings(max_examples=examples(50), deadline=None)
 @given(
     seed=st.integers(0, 2**16),
     resets=st.lists(st.booleans(), min_size=12, max_size=12),

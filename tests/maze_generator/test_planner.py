@@ -235,7 +235,7 @@ def test_planner_equals_brute_force(world) -> None:
     assert p.cells.tolist() == r.cells.tolist()
 
 
-@settings(max_examples=examples(15), deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(world=tiny_worlds())
 def test_all_start_values_equal_per_start_brute_force(world) -> None:
     s, _, gold, horizon = world
