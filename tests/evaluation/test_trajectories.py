@@ -53,10 +53,16 @@ def test_cli(run_dir, tmp_path, capsys):
     assert main(["trajectories", str(run_dir), "--out", str(tmp_path / "a.png")]) == 0
     assert main(["curves", str(run_dir), "--out", str(tmp_path / "b.svg")]) == 0
     assert (tmp_path / "b.svg").read_text().lstrip().startswith("<?xml")
-    assert main(["reach", str(run_dir), "--threshold", "-100"]) == 0
+    capsys.readouterr()
+    # The run's own best avg_reward: first reached at the first row that holds it.
     cols = read_metrics(run_dir / "metrics.csv")
-    first = next(s for s, r in zip(cols["env_steps"], cols["avg_reward"], strict=True) if r == r)
-    assert f"\tfirst {int(first)}\t" in capsys.readouterr().out  # first row with an episode
+    best = max(r for r in cols["avg_reward"] if r == r)
+    first = next(s for s, r in zip(cols["env_steps"], cols["avg_reward"], strict=True) if r == best)
+    assert main(["reach", str(run_dir), "--threshold", repr(best)]) == 0
+    assert f"\tfirst {int(first)}\t" in capsys.readouterr().out
+    assert main(["reach", str(run_dir), "--threshold", repr(best + 1.0)]) == 0
+    out = capsys.readouterr().out
+    assert "\tfirst never\t" in out and "stays from never" in out and ": 0.000 of" in out
     assert main(["curves", str(tmp_path / "nowhere"), "--out", str(tmp_path / "c.png")]) == 2
     assert "config.json: missing" in capsys.readouterr().err
     assert (
@@ -74,3 +80,22 @@ def test_cli(run_dir, tmp_path, capsys):
     )
     assert "no column(s) ['warp']" in capsys.readouterr().err
     assert main(["trajectories", str(tmp_path), "--out", str(tmp_path / "e.png")]) == 2
+
+
+def test_reach_prints_first_sustained_and_stays_from_by_hand(run_dir, tmp_path, capsys):
+    """A run whose metrics.csv is written by hand: every field of the reach line is exact."""
+    run = tmp_path / "hand"
+    run.mkdir()
+    (run / "config.json").write_text((run_dir / "config.json").read_text())
+    values = [1, 9, 9, 1, 9, "nan", 9, 9]  # at steps 100 .. 800
+    rows = [f"{100 * (i + 1)},{v}" for i, v in enumerate(values)]
+    (run / "metrics.csv").write_text("env_steps,avg_reward\n" + "\n".join(rows) + "\n")
+    assert main(["reach", str(run), "--threshold", "8.4", "--last", "400"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line == (
+        f"{run}\tdtra\tseed 0\tfirst 200\tlast 400 steps: 0.750 of 4 points\t"
+        "stays from 700\t(ran 800 steps)"
+    )
+    assert main(["reach", str(run), "--threshold", "9.5", "--last", "400"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert "\tfirst never\tlast 400 steps: 0.000 of 4 points\tstays from never\t" in line
