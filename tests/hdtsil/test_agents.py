@@ -298,8 +298,11 @@ def test_dtra_replays_the_demo_actions():
     assert result.rollout is None and not result.episodes
     acted = col.recorder.actions[:, :steps]
     np.testing.assert_array_equal(acted[:, : best.length], np.tile(best.actions, (3, 1)))
-    # After the demo: uniform random actions (all five appear over 3 x 6 draws, seeded).
-    assert len(np.unique(acted[:, best.length :])) >= 3
+    # After the demo: uniform random actions, each env its own draws (all five actions
+    # appear over these 3 x 6 seeded draws).
+    tail = acted[:, best.length :]
+    assert set(np.unique(tail).tolist()) == set(range(5))
+    assert len({tuple(row) for row in tail.tolist()}) == 3
 
 
 def test_every_algo_has_a_spec():
