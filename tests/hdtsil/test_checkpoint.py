@@ -39,6 +39,17 @@ def test_rng_states_restore_exactly():
     assert torch.equal(torch.rand(4, generator=gen2), b)
 
 
+def _gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _advanced(seed: int) -> np.random.Generator:
+    """A generator part-way through its stream (a state other than the seed's)."""
+    rng = np.random.default_rng(seed)
+    rng.random(3)
+    return rng
+
+
 def _ckpt() -> Checkpoint:
     net = torch.nn.Linear(3, 2)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
@@ -49,9 +60,9 @@ def _ckpt() -> Checkpoint:
         counters={"env_steps": 10},
         policy=net.state_dict(),
         optimizer=opt.state_dict(),
-        torch_rng={"g": torch.Generator().manual_seed(2).get_state()},
-        numpy_rng={"r": numpy_rng_state(np.random.default_rng(4))},
-        state=dumps_state({"arr": np.arange(5), "rng": np.random.default_rng(8)}),
+        torch_rng={"g": _gen(2).get_state()},
+        numpy_rng={"r": numpy_rng_state(_advanced(4))},
+        state=dumps_state({"arr": np.arange(5), "rng": _advanced(8)}),
         extra={"acc": 0.5},
     )
 
@@ -64,11 +75,24 @@ def test_checkpoint_round_trip(tmp_path):
     assert back.extra == {"acc": 0.5} and back.version == CHECKPOINT_VERSION
     for k, v in ckpt.policy.items():
         assert torch.equal(back.policy[k], v)
-    assert back.optimizer["state"][0]["step"] == ckpt.optimizer["state"][0]["step"]
+    assert back.optimizer["param_groups"] == ckpt.optimizer["param_groups"]
+    for i, moments in ckpt.optimizer["state"].items():  # step and both Adam moments
+        assert back.optimizer["state"][i].keys() == moments.keys()
+        for k, v in moments.items():
+            assert torch.equal(back.optimizer["state"][i][k], v)
     assert torch.equal(back.torch_rng["g"], ckpt.torch_rng["g"])
+    gen = torch.Generator()
+    set_torch_rng_state(gen, back.torch_rng["g"])
+    assert torch.equal(torch.rand(5, generator=gen), torch.rand(5, generator=_gen(2)))
+    # The numpy generator states: the same bit generator, the same state, the same draws.
+    assert back.numpy_rng == ckpt.numpy_rng
+    rng = np.random.default_rng(0)
+    set_numpy_rng_state(rng, back.numpy_rng["r"])
+    np.testing.assert_array_equal(rng.random(5), _advanced(4).random(5))
     state = loads_state(back.state)
     np.testing.assert_array_equal(state["arr"], np.arange(5))
-    assert state["rng"].random() == np.random.default_rng(8).random()
+    assert state["rng"].bit_generator.state == _advanced(8).bit_generator.state
+    np.testing.assert_array_equal(state["rng"].random(5), _advanced(8).random(5))
 
 
 def test_checkpoint_errors_name_the_file(tmp_path):
