@@ -80,8 +80,8 @@ def test_prioritised_sampling_and_weights():
     assert np.mean(buf.sample(1000).indices == 9) > 0.99
     # p = priority / sum: 9 / 18 for slot 9, 1 / 18 for the others; w = (N p)^-beta / max.
     buf.update_priorities(np.arange(10), np.r_[np.ones(9), 9.0])
-    batch = buf.sample(2000)
-    assert 0.45 < np.mean(batch.indices == 9) < 0.55
+    batch = buf.sample(20_000)
+    assert abs(np.mean(batch.indices == 9) - 0.5) < 4 * math.sqrt(0.25 / 20_000)
     w = batch.weights.numpy()
     np.testing.assert_allclose(w[batch.indices != 9], 1.0, rtol=1e-5)
     np.testing.assert_allclose(w[batch.indices == 9], (5.0 / (10 / 18)) ** -0.5, rtol=1e-5)
@@ -91,8 +91,11 @@ def test_prioritised_sampling_and_weights():
     uniform = SILBuffer(SILConfig(capacity=50, alpha=0.0), 3, seed=3)
     uniform.add_episode(*episode(rng, 10)[:3])
     uniform.update_priorities(np.arange(10), np.r_[np.zeros(9), 5.0])
-    b = uniform.sample(2000)
-    assert np.all(b.weights.numpy() == 1.0) and 0.05 < np.mean(b.indices == 9) < 0.15
+    n = 200_000  # each slot at 1/10 within 4 sigma (+-0.27 percentage points)
+    b = uniform.sample(n)
+    assert np.all(b.weights.numpy() == 1.0)
+    freq = np.bincount(b.indices, minlength=10) / n
+    assert np.abs(freq - 0.1).max() < 4 * math.sqrt(0.1 * 0.9 / n)
 
 
 def test_state_dict_round_trip_continues_identically():
@@ -142,6 +145,50 @@ def test_sil_loss_by_hand_and_only_positive_advantages_count():
     # The stored hidden state is what the step starts from.
     moved = batch._replace(hidden=batch.hidden + 1.0)
     assert not torch.allclose(sil_loss(pol, moved, cfg).total, terms.total)
+
+
+def test_sil_loss_weights_each_transition_by_its_importance_weight():
+    """Prioritised replay (alpha > 0): the batch's weights are not all 1, and each transition's
+    policy and value terms are scaled by its weight (the count of R > V is not)."""
+    pol = policy(seed=3)
+    rng = np.random.default_rng(7)
+    cfg = SILConfig(capacity=64, alpha=0.6, beta=0.4, value_coef=0.01)
+    buf = SILBuffer(cfg, 3, hidden_size=H, seed=2)
+    e = episode(rng, 16)
+    buf.add_episode(e[0], e[1], 3.0 * e[2] - 1.0, hidden=e[3])
+    buf.update_priorities(np.arange(16), np.linspace(0.0, 3.0, 16))
+    batch = buf.sample(48)
+    w = batch.weights
+    assert float(w.max()) == 1.0 and float(w.min()) < 0.9  # non-uniform weights
+    # Weights are (N p_i)^-beta / max over the batch, p_i = prio_i^alpha / sum.
+    p = buf.priorities[:16] ** 0.6
+    p /= p.sum()
+    want_w = (16 * p[batch.indices]) ** -0.4
+    np.testing.assert_allclose(w.numpy(), want_w / want_w.max(), rtol=1e-5)
+    terms = sil_loss(pol, batch, cfg)
+    ev = pol.evaluate_actions(None, batch.emb[None], None, None, torch.zeros(1, 48, dtype=bool),
+                              batch.hidden, batch.actions[None])  # fmt: skip
+    adv = (batch.returns - ev.value[0]).clamp(min=0)
+    n = (adv > 0).sum()
+    assert 0 < n < 48
+    want_pi = -(w * ev.log_prob[0] * adv).sum() / n
+    want_v = 0.5 * (w * adv**2).sum() / n
+    torch.testing.assert_close(terms.policy, want_pi.detach(), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(terms.value, want_v.detach(), rtol=1e-5, atol=1e-6)
+    # Unit weights give a different loss: the weights are really applied.
+    flat = sil_loss(pol, batch._replace(weights=torch.ones_like(w)), cfg)
+    assert not torch.allclose(flat.policy, terms.policy)
+    # Doubling one transition's weight adds exactly its term once more.
+    i = int(torch.argmax(adv))
+    w2 = w.clone()
+    w2[i] *= 2
+    extra = -(w[i] * ev.log_prob[0, i] * adv[i]) / n
+    torch.testing.assert_close(
+        sil_loss(pol, batch._replace(weights=w2), cfg).policy,
+        (want_pi + extra).detach(),
+        rtol=1e-5,
+        atol=1e-6,
+    )
 
 
 def test_sil_loss_refuses_demo_policy():
