@@ -333,3 +333,87 @@ def test_ppo_update_raises_probability_of_advantaged_action_and_fits_value():
         v1 = (pol(*args).value - 2.0).abs().mean()
     assert p1 > p0 + 0.05
     assert v1 < v0
+
+
+def _recording_loss(monkeypatch):
+    """Replace ppo_update's loss by one that records the advantages it is given."""
+    import hdtsil.ppo as ppo_mod
+
+    seen = []
+
+    def loss(log_probs, old_log_probs, advantages, *rest):
+        seen.append(advantages.detach().clone())
+        return ppo_loss(log_probs, old_log_probs, advantages, *rest)
+
+    monkeypatch.setattr(ppo_mod, "ppo_loss", loss)
+    return seen
+
+
+@pytest.mark.parametrize("norm_adv", [True, False])
+def test_ppo_update_normalises_advantages_per_minibatch(monkeypatch, norm_adv):
+    """Each minibatch's advantages are standardised over that minibatch alone (mean 0, std 1,
+    population std + 1e-8), or passed as they are when norm_adv is off."""
+    pol = TrajectoryPolicy(3, gym.spaces.Discrete(4), config=TINY, seed=1)
+    cfg = PPOConfig(num_envs=4, num_steps=5, epochs=2, minibatches=2, norm_adv=norm_adv)
+    fields, _ = collect(pol, 5, 4, pol.initial_state(4), seed=4)
+    raw = torch.arange(20, dtype=torch.float32).reshape(5, 4) ** 1.5  # per env a scale of its own
+    batch = RolloutBatch(**fields, advantages=raw, returns=raw + fields["values"])
+    seen = _recording_loss(monkeypatch)
+    ppo_update(pol, make_optimizer(pol, cfg), batch, cfg, np.random.default_rng(5))
+    rng = np.random.default_rng(5)
+    parts = [idx for _ in range(2) for idx in env_minibatches(4, 2, rng)]
+    assert len(seen) == len(parts) == 4
+    for got, idx in zip(seen, parts, strict=True):
+        mb = raw[:, torch.as_tensor(idx)]
+        want = (mb - mb.mean()) / (mb.std(unbiased=False) + 1e-8) if norm_adv else mb
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+        if norm_adv:
+            assert abs(float(got.mean())) < 1e-5
+            assert float(got.std(unbiased=False)) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_ppo_update_with_normalised_advantages_ignores_their_shift_and_scale():
+    def params_after(scale, shift, norm_adv):
+        pol = TrajectoryPolicy(3, gym.spaces.Discrete(4), config=TINY, seed=2)
+        cfg = PPOConfig(num_envs=4, num_steps=5, minibatches=2, norm_adv=norm_adv)
+        fields, _ = collect(pol, 5, 4, pol.initial_state(4), seed=5)
+        batch = make_batch(fields, seed=3)
+        batch = batch._replace(advantages=scale * batch.advantages + shift)
+        ppo_update(pol, make_optimizer(pol, cfg), batch, cfg, np.random.default_rng(1))
+        return torch.cat([p.detach().flatten() for p in pol.parameters()])
+
+    base = params_after(1.0, 0.0, True)
+    torch.testing.assert_close(params_after(7.0, 3.0, True), base, rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(params_after(7.0, 3.0, False), params_after(1.0, 0.0, False))
+
+
+@pytest.mark.parametrize("max_grad_norm", [1e-3, 1e6])
+def test_ppo_update_clips_the_global_gradient_norm(max_grad_norm):
+    """One step of plain SGD (lr 1) moves the parameters by exactly -g scaled to at most
+    max_grad_norm, g the gradient of the whole-batch loss; grad_norm reports |g| before it."""
+    pol = TrajectoryPolicy(3, gym.spaces.Discrete(4), config=TINY, seed=3)
+    cfg = PPOConfig(
+        num_envs=4, num_steps=6, epochs=1, minibatches=1, norm_adv=False,
+        max_grad_norm=max_grad_norm,
+    )  # fmt: skip
+    fields, _ = collect(pol, 6, 4, pol.initial_state(4), seed=6)
+    batch = make_batch(fields, seed=4)
+    params = list(pol.parameters())
+    ev = pol.evaluate_actions(None, batch.emb, batch.demo, batch.demo_mask, batch.reset,
+                              batch.h0, batch.actions)  # fmt: skip
+    terms = ppo_loss(ev.log_prob, batch.log_probs, batch.advantages, ev.value, batch.values,
+                     batch.returns, ev.entropy, cfg)  # fmt: skip
+    grads = torch.autograd.grad(terms.total, params, allow_unused=True)
+    pairs = zip(params, grads, strict=True)
+    g = torch.cat([(torch.zeros_like(p) if d is None else d).flatten() for p, d in pairs])
+    norm = float(g.norm())
+    assert norm > 10 * 1e-3  # the small limit binds
+    before = torch.cat([p.detach().flatten() for p in params])
+    opt = torch.optim.SGD(params, lr=1.0)
+    stats = ppo_update(pol, opt, batch, cfg, np.random.default_rng(0))
+    after = torch.cat([p.detach().flatten() for p in params])
+    assert stats.grad_norm == pytest.approx(norm, rel=1e-4)
+    coef = min(1.0, max_grad_norm / (norm + 1e-6))
+    torch.testing.assert_close(after - before, -coef * g, rtol=1e-3, atol=1e-7)
+    if max_grad_norm < norm:
+        assert float((after - before).norm()) == pytest.approx(max_grad_norm, rel=1e-3)
