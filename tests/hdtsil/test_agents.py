@@ -199,6 +199,53 @@ def test_collector_rollouts_and_episodes_line_up(algo):
     assert sum(len(v) for v in by_env.values()) == sum(len(e) for e in ends)
 
 
+class RecordingSink:
+    """An episode sink that forwards to the buffer and keeps each call's episodes."""
+
+    def __init__(self, buffer):
+        self.buffer = buffer
+        self.calls: list[list[Episode]] = []
+
+    def add_episodes(self, episodes):
+        episodes = list(episodes)
+        self.calls.append(episodes)
+        self.buffer.add_episodes(episodes)
+
+
+@pytest.mark.parametrize("algo", ["dtra", "ppo"])
+def test_collector_hands_the_buffer_exactly_the_finished_episodes_in_env_order(algo):
+    """One sink call per step on which episodes ended, holding exactly those episodes, in env
+    order; the same Episode objects the result lists; each one is its env's step stream (its
+    last state the final_embedding of that env at that step); the buffer sees them all."""
+    col, env = make_collector(algo, num_envs=6, num_steps=16)
+    (buffer,) = col.sinks  # the flat methods' one sink: the trajectory buffer
+    assert isinstance(buffer, TrajectoryBuffer)
+    sink = RecordingSink(buffer)
+    col.sinks = [sink]
+    results = [col.collect(0.5) for _ in range(7)]
+    done = np.array(env.done)  # (T_all, N)
+    final = np.array(env.final)
+    ended = [t for t in range(len(done)) if done[t].any()]
+    assert len(ended) > 1 and len(sink.calls) == len(ended)
+    finished = [fe for r in results for fe in r.episodes]
+    handed = [ep for call in sink.calls for ep in call]
+    assert all(a is fe.episode for a, fe in zip(handed, finished, strict=True))
+    k = 0
+    for t, call in zip(ended, sink.calls, strict=True):
+        ids = np.flatnonzero(done[t])
+        assert len(call) == len(ids)
+        for i, ep in zip(ids.tolist(), call, strict=True):
+            assert finished[k].env_id == i
+            np.testing.assert_array_equal(ep.embeddings[-1], final[t, i])
+            k += 1
+    per_env = defaultdict(list)
+    for fe in finished:
+        per_env[fe.env_id].append(len(fe.episode.actions))
+    for i in range(6):  # episode lengths: the gaps between the env's done steps
+        ends = np.flatnonzero(done[:, i])
+        assert per_env[i] == np.diff(np.r_[-1, ends]).tolist()
+
+
 def test_reset_flags_mark_episode_ends_and_part_switches():
     col, _ = make_collector("dtsil")
     first = col.collect(0.0)
