@@ -5,6 +5,11 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -321,3 +326,37 @@ def test_resume_can_extend_the_run(tmp_path):
     cols = read_metrics(run / "metrics.csv")
     assert cols["env_steps"] == [64, 128, 192, 256]
     assert load_json((run / "config.json").read_text()).total_steps == 256
+
+
+def test_cli_ctrl_c_in_a_real_process_saves_a_checkpoint_and_exits_130(tmp_path):
+    """SIGINT to ``python -m hdtsil.train`` once it is training: the iteration finishes, the
+    checkpoint is written, the process exits with status 130, and the run resumes from it."""
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", "apple_gold", "--steps", "1e7",
+           "--out", str(run), "--set", "checkpoint_every=100000000", *SMALL]  # fmt: skip
+    root = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    proc = subprocess.Popen(cmd, cwd=root, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        metrics = run / "metrics.csv"
+        # Training has begun (the driver's SIGINT handler is in place) once a row is logged.
+        while not (metrics.is_file() and len(metrics.read_text().splitlines()) >= 3):
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no metrics rows within 120 s"
+            time.sleep(0.1)
+        assert not (run / "checkpoint.pt").exists()  # only the exit checkpoint will write it
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "interrupted at" in err
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    steps = ckpt.counters["env_steps"]
+    assert steps > 0 and steps % (4 * 16) == 0 and steps < 1e7
+    assert f"interrupted at {steps} steps" in err
+    rows = read_metrics(run / "metrics.csv")
+    assert rows["env_steps"][-1] == steps  # the last logged iteration is the saved one
