@@ -408,12 +408,13 @@ def test_exploitation_draws_uniformly_among_top_k():
     buf.add_episode(ep2([(0, 0), (6, 0)], [1.0]))
     top = buf.top()
     assert [cells_of(d)[-1] for d in top] == [(3, 0), (1, 0), (4, 0)]
-    demos = buf.sample(3000, 0.0)
+    n = 30_000
+    demos = buf.sample(n, 0.0)
     assert all(d.exploit for d in demos)
     ends = [cells_of(d)[-1] for d in demos]
     assert set(ends) == {(3, 0), (1, 0), (4, 0)}
-    for cell in set(ends):
-        assert 850 < ends.count(cell) < 1150
+    for cell in set(ends):  # each a third, within 4 sigma (+-1.1 points)
+        assert abs(ends.count(cell) / n - 1 / 3) < 4 * math.sqrt(2 / 9 / n)
     assert [cells_of(d)[-1] for d in TrajectoryBuffer(SPEC2).top()] == []
 
 

@@ -257,9 +257,12 @@ def test_categorical_dist_matches_torch():
 
 
 def test_categorical_sampling_follows_probabilities():
-    d = CategoricalDist(torch.log(torch.tensor([[0.7, 0.2, 0.1]])).expand(20000, 3))
+    n = 400_000
+    p = np.array([0.7, 0.2, 0.1])
+    d = CategoricalDist(torch.log(torch.tensor([p.tolist()])).expand(n, 3))
     counts = torch.bincount(d.sample(torch.Generator().manual_seed(0)), minlength=3)
-    np.testing.assert_allclose(counts.numpy() / 20000, [0.7, 0.2, 0.1], atol=0.02)
+    # Each frequency within 4 sigma of its probability (0.29 / 0.25 / 0.19 points).
+    assert np.all(np.abs(counts.numpy() / n - p) < 4 * np.sqrt(p * (1 - p) / n))
 
 
 def test_gaussian_dist_matches_torch():
