@@ -162,12 +162,14 @@ class Learner:
 
     def _sl_demos(self) -> list[Any]:
         """Buffer trajectories for SL: a uniform draw (with replacement) of as many as the
-        updates can use, so the cost does not grow with the buffer; none below min_demos."""
+        updates can use, so the cost does not grow with the buffer; none while the buffer holds
+        fewer than min_demos trajectories. At least min_demos are drawn, so that sl_update's
+        own min_demos check (on the demos it is given) passes whenever the buffer's does."""
         cfg = self.config.sl
         if len(self.buffer) < cfg.min_demos:
             return []
         with_obs = getattr(self.policy, "obs_shape", None) is not None
-        n = max(cfg.updates_below, cfg.updates_above) * cfg.num_segments
+        n = max(max(cfg.updates_below, cfg.updates_above) * cfg.num_segments, cfg.min_demos)
         return self.buffer.sample_uniform(n, with_obs=with_obs)
 
     def add_to_replay(self, episodes: Sequence[FinishedEpisode]) -> None:

@@ -133,13 +133,9 @@ def test_min_demos_is_compared_with_the_number_of_cells(sl_calls):
     assert agent.learner.sl_accuracy == kept  # a skipped SL step does not forget it
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library: Learner checks min_demos against the buffer's cells, then draws "
-    "max(J) x num_segments demos, and sl_update checks min_demos against those draws: when "
-    "min_demos exceeds the draws SL never runs, however many cells the buffer holds",
-)
 def test_sl_runs_once_the_buffer_holds_min_demos_cells_even_above_the_draws(sl_calls):
+    """min_demos above max(J) x num_segments: the learner draws min_demos demos, so SL runs
+    as soon as the buffer holds that many cells."""
     agent = agent_for("dtsil", "sl.num_segments=4", "sl.num_minibatches=1")
     result = collect_until_cells(agent)
     k = len(agent.buffer)

@@ -7,6 +7,7 @@ import math
 import pkgutil
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,21 +58,16 @@ def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
     """No import cycles: each module, first in a fresh interpreter, imports cleanly."""
     modules = _modules()
     assert "hdtsil.collector" in modules and "hdtsil.control" in modules
-    code = (
-        "import importlib, subprocess, sys\n"
-        "bad = []\n"
-        "for name in sys.argv[1:]:\n"
-        "    r = subprocess.run([sys.executable, '-c', f'import {name}'], capture_output=True,"
-        " text=True)\n"
-        "    if r.returncode:\n"
-        "        bad.append((name, r.stderr.strip().splitlines()[-1]))\n"
-        "print(bad)\n"
-        "sys.exit(1 if bad else 0)\n"
-    )
-    r = subprocess.run(
-        [sys.executable, "-c", code, *modules], capture_output=True, text=True, cwd=ROOT
-    )
-    assert r.returncode == 0, r.stdout + r.stderr
+
+    def try_import(name: str) -> tuple[str, str] | None:
+        r = subprocess.run(
+            [sys.executable, "-c", f"import {name}"], capture_output=True, text=True, cwd=ROOT
+        )
+        return None if r.returncode == 0 else (name, r.stderr.strip().splitlines()[-1])
+
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        bad = [b for b in pool.map(try_import, modules) if b is not None]
+    assert not bad, bad
 
 
 # ----------------------------------------------------------------------------- run driver
