@@ -91,13 +91,22 @@ class PolicyController:
     """Acts with a recurrent policy (:class:`hdtsil.nets.TrajectoryPolicy` or alike).
 
     Keeps the recurrent state ``h`` (N, H) on the policy's device and samples actions with its
-    own torch generator; observations are passed only when ``use_obs``.
+    own torch generator (or takes the most probable action when ``deterministic``);
+    observations are passed only when ``use_obs``.
     """
 
     learns = True
 
-    def __init__(self, policy: Any, seed: int, use_obs: bool, sees_condition: bool) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        seed: int,
+        use_obs: bool,
+        sees_condition: bool,
+        deterministic: bool = False,
+    ) -> None:
         self.policy = policy
+        self.deterministic = bool(deterministic)
         self.use_obs = bool(use_obs)
         self.sees_condition = bool(sees_condition)
         self.hidden_size = int(policy.hidden_size)
@@ -125,7 +134,16 @@ class PolicyController:
         self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
     ) -> ControlStep:
         o, demo, mask = self._inputs(obs, cond)
-        out = self.policy.act(o, emb, demo, mask, reset, self.h, generator=self.generator)
+        out = self.policy.act(
+            o,
+            emb,
+            demo,
+            mask,
+            reset,
+            self.h,
+            generator=self.generator,
+            deterministic=self.deterministic,
+        )
         self.h = out.h
         return ControlStep(
             out.action.cpu().numpy(), out.log_prob.cpu().numpy(), out.value.cpu().numpy()

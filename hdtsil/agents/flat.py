@@ -145,6 +145,7 @@ def build_collector(
     action_seed: int = 0,
     random_seed: int = 0,
     record_obs: bool | None = None,
+    deterministic: bool = False,
 ) -> Collector:
     """The collector of a flat method: its controller, demo source and learning reward.
 
@@ -158,7 +159,11 @@ def build_collector(
         if policy is None:
             raise ValueError(f"algo {algo.name} acts with a policy: none given")
         controller: Any = PolicyController(
-            policy, action_seed, use_obs=obs_input, sees_condition=algo.policy_sees_demo
+            policy,
+            action_seed,
+            use_obs=obs_input,
+            sees_condition=algo.policy_sees_demo,
+            deterministic=deterministic,
         )
     else:
         controller = ReplayRandomController(env.single_action_space, random_seed)
@@ -460,6 +465,7 @@ class FlatDTSIL:
         exploit: bool = True,
         seed: int = 1_000_003,
         task: Any = None,
+        greedy: bool = False,
     ) -> EvalResult:
         """Run ``num_episodes`` episodes in a fresh vector env, on copies of the buffer and the
         demo follower; training state is left untouched.
@@ -470,8 +476,9 @@ class FlatDTSIL:
         demonstration (the buffer's schedule at progress 1); otherwise demonstrations are
         sampled at the current progress. ``task``: another task with the same embedding
         width and action space (e.g. ``test6`` for an agent trained on ``train12``), run with
-        this run's task options; default the training task. Results come in env order, with
-        each episode's structure id (:meth:`EvalResult.per_structure`).
+        this run's task options; default the training task. ``greedy``: the policy takes its
+        most probable action instead of sampling (training samples). Results come in env order,
+        with each episode's structure id (:meth:`EvalResult.per_structure`).
         """
         if num_episodes < 1:
             raise ValueError(f"evaluate: num_episodes must be >= 1, got {num_episodes}")
@@ -510,6 +517,7 @@ class FlatDTSIL:
             env_seed=seed,
             action_seed=seed + 1,
             random_seed=seed + 2,
+            deterministic=greedy,
         )
         col.sinks = []  # evaluation episodes do not enter even the copied buffer
         ids = tuple(getattr(task, "structure_ids", ()) or ())
