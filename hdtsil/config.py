@@ -299,7 +299,48 @@ def _apple_gold(algo: str) -> AgentConfig:
     )
 
 
-TASK_FAMILY_DEFAULTS: dict[str, Callable[[str], AgentConfig]] = {"apple_gold": _apple_gold}
+def _deep_sea(algo: str) -> AgentConfig:
+    """Deep Sea (Appendix C.6, Table 1): m = Δt = 10, top-1, lr 2.5e-4, PPO+EXP λ = 0.2.
+
+    The paper's values: m = Δt = 10 (``imitation.part_len``, ``lookahead``), K = 1
+    (``buffer.top_k``), lr 2.5e-4 for PPO and SL, and the count bonus λ = 0.2 of PPO+EXP (the
+    paper's pick from {0.1, 0.2, 0.5, 1}). The rest is this project's choice for episodes of
+    exactly N = 10 or 30 steps that always end by termination:
+
+    - ``ppo.num_steps = 30``, a multiple of both suites' episode length: every env starts a
+      rollout at an episode start and it holds whole episodes only (3 on deepsea10, 1 on
+      deepsea30), so the recurrent policy is always unrolled from a fresh state and no
+      rollout ends mid-episode; with 32 envs an iteration is 960 steps (about 2,100 PPO
+      updates in 2M steps, where 128 steps would give about 490).
+    - ``bootstrap_truncated = False``: nothing is ever truncated (the task declares
+      ``time_limit_terminal``), so it changes nothing; set for clarity.
+    - ``net.encoder = "mlp"``: the policy also sees the one-hot observation, so the random
+      per-cell action mapping is a lookup of the cell; from the embedding (row/N, column/N)
+      alone the network would have to fit up to 900 random bits as a smooth function of two
+      numbers. The paper's network read "the observation itself" as its embedding.
+    - Everything else is Apple-Gold's (:func:`_apple_gold`): 32 envs, the same PPO numbers,
+      SL's adaptive J = 10 / 1 around 0.75 accuracy in 4 minibatches of 32 segments, SL only
+      once the buffer holds more than 32 trajectories (deepsea10 has 66 reachable cells),
+      r_im 0.1, the release's exploitation schedule reaching p = 1 at 87.5 % of training,
+      prefixes from t = 1. Untuned on Deep Sea so far.
+    """
+    uses_demo = algo in ("dtsil", "dtra")
+    base = _apple_gold(algo)
+    return replace(
+        base,
+        ppo=replace(base.ppo, lr=2.5e-4, num_steps=30, bootstrap_truncated=False),
+        net=replace(base.net, encoder="mlp", use_demo=uses_demo),
+        sl=replace(base.sl, lr=2.5e-4),
+        imitation=replace(base.imitation, part_len=10, lookahead=10),
+        buffer=replace(base.buffer, top_k=1),
+        exploration=replace(base.exploration, coef=0.2),
+    )
+
+
+TASK_FAMILY_DEFAULTS: dict[str, Callable[[str], AgentConfig]] = {
+    "apple_gold": _apple_gold,
+    "deep_sea": _deep_sea,
+}
 """Agent defaults per task family, as functions of the algorithm."""
 
 

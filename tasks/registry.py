@@ -17,7 +17,8 @@ command line resolves names.
 
 Built in: ``apple_gold`` (the original structure, random start in the 3x3 block),
 ``apple_gold_fixed`` (original structure, fixed start S), and the procedural suites ``train12``
-and ``test6`` (structures from ``maze_generator.splits``, imported only when they are used).
+and ``test6`` (structures from ``maze_generator.splits``, imported only when they are used),
+and Deep Sea ``deepsea10`` and ``deepsea30`` (``tasks.deep_sea``, family ``deep_sea``).
 The suites' envs append a structure id to the embedding (``embed_maze_id``), so their
 embedding spec has 4 dimensions and a cell never spans two mazes. The ids are global across
 the suites (train12: 0-11, test6: 12-17), so a test maze is never taken for a training one, and
@@ -37,6 +38,7 @@ from gymnasium.vector import VectorEnv
 from hdtsil.embedding import EmbeddingSpec
 from maze_generator.structure import Structure, builtin
 from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv
+from tasks.deep_sea import DeepSeaEnv, DeepSeaVectorEnv
 
 __all__ = [
     "REGISTRY",
@@ -365,3 +367,55 @@ _register_apple_gold(
     first_id=12,
     count=6,
 )
+
+
+# -- Deep Sea ------------------------------------------------------------------------------------
+def deep_sea_embedding_spec(size: int) -> EmbeddingSpec:
+    """``(row, column)`` as raw integers, both exact: one cell per grid cell (and per column of
+    the off-grid final row); the network sees them scaled by ``1 / size``, about [0, 1]."""
+    return EmbeddingSpec(dim=2, location_dims=(), net_scale=1.0 / size)
+
+
+DEEP_SEA_OPTIONS = (
+    TaskOption("stochastic", bool, False, "a right move fails with probability 1/N"),
+    TaskOption("mapping_seed", int, 0, "seed of the per-cell action mapping", low=0),
+)
+"""Options of every Deep Sea task (tasks/deep_sea.py documents their semantics)."""
+
+
+def _register_deep_sea(size: int) -> None:
+    """Register ``deepsea<size>``: the N x N Deep Sea of the paper's Appendix C.6."""
+    name = f"deepsea{size}"
+
+    def env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
+        # The embedding spec's net_scale is 1 / size: the size is the task's, not the caller's.
+        if kw.setdefault("size", size) != size:
+            raise ValueError(f"task {name!r}: size is fixed to {size} by the task")
+        return kw
+
+    def make_env(**kw: Any) -> DeepSeaEnv:
+        return DeepSeaEnv(**env_kwargs(kw))
+
+    def make_vector_env(num_envs: int, **kw: Any) -> DeepSeaVectorEnv:
+        return DeepSeaVectorEnv(num_envs, **env_kwargs(kw))
+
+    register(
+        TaskSpec(
+            name=name,
+            description=f"Deep Sea {size}x{size}: +1 only by moving right at every one of the "
+            f"{size} steps (optimum 0.99)",
+            family="deep_sea",
+            embedding_spec=deep_sea_embedding_spec(size),
+            env_factory=make_env,
+            vector_env_factory=make_vector_env,
+            options=DEEP_SEA_OPTIONS,
+            # Every episode lasts exactly `size` steps and ends by termination (the agent
+            # leaves the grid); nothing is ever truncated.
+            time_limit_terminal=True,
+            default_algo="dtsil",
+        )
+    )
+
+
+_register_deep_sea(10)
+_register_deep_sea(30)

@@ -1,0 +1,378 @@
+"""Deep Sea (Osband et al., "Deep Exploration via Randomized Value Functions"; bsuite), the
+hard-exploration chain of the DTSIL paper's Appendix C.6.
+
+Two implementations of one set of dynamics:
+
+- :class:`DeepSeaEnv`, a single :class:`gymnasium.Env` written as plain, obvious Python
+  (registered as ``hdtsil/DeepSea-v0``);
+- :class:`DeepSeaVectorEnv`, a native numpy :class:`gymnasium.vector.VectorEnv` stepping N
+  worlds as arrays, with same-step autoreset.
+
+For the same seeds (sub-env i seeded with ``seed + i``) they give exactly the same transitions;
+the tests check this.
+
+Dynamics (N = ``size``)
+    The grid has N rows and N columns; the agent starts in the top-left cell (row 0, column
+    0). Every step moves it one row down and one column left or right (the column is clipped
+    to [0, N - 1]), so an episode lasts exactly N steps: the N-th step, taken from the last
+    row, leaves the grid (row N) and ``terminated`` is set. It is never ``truncated``.
+
+Actions
+    ``Discrete(2)``. Which of the two actions moves right differs from cell to cell: in cell
+    (r, c) action ``right_actions[r, c]`` moves right and the other one left. The table is
+    drawn once, from its own generator ``numpy.random.default_rng(mapping_seed)``
+    (``integers(0, 2, (N, N))``), and is fixed for the env's life: the dynamics seed given to
+    ``reset`` never changes it, and the same ``mapping_seed`` gives the same table in every
+    env (this is the task's structure, like a maze).
+
+Rewards
+    A right move (the action that moves right, whether the move then succeeds or not) costs
+    ``0.01 / N``; the right move from the bottom-right cell (N - 1, N - 1) adds +1. Since a
+    left move (or a failed right move) leaves the column at most ``row - 1`` for the rest of
+    the episode, that cell is reached only by moving right at each of the first N - 1 steps;
+    the optimum, right at every step, is ``1 - 0.01 = 0.99``; everything else is at most 0.
+
+Stochastic variant (``stochastic=True``)
+    A right move fails with probability 1/N (the agent then keeps its column; the cost is
+    paid, and the +1 of the last step is paid too; the best expected return is
+    ``(1 - 1/N) ** (N - 1) - 0.01``). Randomness comes from the env's seeded
+    generator and only at reset, as one block ``rng.random(N)``: step t's right move fails when
+    its uniform ``u[t] < 1 / N``. The deterministic env draws nothing.
+
+Observations
+    float32 ``(N * N,)``: the one-hot of the cell ``row * N + column``; the state after the
+    last step (row N, off the grid) is all zeros (as in bsuite).
+
+Info
+    ``info["embedding"]``: float32 ``(row, column)`` as raw integers (0..N and 0..N-1), both
+    exact dimensions of the task's :class:`~hdtsil.embedding.EmbeddingSpec` (no location
+    dimensions: a cell of the buffer is one grid cell, the off-grid final state one cell per
+    column); the network sees them scaled by 1/N (``net_scale``). Integers are exact in float32,
+    and the spec compares exact dimensions after rounding to 1e-6 units, so no two cells can
+    ever be merged or one cell split by float noise.
+
+Version history
+    v0: initial version (this project).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Final
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+__all__ = [
+    "ENV_ID",
+    "GOAL_REWARD",
+    "MOVE_COST",
+    "NUM_ACTIONS",
+    "DeepSeaEnv",
+    "DeepSeaVectorEnv",
+    "right_actions",
+]
+
+ENV_ID: Final = "hdtsil/DeepSea-v0"
+
+NUM_ACTIONS: Final = 2
+GOAL_REWARD: Final = 1.0
+"""Reward of the right move out of the bottom-right cell."""
+MOVE_COST: Final = 0.01
+"""Total cost of N right moves: one right move costs ``MOVE_COST / N``."""
+
+
+def right_actions(size: int, mapping_seed: int) -> np.ndarray:
+    """(size, size) int64: the action that moves right in each cell (row, column).
+
+    Drawn from ``numpy.random.default_rng(mapping_seed)`` alone, so it depends on nothing but
+    its two arguments.
+    """
+    table = np.random.default_rng(mapping_seed).integers(0, NUM_ACTIONS, size=(size, size))
+    table.setflags(write=False)
+    return table
+
+
+def _check_args(size: Any, mapping_seed: Any) -> tuple[int, int]:
+    for name, value, low in (("size", size, 1), ("mapping_seed", mapping_seed, 0)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(size), int(mapping_seed)
+
+
+def _observation_space(size: int) -> spaces.Box:
+    return spaces.Box(0.0, 1.0, shape=(size * size,), dtype=np.float32)
+
+
+class DeepSeaEnv(gymnasium.Env[np.ndarray, np.int64]):
+    """Deep Sea, one agent (the dynamics are in this module's docstring).
+
+    Actions: ``Discrete(2)``, which one moves right depends on the cell (``right_actions``).
+    Observations: ``Box(0, 1, (N * N,), float32)``, the one-hot of the cell (zeros after the
+    last step).
+    Rewards: ``-0.01 / N`` per right move, +1 for the right move from the bottom-right cell.
+    Episode end: ``terminated`` after exactly N steps; never truncated.
+    Info: ``embedding`` float32 ``(row, column)``.
+    Version history: v0, initial version.
+
+    Args:
+        size: N, the rows and columns of the grid and the steps of an episode.
+        stochastic: a right move fails (the column stays) with probability 1/N.
+        mapping_seed: seed of the per-cell action mapping (independent of the dynamics seed).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, size: int = 10, stochastic: bool = False, mapping_seed: int = 0) -> None:
+        self.size, self.mapping_seed = _check_args(size, mapping_seed)
+        self.stochastic = bool(stochastic)
+        self.right_actions = right_actions(self.size, self.mapping_seed)
+        self.move_cost = MOVE_COST / self.size
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+        self.observation_space = _observation_space(self.size)
+        self._row = 0
+        self._col = 0
+        self._fail_u: np.ndarray | None = None
+        self._started = False
+
+    @property
+    def agent_cell(self) -> tuple[int, int]:
+        """(row, column) of the agent (row N after the last step)."""
+        return self._row, self._col
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._row, self._col = 0, 0
+        if self.stochastic:
+            self._fail_u = self.np_random.random(self.size)
+        self._started = True
+        return self._obs(), self._info()
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("DeepSeaEnv.step: call reset() first")
+        if self._row >= self.size:
+            raise RuntimeError("DeepSeaEnv.step: the episode is over; call reset()")
+        a = np.asarray(action)
+        if a.shape != () or a.dtype.kind not in "iu" or not 0 <= int(a) < NUM_ACTIONS:
+            raise ValueError(f"DeepSeaEnv.step: action must be 0 or 1, got {action!r}")
+        n = self.size
+        right = int(a) == self.right_actions[self._row, self._col]
+        reward = 0.0
+        if right:
+            if self._col == n - 1:
+                reward += GOAL_REWARD
+            reward -= self.move_cost
+            failed = self._fail_u is not None and self._fail_u[self._row] < 1.0 / n
+            if not failed:
+                self._col = min(self._col + 1, n - 1)
+        else:
+            self._col = max(self._col - 1, 0)
+        self._row += 1
+        terminated = self._row == n
+        return self._obs(), reward, terminated, False, self._info()
+
+    def _obs(self) -> np.ndarray:
+        obs = np.zeros(self.size * self.size, dtype=np.float32)
+        if self._row < self.size:
+            obs[self._row * self.size + self._col] = 1.0
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        return {"embedding": np.array([self._row, self._col], dtype=np.float32)}
+
+
+class DeepSeaVectorEnv(VectorEnv):
+    """N Deep Sea worlds stepped as numpy arrays, same-step autoreset.
+
+    The dynamics, spaces and arguments are those of :class:`DeepSeaEnv` (one sub-env each);
+    sub-env i, seeded with ``seed + i``, gives exactly the transitions of ``DeepSeaEnv`` seeded
+    with ``seed + i`` and reset after every episode.
+
+    How: the state is two int64 rows (row, column); a step is a lookup of the right action in
+    the flat mapping table and a few whole-array ops. In the stochastic variant each sub-env
+    pre-draws the failure uniforms of its next ``episodes_ahead`` episodes in one call of its
+    generator (the same numbers, in the same order, as that many resets of ``DeepSeaEnv``).
+
+    ``step`` returns ``(obs, rewards float64 (N,), terminated (N,), truncated (N,), info)`` where,
+    for an env whose episode ended, ``obs`` is already the first observation of its next episode,
+    and ``info`` holds (``docs/interfaces.md``, "Vector environments"): ``embedding`` (N, 2),
+    ``final_embedding`` (N, 2), ``final_obs`` (N, size * size), ``episode_return`` (N,) and
+    ``episode_length`` (N,) (valid where done, 0 elsewhere).
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(
+        self,
+        num_envs: int,
+        size: int = 10,
+        stochastic: bool = False,
+        mapping_seed: int = 0,
+        episodes_ahead: int = 64,
+    ) -> None:
+        for arg, value in (("num_envs", num_envs), ("episodes_ahead", episodes_ahead)):
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                raise ValueError(f"{arg} must be a positive integer, got {value!r}")
+        self.size, self.mapping_seed = _check_args(size, mapping_seed)
+        self.num_envs = n = int(num_envs)
+        self.stochastic = bool(stochastic)
+        self.right_actions = right_actions(self.size, self.mapping_seed)
+        self._right_flat = self.right_actions.reshape(-1)
+        self.move_cost = MOVE_COST / self.size
+        self.single_action_space = spaces.Discrete(NUM_ACTIONS)
+        self.action_space = batch_space(self.single_action_space, n)
+        self.single_observation_space = _observation_space(self.size)
+        self.observation_space = batch_space(self.single_observation_space, n)
+
+        self._rngs: list[np.random.Generator] | None = None
+        self._row = np.zeros(n, dtype=np.int64)
+        self._col = np.zeros(n, dtype=np.int64)
+        self._return = np.zeros(n, dtype=np.float64)
+        self._envs = np.arange(n)
+        # Stochastic variant: (n, ahead, size) pre-drawn uniforms, _next[i] the next unused
+        # episode of sub-env i, _fails (n, size) whether each step's right move fails in the
+        # current episode.
+        self._ahead = int(episodes_ahead)
+        self._pre_u = np.zeros((n, self._ahead, self.size) if self.stochastic else (0, 0, 0))
+        self._next = np.zeros(n, dtype=np.int64)
+        self._fails = np.zeros((n, self.size), dtype=bool)
+        self._started = False
+
+    @property
+    def agent_cells(self) -> np.ndarray:
+        """(N, 2) int64 (row, column) of each agent."""
+        return np.stack([self._row, self._col], axis=1)
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start a new episode in every sub-env; an int seed seeds sub-env i with ``seed + i``.
+
+        A sequence gives one seed per sub-env; ``None`` (or a None entry) continues the
+        sub-env's generator (a fresh random one on the first reset).
+        """
+        n = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, int | np.integer):
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"reset: got {len(seeds)} seeds for {n} envs")
+        if self._rngs is None:
+            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+            fresh: Sequence[int] = range(n)
+        else:
+            fresh = [i for i, s in enumerate(seeds) if s is not None]
+            for i in fresh:
+                self._rngs[i] = seeding.np_random(seeds[i])[0]
+        if self.stochastic:
+            for i in fresh:
+                self._refill(i)
+        self._start_episodes(self._envs)
+        self._started = True
+        return self._obs(self._row, self._col), {"embedding": self._embedding()}
+
+    def step(
+        self, actions: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("DeepSeaVectorEnv.step: call reset() first")
+        n, size = self.num_envs, self.size
+        a = np.asarray(actions)
+        if a.shape != (n,) or a.dtype.kind not in "iu":
+            raise ValueError(
+                f"DeepSeaVectorEnv.step: actions must be an integer array of shape ({n},), "
+                f"got {a.dtype} {a.shape}"
+            )
+        if a.dtype != np.int64:
+            a = a.astype(np.int64)
+        if a.view(np.uint64).max() >= NUM_ACTIONS:  # as unsigned, a negative action is huge
+            raise ValueError(f"DeepSeaVectorEnv.step: actions must be 0 or 1, got {a}")
+        row, col = self._row, self._col
+        right = a == self._right_flat.take(row * size + col)
+        # The same float operations as DeepSeaEnv: (0 or +1) - cost where right, else 0.
+        reward = (right & (col == size - 1)) * GOAL_REWARD
+        reward -= right * self.move_cost
+        moves = right.astype(np.int64)
+        if self.stochastic:
+            moves &= ~self._fails[self._envs, row]
+        moves -= ~right
+        col += moves
+        np.clip(col, 0, size - 1, out=col)
+        row += 1
+        self._return += reward
+        final_obs = self._obs(row, col)
+        final_embedding = self._embedding()
+        terminated = row == size
+        truncated = np.zeros(n, dtype=bool)
+        ended = terminated.nonzero()[0]
+        if ended.size:
+            episode_return = self._return * terminated
+            episode_length = row * terminated
+            self._start_episodes(ended)
+            # Built from the state (a scatter into zeros) rather than copied and patched.
+            obs, embedding = self._obs(row, col), self._embedding()
+        else:
+            episode_return = np.zeros(n)
+            episode_length = np.zeros(n, dtype=np.int64)
+            obs, embedding = final_obs.copy(), final_embedding.copy()
+        info = {
+            "embedding": embedding,
+            "final_embedding": final_embedding,
+            "final_obs": final_obs,
+            "episode_return": episode_return,
+            "episode_length": episode_length,
+        }
+        return obs, reward, terminated, truncated, info
+
+    # -- internals -------------------------------------------------------------------------------
+    def _obs(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
+        """One-hot observations of the cells (row, col); zeros where row == size."""
+        size = self.size
+        obs = np.zeros((row.size, size * size), dtype=np.float32)
+        on = row < size
+        obs[on.nonzero()[0], (row * size + col)[on]] = 1.0
+        return obs
+
+    def _embedding(self, envs: np.ndarray | None = None) -> np.ndarray:
+        if envs is None:
+            return np.stack([self._row, self._col], axis=1).astype(np.float32)
+        return np.stack([self._row[envs], self._col[envs]], axis=1).astype(np.float32)
+
+    def _refill(self, i: int) -> None:
+        """Pre-draw sub-env i's failure uniforms for its next episodes."""
+        assert self._rngs is not None
+        self._pre_u[i] = self._rngs[i].random((self._ahead, self.size))
+        self._next[i] = 0
+
+    def _start_episodes(self, envs: np.ndarray) -> None:
+        """Put the sub-envs ``envs`` at the start of their next episode."""
+        self._row[envs] = 0
+        self._col[envs] = 0
+        self._return[envs] = 0.0
+        if self.stochastic:
+            for i in envs[self._next[envs] == self._ahead].tolist():
+                self._refill(i)
+            rows = self._next[envs]
+            self._fails[envs] = self._pre_u[envs, rows] < 1.0 / self.size
+            self._next[envs] = rows + 1
+
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="tasks.deep_sea:DeepSeaEnv",
+        vector_entry_point="tasks.deep_sea:DeepSeaVectorEnv",
+    )
