@@ -63,11 +63,11 @@ from typing import Any, Final
 import gymnasium
 import numpy as np
 from gymnasium import spaces
-from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from maze_generator.structure import APPLE, FLOOR, ROCK, WALL, Structure, builtin
+from tasks._vector import reseed_sub_envs
 
 __all__ = [
     "ACTION_DELTAS",
@@ -697,21 +697,7 @@ class AppleGoldVectorEnv(VectorEnv):
         sub-env's generator (a fresh random one on the first reset).
         """
         n = self.num_envs
-        if seed is None:
-            seeds: list[int | None] = [None] * n
-        elif isinstance(seed, int | np.integer):
-            seeds = [int(seed) + i for i in range(n)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != n:
-                raise ValueError(f"reset: got {len(seeds)} seeds for {n} envs")
-        if self._rngs is None:
-            self._rngs = [seeding.np_random(s)[0] for s in seeds]
-            fresh: Sequence[int] = range(n)
-        else:
-            fresh = [i for i, s in enumerate(seeds) if s is not None]
-            for i in fresh:
-                self._rngs[i] = seeding.np_random(seeds[i])[0]
+        self._rngs, fresh = reseed_sub_envs(self._rngs, seed, n)
         for i in fresh:
             self._refill(i)
         rows = self._start_episodes(np.arange(n))
