@@ -335,30 +335,22 @@ def test_public_surface():
 def test_greedy_evaluation_takes_the_most_probable_action():
     agent = FlatDTSIL("apple_gold", small("apple_gold", "ppo"))
     assert agent.evaluate(num_episodes=4, greedy=True, seed=1).returns.shape == (4,)
+
     # Greedy acting draws nothing from the action generator: same env seed, same episodes,
     # whatever the action stream would have been.
-    col = build_collector(
-        tasks.get("apple_gold").make_vector_env(2),
-        agent.spec,
-        agent.algo,
-        TrajectoryBuffer(agent.spec, BufferConfig(), seed=0),
-        agent.policy,
-        None,
-        32,
-        env_seed=3,
-        action_seed=4,
-        deterministic=True,
-    )
-    col2 = build_collector(
-        tasks.get("apple_gold").make_vector_env(2),
-        agent.spec,
-        agent.algo,
-        TrajectoryBuffer(agent.spec, BufferConfig(), seed=0),
-        agent.policy,
-        None,
-        32,
-        env_seed=3,
-        action_seed=99,
-        deterministic=True,
-    )
+    def greedy_collector(action_seed: int):
+        return build_collector(
+            tasks.get("apple_gold").make_vector_env(2),
+            agent.spec,
+            agent.algo,
+            TrajectoryBuffer(agent.spec, BufferConfig(), seed=0),
+            agent.policy,
+            None,
+            32,
+            env_seed=3,
+            action_seed=action_seed,
+            deterministic=True,
+        )
+
+    col, col2 = greedy_collector(4), greedy_collector(99)
     np.testing.assert_array_equal(col.collect().rollout.actions, col2.collect().rollout.actions)
