@@ -22,7 +22,7 @@ import numpy as np
 
 from hdtsil.fileio import atomic_write_text
 
-__all__ = ["command_line", "machine_info", "write_json", "write_record"]
+__all__ = ["VectorEnvRunner", "command_line", "machine_info", "write_json", "write_record"]
 
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root."""
@@ -126,3 +126,32 @@ def write_record(
     }
     write_json(path, record)
     print(f"wrote {path}")
+
+
+class VectorEnvRunner:
+    """A vector env stepped with pre-drawn random actions, timed trial by trial (the vector-env
+    benchmarks interleave the trials of several runners so that load falls on all alike)."""
+
+    def __init__(self, key: tuple, env: Any, num_actions: int, seed: int) -> None:
+        self.key = key
+        self.env = env
+        self.num_envs = int(env.num_envs)
+        self.env.reset(seed=seed)
+        self.actions = np.random.default_rng(seed).integers(
+            0, num_actions, size=(256, self.num_envs)
+        )
+        self.steps = 0
+        self.trial(0.0)  # warm-up
+
+    def trial(self, seconds: float) -> float:
+        """Step for about ``seconds``; environment steps per second."""
+        env, actions, n = self.env, self.actions, self.num_envs
+        done, start = 0, time.perf_counter()
+        while True:
+            for _ in range(16):
+                env.step(actions[self.steps % 256])
+                self.steps += 1
+            done += 16
+            elapsed = time.perf_counter() - start
+            if elapsed >= seconds:
+                return done * n / elapsed

@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 from pathlib import Path
 
 import gymnasium
 import numpy as np
-from _common import write_record
+from _common import VectorEnvRunner, write_record
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from hdtsil.runtime import tune_allocator
@@ -43,29 +42,10 @@ def make(impl: str, size: int, num_envs: int) -> gymnasium.vector.VectorEnv:
     )
 
 
-class Runner:
-    """A vector env with its pre-drawn random actions, timed trial by trial."""
-
-    def __init__(self, impl: str, size: int, num_envs: int, seed: int) -> None:
-        self.key = (impl, size, num_envs)
-        self.env = make(impl, size, num_envs)
-        self.env.reset(seed=seed)
-        self.actions = np.random.default_rng(seed).integers(0, 2, size=(256, num_envs))
-        self.steps = 0
-        self.trial(0.0)  # warm-up
-
-    def trial(self, seconds: float) -> float:
-        """Step for about ``seconds``; environment steps per second."""
-        env, actions, n = self.env, self.actions, self.key[2]
-        done, start = 0, time.perf_counter()
-        while True:
-            for _ in range(16):
-                env.step(actions[self.steps % 256])
-                self.steps += 1
-            done += 16
-            elapsed = time.perf_counter() - start
-            if elapsed >= seconds:
-                return done * n / elapsed
+def make_runner(impl: str, size: int, num_envs: int, seed: int) -> VectorEnvRunner:
+    """The timed runner of one configuration."""
+    env = make(impl, size, num_envs)
+    return VectorEnvRunner((impl, size, num_envs), env, 2, seed)
 
 
 def main() -> None:
@@ -89,7 +69,7 @@ def main() -> None:
     configs = [
         (impl, size, n) for size in args.sizes for n in args.envs for impl in ("native", "sync")
     ]
-    runners = [Runner(*c, seed=args.seed) for c in configs]
+    runners = [make_runner(*c, seed=args.seed) for c in configs]
     trials: dict[tuple[str, int, int], list[float]] = {r.key: [] for r in runners}
     for _ in range(args.trials):
         for r in runners:

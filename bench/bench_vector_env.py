@@ -19,7 +19,7 @@ from pathlib import Path
 import gymnasium
 import numpy as np
 import torch
-from _common import command_line, machine_info, write_json
+from _common import VectorEnvRunner, command_line, machine_info, write_json
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv
@@ -59,29 +59,10 @@ def make(impl: str, obs_type: str, num_envs: int) -> gymnasium.vector.VectorEnv:
     )
 
 
-class Runner:
-    """A vector env with its pre-drawn random actions, timed trial by trial."""
-
-    def __init__(self, impl: str, obs_type: str, num_envs: int, seed: int) -> None:
-        self.key = (impl, obs_type, num_envs)
-        self.env = make(impl, obs_type, num_envs)
-        self.env.reset(seed=seed)
-        self.actions = np.random.default_rng(seed).integers(0, 5, size=(256, num_envs))
-        self.steps = 0
-        self.trial(0.0)  # warm-up
-
-    def trial(self, seconds: float) -> float:
-        """Step for about ``seconds``; environment steps per second."""
-        env, actions, n = self.env, self.actions, self.key[2]
-        done, start = 0, time.perf_counter()
-        while True:
-            for _ in range(16):
-                env.step(actions[self.steps % 256])
-                self.steps += 1
-            done += 16
-            elapsed = time.perf_counter() - start
-            if elapsed >= seconds:
-                return done * n / elapsed
+def make_runner(impl: str, obs_type: str, num_envs: int, seed: int) -> VectorEnvRunner:
+    """The timed runner of one configuration."""
+    env = make(impl, obs_type, num_envs)
+    return VectorEnvRunner((impl, obs_type, num_envs), env, 5, seed)
 
 
 def main() -> None:
@@ -99,7 +80,7 @@ def main() -> None:
         for n in args.envs
         for impl, obs_type in (("native", "vector"), ("native", "rgb"), ("sync", "vector"))
     ]
-    runners = [Runner(*c, seed=args.seed) for c in configs]
+    runners = [make_runner(*c, seed=args.seed) for c in configs]
     trials: dict[tuple[str, str, int], list[float]] = {r.key: [] for r in runners}
     for _ in range(args.trials):  # interleaved, so load changes hit every config alike
         for r in runners:
