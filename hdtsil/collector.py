@@ -340,11 +340,8 @@ class Collector:
     def collect(self, progress: float = 0.0) -> CollectResult:
         """Run ``num_steps`` steps of every env; ``progress`` in [0, 1] drives the buffer's
         explore/exploit schedule for demonstrations sampled during this rollout. The policy
-        keeps its demo encodings between steps (``TrajectoryPolicy.demo_cache``)."""
-        policy = getattr(self.controller, "policy", None)
-        if policy is None or not hasattr(policy, "demo_cache"):
-            return self._collect(progress)
-        with policy.demo_cache():
+        keeps its demo encodings between steps (the controller's ``rollout()`` context)."""
+        with self.controller.rollout():
             return self._collect(progress)
 
     def _condition(self) -> Any:
@@ -423,9 +420,9 @@ class Collector:
                 if cut.any():
                     # V of the state the episode was cut at: the recurrent state after the
                     # step, shown the part of that step (reset first where it switched).
-                    keep = np.zeros(n, dtype=bool) if switched is None else switched
+                    part_reset = np.zeros(n, dtype=bool) if switched is None else switched
                     v = ctrl.value(
-                        final_obs if obs_in else None, final_emb, self._condition(), keep
+                        final_obs if obs_in else None, final_emb, self._condition(), part_reset
                     )
                     final_val_buf[t] = np.where(cut, v, 0.0)
             self.recorder.append(

@@ -53,6 +53,7 @@ from hdtsil.schedules import (
 )
 from hdtsil.sil import SILConfig
 from hdtsil.sl import SLConfig
+from hdtsil.values import parse_scalar
 
 Algo = Literal["dtsil", "ppo", "ppo_exp", "ppo_sil", "dtra"]
 ALGOS: tuple[str, ...] = get_args(Algo)
@@ -383,10 +384,6 @@ def _is_union(tp: Any) -> bool:
     return get_origin(tp) in (typing.Union, types.UnionType)
 
 
-_TRUE = {"1", "true", "yes", "on"}
-_FALSE = {"0", "false", "no", "off"}
-
-
 def convert(raw: Any, tp: Any, name: str) -> Any:
     """Convert ``raw`` (a string from the command line, or JSON data) to annotation ``tp``."""
     if tp is Any:
@@ -439,38 +436,8 @@ def convert(raw: Any, tp: Any, name: str) -> Any:
         else:
             values = list(items)
         return tuple(values) if origin is tuple else values
-    if tp is bool:
-        if isinstance(raw, bool):
-            return raw
-        if isinstance(raw, str) and raw.lower() in _TRUE | _FALSE:
-            return raw.lower() in _TRUE
-        raise ConfigError(f"{name} must be true or false, got {raw!r}")
-    if tp is int:
-        if isinstance(raw, bool):
-            raise ConfigError(f"{name} must be an integer, got {raw!r}")
-        if isinstance(raw, int):
-            return raw
-        try:
-            value = float(raw)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name} must be an integer, got {raw!r}") from None
-        if not value.is_integer():
-            raise ConfigError(f"{name} must be an integer, got {raw!r}")
-        return int(value)
-    if tp is float:
-        if isinstance(raw, bool):
-            raise ConfigError(f"{name} must be a number, got {raw!r}")
-        try:
-            value = float(raw)
-        except (TypeError, ValueError):
-            raise ConfigError(f"{name} must be a number, got {raw!r}") from None
-        if math.isnan(value):
-            raise ConfigError(f"{name} must be a number, got {raw!r}")
-        return value
-    if tp is str:
-        if not isinstance(raw, str):
-            raise ConfigError(f"{name} must be a string, got {raw!r}")
-        return raw
+    if tp in (bool, int, float, str):
+        return parse_scalar(raw, tp, name, ConfigError)
     if is_dataclass(tp):
         if not isinstance(raw, Mapping):
             raise ConfigError(f"{name} is a section ({tp.__name__}); set one of its fields")

@@ -23,6 +23,7 @@ condition), not a branch in the collector. Each component exposes ``state_dict``
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from typing import Any, NamedTuple, Protocol
 
@@ -73,6 +74,7 @@ class Controller(Protocol):
     """Where the controller's tensors live (the collector exchanges numpy with the envs)."""
 
     def start(self, num_envs: int) -> None: ...
+    def rollout(self) -> contextlib.AbstractContextManager[None]: ...
     def act(
         self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
     ) -> ControlStep: ...
@@ -124,6 +126,10 @@ class PolicyController:
 
     def start(self, num_envs: int) -> None:
         self.h = self.policy.initial_state(num_envs)
+
+    def rollout(self) -> contextlib.AbstractContextManager[None]:
+        """Around a rollout: the policy keeps its demo encodings between steps."""
+        return self.policy.demo_cache()
 
     def _inputs(self, obs: np.ndarray | None, cond: Condition) -> tuple[Any, Any, Any]:
         if self.sees_condition:
@@ -200,6 +206,9 @@ class ReplayRandomController:
         self._demo_actions = np.zeros((n, 64, *self.action_shape), dtype=self.action_dtype)
         self._demo_len = np.zeros(n, dtype=np.int64)
         self._t = np.zeros(n, dtype=np.int64)
+
+    def rollout(self) -> contextlib.AbstractContextManager[None]:
+        return contextlib.nullcontext()
 
     def on_step(self, t_in_episode: np.ndarray) -> None:
         self._t = t_in_episode
@@ -377,11 +386,10 @@ class CountBonusReward:
         return step.env_reward + self.coef / np.sqrt(visits)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"keys": self.counter._keys.copy(), "counts": self.counter._counts.copy()}
+        return self.counter.state_dict()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.counter._keys = state["keys"].copy()
-        self.counter._counts = state["counts"].copy()
+        self.counter.load_state_dict(state)
 
 
 class CellCounter:
@@ -422,6 +430,15 @@ class CellCounter:
             pos = np.searchsorted(self._keys, uniq)
         self._counts[pos] += counts
         return self._counts[pos][inverse]
+
+    def state_dict(self) -> dict[str, Any]:
+        """The sorted keys and their counts (copies)."""
+        return {"keys": self._keys.copy(), "counts": self._counts.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        self._keys = state["keys"].copy()
+        self._counts = state["counts"].copy()
 
     def count(self, keys: np.ndarray) -> np.ndarray:
         """Current counts of the rows of ``keys`` (0 for unseen), without visiting."""

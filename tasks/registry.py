@@ -36,6 +36,7 @@ import gymnasium
 from gymnasium.vector import VectorEnv
 
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.values import parse_scalar
 from maze_generator.structure import Structure, builtin
 from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv
 from tasks.deep_sea import DeepSeaEnv, DeepSeaVectorEnv
@@ -68,10 +69,6 @@ class TaskOptionError(ValueError):
     """A task option that the task does not declare, or a value it does not accept."""
 
 
-_TRUE = {"1", "true", "yes", "on"}
-_FALSE = {"0", "false", "no", "off"}
-
-
 @dataclass(frozen=True)
 class TaskOption:
     """One option a task's environments take, as a run's config may set it."""
@@ -94,35 +91,7 @@ class TaskOption:
     def convert(self, raw: Any, task: str) -> Any:
         """``raw`` (a string from the command line, or JSON data) as a checked value."""
         where = f"task {task!r}: option {self.name}"
-        tp = self.type
-        value: Any
-        try:
-            if tp is bool:
-                if isinstance(raw, bool):
-                    value = raw
-                elif isinstance(raw, str) and raw.lower() in _TRUE | _FALSE:
-                    value = raw.lower() in _TRUE
-                else:
-                    raise ValueError
-            elif tp is int:
-                if isinstance(raw, bool):
-                    raise ValueError
-                f = float(raw)
-                if not f.is_integer():
-                    raise ValueError
-                value = int(f)
-            elif tp is float:
-                if isinstance(raw, bool):
-                    raise ValueError
-                value = float(raw)
-                if value != value:  # NaN
-                    raise ValueError
-            else:
-                if not isinstance(raw, str):
-                    raise ValueError
-                value = raw
-        except (TypeError, ValueError):
-            raise TaskOptionError(f"{where} must be a {tp.__name__}, got {raw!r}") from None
+        value = parse_scalar(raw, self.type, where, TaskOptionError)
         if self.choices and value not in self.choices:
             raise TaskOptionError(f"{where} must be one of {list(self.choices)}, got {raw!r}")
         if self.low is not None and value < self.low:
