@@ -1,7 +1,8 @@
 """hdtsil: Diverse Trajectory-conditioned Self-Imitation Learning, flat and hierarchical.
 
-Public surface: :class:`EmbeddingSpec`, :class:`TrajectoryBuffer` and :class:`FlatDTSIL` (DTSIL
-and its baselines on one task). The agents are imported on first use, so ``import hdtsil``
+Public surface: :class:`EmbeddingSpec`, :class:`TrajectoryBuffer`, :class:`FlatDTSIL` (DTSIL
+and its baselines on one task) and :class:`HierarchicalDTSIL` (the two-level agent on suites of
+mazes). The agents are imported on first use, so ``import hdtsil``
 stays light and ``tasks`` can import ``hdtsil.embedding`` without a cycle.
 """
 
@@ -13,13 +14,15 @@ from hdtsil.embedding import EmbeddingSpec
 
 if TYPE_CHECKING:
     from hdtsil.agents.flat import FlatDTSIL
+    from hdtsil.agents.hierarchical import HierarchicalDTSIL
     from hdtsil.buffer import TrajectoryBuffer
 
-__all__ = ["EmbeddingSpec", "FlatDTSIL", "TrajectoryBuffer"]
+__all__ = ["EmbeddingSpec", "FlatDTSIL", "HierarchicalDTSIL", "TrajectoryBuffer"]
 __version__ = "0.1.0"
 
 _LAZY = {
     "FlatDTSIL": "hdtsil.agents.flat",
+    "HierarchicalDTSIL": "hdtsil.agents.hierarchical",
     "TrajectoryBuffer": "hdtsil.buffer",
 }
 

@@ -55,7 +55,7 @@ from hdtsil.sil import SILConfig
 from hdtsil.sl import SLConfig
 from hdtsil.values import parse_scalar
 
-Algo = Literal["dtsil", "ppo", "ppo_exp", "ppo_sil", "dtra"]
+Algo = Literal["dtsil", "ppo", "ppo_exp", "ppo_sil", "dtra", "hdtsil"]
 ALGOS: tuple[str, ...] = get_args(Algo)
 
 
@@ -109,6 +109,46 @@ class ExplorationConfig:
 
 
 @dataclass(frozen=True)
+class HierConfig:
+    """The hierarchical agent (``algo = "hdtsil"``, Appendix C.9; hdtsil.agents.hierarchical)."""
+
+    horizon: int = 5
+    """c: steps a sub-goal lasts at most; sub-goals are cells 1 to c steps from the agent."""
+    iterations: int = 45
+    """K: value-propagation rounds of the high-level network (>= the longest path planned)."""
+    channels: int = 16
+    """Per-cell feature channels of the high-level network."""
+    low_units: int = 128
+    """Units of the low-level network's two fully-connected layers."""
+    goal_bonus: float = 1.0
+    """High-level reward on the step the agent reaches its long-term goal."""
+    reach_reward: float = 1.0
+    """Low-level reward on the step the agent reaches its sub-goal."""
+    env_reward_scale: float = 0.1
+    """Factor on the environment reward in the high level's reward."""
+    gold_reward: float = 10.0
+    """A stored trajectory whose total reaches this found the gold: exploitation then aims at
+    the gold the observation shows (its cell varies per episode)."""
+    sl_samples: int = 256
+    """States per supervised update of each level (from buffer trajectories, C.9)."""
+    eval_every: int = 0
+    """Environment steps between zero-shot evaluations on ``eval_task`` (0: never)."""
+    eval_task: str = "test6"
+    """Task of the periodic zero-shot evaluation (its structures never enter the buffer)."""
+    eval_episodes: int = 60
+    """Episodes of each periodic evaluation."""
+
+    def __post_init__(self) -> None:
+        c = type(self)
+        for name in ("horizon", "iterations", "channels", "low_units", "sl_samples"):
+            _require(getattr(self, name) >= 1, c, name, "must be >= 1", getattr(self, name))
+        _require(self.eval_every >= 0, c, "eval_every", "must be >= 0", self.eval_every)
+        _require(self.eval_episodes >= 1, c, "eval_episodes", "must be >= 1", self.eval_episodes)
+        for name in ("goal_bonus", "reach_reward", "env_reward_scale"):
+            _require(getattr(self, name) >= 0, c, name, "must be >= 0", getattr(self, name))
+
+
+@dataclass(frozen=True)
 class AgentConfig:
     """Everything that defines an agent and how it learns (but not the run around it)."""
 
@@ -128,6 +168,8 @@ class AgentConfig:
     """Imitation reward and demonstration parts."""
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     """Count-based bonus (PPO+EXP only)."""
+    hier: HierConfig = field(default_factory=HierConfig)
+    """The hierarchy: sub-goal horizon, networks, rewards, periodic evaluation (hdtsil only)."""
 
     def __post_init__(self) -> None:
         _require(self.algo in ALGOS, type(self), "algo", f"must be one of {ALGOS}", self.algo)
@@ -263,6 +305,8 @@ def _apple_gold(algo: str) -> AgentConfig:
     8 segments, SL only once the buffer holds more than 32 trajectories, p reaching 1 at 87.5 %
     of training, and the buffer's prefixes starting at t = 1.
     """
+    if algo == "hdtsil":
+        return _apple_gold_hierarchical()
     uses_demo = algo in ("dtsil", "dtra")
     return AgentConfig(
         algo=algo,  # type: ignore[arg-type]
@@ -297,6 +341,25 @@ def _apple_gold(algo: str) -> AgentConfig:
         buffer=replace(
             BufferConfig(), top_k=1, schedule=OFFICIAL_RELEASE_SCHEDULE, include_start=False
         ),
+    )
+
+
+def _apple_gold_hierarchical() -> AgentConfig:
+    """The hierarchical agent on the Apple-Gold suites (C.9); the paper gives no numbers.
+
+    The PPO numbers of :func:`_apple_gold` for both levels (32 envs x 128 steps, lr 2.5e-4,
+    4 epochs x 4 minibatches, clip 0.1, entropy 0.01); the buffer grouped by structure id
+    (embedding dimension 3 of the suites), top-1 exploitation with the release's schedule
+    (p = 1 at 87.5 % of training), observations kept for the supervised objective; SL with
+    J = 10 while accuracy < 0.75 else 1, once a structure holds a trajectory.
+    """
+    base = _apple_gold("dtsil")
+    return replace(
+        base,
+        algo="hdtsil",
+        net=replace(base.net, use_demo=False),
+        sl=replace(base.sl, min_demos=1),
+        buffer=replace(base.buffer, group_dims=(3,), store_obs=True),
     )
 
 

@@ -304,7 +304,8 @@ def _register_apple_gold(
             # The release treats the 45-step limit as the end of the task (the observation
             # holds no clock); the learner's default follows (ppo.bootstrap_truncated).
             time_limit_terminal=True,
-            default_algo="dtsil",
+            # suites of mazes train the hierarchical agent by default (Appendix C.9)
+            default_algo="hdtsil" if embed_maze_id else "dtsil",
             structure_ids=tuple(range(first_id, first_id + count)),
         )
     )

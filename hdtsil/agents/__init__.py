@@ -3,7 +3,9 @@
 - :mod:`hdtsil.agents.baselines`: :class:`AlgoSpec` per method (dtsil, ppo, ppo_exp,
   ppo_sil, dtra);
 - :mod:`hdtsil.agents.loop`: the update half (:class:`Learner`) and episode statistics;
-- :mod:`hdtsil.agents.flat`: :class:`FlatDTSIL`, the agent on one task.
+- :mod:`hdtsil.agents.flat`: :class:`FlatDTSIL`, the agent on one task;
+- :mod:`hdtsil.agents.hierarchical`: :class:`HierarchicalDTSIL`, the two-level agent on
+  suites of mazes (``algo = "hdtsil"``).
 
 Every agent is trained by the shared run driver (:mod:`hdtsil.driver`); :data:`AGENTS` says
 which agent class trains each method (the CLI's ``--algo``).
@@ -11,10 +13,12 @@ which agent class trains each method (the CLI's ``--algo``).
 
 from hdtsil.agents.baselines import ALGO_SPECS, AlgoSpec, algo_spec
 from hdtsil.agents.flat import EvalResult, FlatDTSIL
+from hdtsil.agents.hierarchical import HierarchicalDTSIL, ZeroShotResult
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
 
 AGENTS: dict[str, type] = {name: FlatDTSIL for name in ALGO_SPECS}
-"""The agent class of each method (``--algo``); the hierarchical agent adds its own."""
+AGENTS["hdtsil"] = HierarchicalDTSIL
+"""The agent class of each method (``--algo``)."""
 
 
 def agent_class(algo: str) -> type:
@@ -32,7 +36,9 @@ __all__ = [
     "EpisodeWindow",
     "EvalResult",
     "FlatDTSIL",
+    "HierarchicalDTSIL",
     "LearnStats",
+    "ZeroShotResult",
     "Learner",
     "agent_class",
     "algo_spec",

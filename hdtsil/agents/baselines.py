@@ -62,6 +62,9 @@ ALGO_SPECS: dict[str, AlgoSpec] = {
     "ppo_exp": AlgoSpec("ppo_exp", False, "env_count", "policy", sl=False, sil=False),
     "ppo_sil": AlgoSpec("ppo_sil", False, "env", "policy", sl=False, sil=True),
     "dtra": AlgoSpec("dtra", True, "env", "replay_random", sl=False, sil=False),
+    # The hierarchical agent (hdtsil.agents.hierarchical) has its own two-level loop; its
+    # spec only says that it learns with SL (the flat loop refuses it).
+    "hdtsil": AlgoSpec("hdtsil", False, "env", "policy", sl=True, sil=False),
 }
 assert set(ALGO_SPECS) == set(ALGOS)
 

@@ -99,6 +99,8 @@ class _SamplingMixin:
                     f"{self.spec.dim})"
                 )
             sid = self._start_ids(self.spec.cell_keys(se), insert=False)
+        elif self.config.group_dims:
+            sid = self._group_ids(start_embeddings, n)
         else:
             sid = np.zeros(n, dtype=np.int64)
         u = self._rng.random(n)
@@ -125,6 +127,17 @@ class _SamplingMixin:
                 out.append(self._demo(int(tab.order[pos[i]]), False))
         return out
 
+    def _group_ids(self, embeddings: np.ndarray | None, n: int) -> np.ndarray:
+        """Group id of each of n embeddings (``config.group_dims``); -1 for unseen groups."""
+        if embeddings is None:
+            raise ValueError("sample: a buffer with group_dims needs start_embeddings (n, D)")
+        e = np.asarray(embeddings)
+        if e.shape != (n, self.spec.dim):
+            raise ValueError(
+                f"sample: start_embeddings has shape {e.shape}, expected ({n}, {self.spec.dim})"
+            )
+        return self._start_ids(self._group_keys(self.spec.cell_keys(e)), insert=False)
+
     def sample_uniform(self, n: int, with_obs: bool = False) -> list[Demo]:
         """n entries drawn uniformly (with replacement), e.g. for supervised imitation.
 
@@ -148,6 +161,12 @@ class _SamplingMixin:
             s = int(
                 self._start_ids(self.spec.cell_keys(np.asarray(start_embedding)[None]), False)[0]
             )
+            if s < 0:
+                return []
+        elif self.config.group_dims:
+            if start_embedding is None:
+                raise ValueError("top with group_dims needs an embedding of the group")
+            s = int(self._group_ids(np.asarray(start_embedding)[None], 1)[0])
             if s < 0:
                 return []
         tab = self._sampling()

@@ -139,8 +139,23 @@ class BufferConfig:
     """Keep an entry's observations only while its visit count is below this (B.3); None: always."""
     reward_resolution: float = 1e-6
     """Totals are compared exactly as integer multiples of this (rewards rounded to it)."""
+    group_dims: tuple[int, ...] = ()
+    """Embedding dimensions that split the entries into groups (the structure id of a suite of
+    mazes): sampling and ``top`` draw only among the entries of the group of the given start
+    embeddings, each group with its own top-K and visit counts. Empty: one group. Not
+    together with ``random_initial`` (which groups by the whole start cell)."""
 
     def __post_init__(self) -> None:
+        dims = self.group_dims
+        if isinstance(dims, int | np.integer) or not all(
+            isinstance(d, int | np.integer) and not isinstance(d, bool) and d >= 0 for d in dims
+        ):
+            raise ValueError(
+                f"BufferConfig.group_dims must be a tuple of dimension indices, got {dims!r}"
+            )
+        object.__setattr__(self, "group_dims", tuple(sorted({int(d) for d in dims})))
+        if self.group_dims and self.random_initial:
+            raise ValueError("BufferConfig.group_dims cannot be combined with random_initial")
         if isinstance(self.top_k, bool) or not isinstance(self.top_k, int) or self.top_k < 1:
             raise ValueError(f"BufferConfig.top_k must be an int >= 1, got {self.top_k!r}")
         if not callable(self.schedule):
@@ -163,6 +178,10 @@ class BufferConfig:
         """JSON-ready form (schedule through :func:`schedule_to_dict`)."""
         out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
         out["schedule"] = schedule_to_dict(self.schedule)
+        if not self.group_dims:  # files of ungrouped buffers stay as they were before it
+            del out["group_dims"]
+        else:
+            out["group_dims"] = list(self.group_dims)
         return out
 
     @classmethod

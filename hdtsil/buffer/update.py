@@ -227,6 +227,13 @@ class _UpdateMixin:
             ids[i] = s
         return ids
 
+    def _group_keys(self, keys: np.ndarray) -> np.ndarray:
+        """Cell keys with every dimension outside ``config.group_dims`` zeroed: the group."""
+        out = np.zeros_like(keys)
+        dims = list(self.config.group_dims)
+        out[:, dims] = keys[:, dims]
+        return out
+
     def _offer(self, b: _Batch) -> None:
         """Alg. 3 for a batch: every (chosen) state offers its prefix to its cell."""
         d = self.spec.dim
@@ -234,6 +241,9 @@ class _UpdateMixin:
             start_of_ep = self._start_ids(b.keys[b.first], insert=True)
             start = start_of_ep[b.ep_of]
             keys = np.concatenate([b.keys[b.first][b.ep_of], b.keys], axis=1)
+        elif self.config.group_dims:
+            start = self._start_ids(self._group_keys(b.keys), insert=True)
+            keys = b.keys
         else:
             if not self._starts:
                 self._start_ids(np.zeros((1, d), dtype=np.int64), insert=True)

@@ -1,0 +1,703 @@
+"""HierarchicalDTSIL: DTSIL's hierarchical multi-task agent on suites of mazes (Appendix C.9).
+
+::
+
+    from hdtsil import HierarchicalDTSIL
+    agent = HierarchicalDTSIL("train12", seed=0, total_steps=3_000_000)
+    agent.train(run_dir="runs/h")                 # the shared run driver: metrics, checkpoints
+    result = agent.evaluate(100, task="test6")     # zero-shot on the 6 unseen structures
+    agent.save("agent.pt"); agent = HierarchicalDTSIL.load("agent.pt")
+
+Every episode draws one structure of the suite, a start and a gold cell from its regions.
+Observations are the RGB image of the map. At every episode start a long-term goal g is drawn
+from the trajectory buffer, whose entries are grouped by structure id (``buffer.group_dims``):
+an entry of the same structure, rarely visited ones for exploration (1/sqrt(n)), the best for
+exploitation with probability p(progress) (Alg. 2); g is the entry's end cell, given to the
+high level as a gray image marking it (only a location: what the high level has to reach is a
+place on the map it sees; the cumulative reward of the entry is what the buffer compares). An
+exploitation draw of a trajectory that found the gold aims at the gold the observation shows,
+since the gold's cell changes per episode; zero-shot evaluation on unseen structures does the
+same for every episode (the buffer is neither read nor written there).
+
+Every sub-goal the high level proposes (a cell 1 to c steps away, :mod:`hdtsil.subgoals`)
+lasts until reached or c steps; the low level is rewarded only for reaching it, the high level
+by the scaled environment reward plus a bonus on reaching g. Once g is reached (or when there
+is none) sub-goals are drawn at random among the valid ones: the hierarchy explores beyond
+the frontier, and every finished episode enters the buffer.
+
+One iteration (:meth:`HierarchicalDTSIL.iterate`): the two-level collector steps all worlds
+for ``ppo.num_steps`` steps (:class:`hdtsil.two_level.TwoLevelCollector`); the shared PPO
+(:func:`hdtsil.ppo.ppo_update`) updates the low level on the rollout and the high level on
+its finished decisions; then the supervised objective of C.9 on buffer trajectories: for a
+stored trajectory with goal g = its final cell, at step t the correct high-level action is the
+cell reached at t + c (the last cell if sooner) and the correct low-level action is a_t under
+that sub-goal; J updates of each, J adaptive on its last accuracy (Table 1).
+
+Runs go through the shared run driver (:func:`hdtsil.driver.train`): same progress bar,
+metrics.csv (with the extra columns of :attr:`HierarchicalDTSIL.extra_columns`),
+checkpoints, ``--resume``. With ``hier.eval_every`` the agent evaluates zero-shot on
+``hier.eval_task`` at that interval and logs the test-set columns.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from hdtsil import driver, runtime
+from hdtsil.agents.flat import _resolve_config, resolve_task
+from hdtsil.agents.loop import EpisodeWindow
+from hdtsil.buffer import TrajectoryBuffer
+from hdtsil.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    dumps_state,
+    load_checkpoint,
+    loads_state,
+    save_checkpoint,
+)
+from hdtsil.config import ConfigError, RunConfig, component_seeds, from_dict, to_dict
+from hdtsil.log import Metrics
+from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
+from hdtsil.ppo import RolloutBatch, gae, make_optimizer, ppo_update
+from hdtsil.sl import num_sl_updates
+from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
+from hdtsil.two_level import GoalSource, HighBatch, LowRollout, TwoLevelCollector
+
+NAN = float("nan")
+GOLD_COLOR = (255, 215, 0)
+"""The gold's colour in Apple-Gold's RGB observation (``tasks.apple_gold.PALETTE``)."""
+
+CHECKPOINT_FILE = driver.CHECKPOINT_FILE
+BUFFER_FILE = driver.BUFFER_FILE
+
+
+class ZeroShotResult(NamedTuple):
+    """Episodes of :meth:`HierarchicalDTSIL.evaluate`, in env order."""
+
+    returns: np.ndarray
+    """(k,) environment returns."""
+    structure: np.ndarray
+    """(k,) global structure id of each episode."""
+    lengths: np.ndarray
+    """(k,) episode lengths."""
+    gold: np.ndarray
+    """(k,) bool the episode ended on the gold."""
+    start_cells: np.ndarray
+    """(k, 2) start (row, col)."""
+    gold_cells: np.ndarray
+    """(k, 2) the episode's gold (row, col)."""
+    local_structure: np.ndarray
+    """(k,) index of the structure in the evaluated task's list."""
+
+    def per_structure(self) -> dict[int, np.ndarray]:
+        """Returns grouped by structure id."""
+        return {int(s): self.returns[self.structure == s] for s in np.unique(self.structure)}
+
+
+class _Level(NamedTuple):
+    net: nn.Module
+    opt: torch.optim.Optimizer
+
+
+def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a)).to(dev)
+
+
+class HierarchicalDTSIL:
+    """The two-level DTSIL agent on a suite of maze structures (module docstring).
+
+    Args:
+        task: a task with structures (``train12``), a :class:`tasks.TaskSpec` or its name.
+        config: a :class:`RunConfig` (its ``agent.algo`` must be ``hdtsil``); default: the
+            family defaults for ``hdtsil`` (:func:`hdtsil.config.default_config`).
+        algo: ``"hdtsil"`` or None.
+        seed, total_steps: override the config's.
+    """
+
+    def __init__(
+        self,
+        task: Any = "train12",
+        config: RunConfig | None = None,
+        algo: str | None = None,
+        seed: int | None = None,
+        total_steps: int | None = None,
+    ) -> None:
+        self.task = resolve_task(task)
+        if algo not in (None, "hdtsil"):
+            raise ConfigError(f"HierarchicalDTSIL trains algo 'hdtsil', not {algo!r}")
+        if config is None:
+            from hdtsil.config import default_config
+
+            config = default_config(
+                self.task.name,
+                "hdtsil",
+                family=self.task.family,
+                time_limit_terminal=getattr(self.task, "time_limit_terminal", None),
+            )
+        self.config = cfg = _resolve_config(self.task, config, None, seed, total_steps)
+        a = cfg.agent
+        if a.algo != "hdtsil":
+            raise ConfigError(f"HierarchicalDTSIL needs agent.algo 'hdtsil', got {a.algo!r}")
+        self.structures = tuple(self.task.structures)
+        self.structure_ids = tuple(getattr(self.task, "structure_ids", ()) or ())
+        if not self.structures or len(self.structure_ids) != len(self.structures):
+            raise ConfigError(
+                f"HierarchicalDTSIL needs a task of maze structures with ids (train12), "
+                f"task {self.task.name!r} has none"
+            )
+        spec = self.task.embedding_spec
+        self.spec = spec
+        if not a.buffer.group_dims or max(a.buffer.group_dims) >= spec.dim:
+            raise ConfigError(
+                f"HierarchicalDTSIL groups the buffer by structure: agent.buffer.group_dims "
+                f"must name the structure id's dimension of the {spec.dim}-dim embedding, got "
+                f"{a.buffer.group_dims}"
+            )
+        runtime.configure(cfg.torch_threads, cfg.tune_allocator)
+        self.device = torch.device(cfg.device)
+        self.seeds = seeds = component_seeds(cfg.seed)
+        h = a.hier
+        self.height, self.width = self.structures[0].shape
+        self.geometry = SubgoalGeometry(self.structures, h.horizon)
+        env = self._make_env(self.task, a.num_envs)
+        obs_shape = tuple(env.single_observation_space.shape)
+        self.obs_shape = obs_shape
+        n_actions = int(env.single_action_space.n)
+        high = SubgoalNet(
+            self.height, self.width, h.horizon, h.iterations, h.channels, obs_shape,
+            seed=seeds.policy_init,
+        ).to(self.device)  # fmt: skip
+        low = ReachNet(
+            self.height, self.width, h.horizon, n_actions, h.low_units, obs_shape,
+            seed=seeds.policy_init + 1,
+        ).to(self.device)  # fmt: skip
+        self.high = _Level(high, make_optimizer(high, a.ppo))
+        self.low = _Level(low, make_optimizer(low, a.ppo))
+        self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
+        self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
+        self.ppo_rng = np.random.default_rng(seeds.ppo)
+        self.sl_rng = np.random.default_rng(seeds.sl)
+        self.sl_accuracy: dict[str, float | None] = {"high": None, "low": None}
+        self.window = EpisodeWindow(cfg.window)
+        self.structure_windows = {sid: deque(maxlen=cfg.window) for sid in self.structure_ids}
+        self.env_steps = 0
+        self.updates = 0
+        self.elapsed = 0.0
+        self.last_eval: dict[str, float] = {}
+        self.next_eval = h.eval_every if h.eval_every > 0 else math.inf
+        self.history: list[Metrics] = []
+        self.extra_columns: tuple[str, ...] = (
+            "subgoal_success", "goal_success", "high_decisions", "high_policy_loss",
+            "high_value_loss", "high_entropy", "high_sl_accuracy", "high_sl_loss",
+            *(f"return_s{sid:02d}" for sid in self.structure_ids),
+            "test_return", "test_norm_return", "test_gold_rate", "test_trap_rate",
+        )  # fmt: skip
+        """Metric columns beyond the core ones (sl_accuracy etc. are the low level's)."""
+
+    # ------------------------------------------------------------------ wiring
+
+    def _options(self, task: Any) -> dict[str, Any]:
+        opts = dict(task.check_options(self.config.task_options))
+        if opts.setdefault("obs_type", "rgb") != "rgb":
+            raise ConfigError(
+                "HierarchicalDTSIL observes the map image: task.obs_type must be 'rgb', got "
+                f"{opts['obs_type']!r}"
+            )
+        return opts
+
+    def _make_env(self, task: Any, num_envs: int) -> Any:
+        return task.make_vector_env(num_envs, **self._options(task))
+
+    def _make_collector(
+        self,
+        env: Any,
+        buffer: TrajectoryBuffer | None,
+        seed: int,
+        learn: bool,
+        geometry: SubgoalGeometry | None = None,
+        deterministic: bool = False,
+    ) -> TwoLevelCollector:
+        a = self.config.agent
+        h = a.hier
+        geometry = self.geometry if geometry is None else geometry
+        mech = SubgoalMechanics(
+            geometry, env.num_envs, h.goal_bonus, h.reach_reward, h.env_reward_scale
+        )
+        goals = GoalSource(
+            buffer, self.height, self.width, GOLD_COLOR, h.gold_reward, zero_shot=buffer is None
+        )
+        return TwoLevelCollector(
+            env,
+            self.spec,
+            geometry,
+            mech,
+            self.high.net,
+            self.low.net,
+            goals,
+            sinks=[buffer] if buffer is not None else [],
+            num_steps=a.rollout_steps,
+            record_obs=learn and a.buffer.store_obs,
+            learn=learn,
+            seed=seed,
+            deterministic=deterministic,
+            gamma=a.ppo.gamma,
+            lam=a.ppo.lam,
+        )
+
+    # ------------------------------------------------------------------ training
+
+    @property
+    def progress(self) -> float:
+        """Fraction of ``config.total_steps`` done (drives the exploitation schedule), <= 1."""
+        total = self.config.total_steps
+        return min(self.env_steps / total, 1.0) if total > 0 else 1.0
+
+    def iterate(self) -> Metrics:
+        """One collect-then-update iteration; returns its metrics row."""
+        t0 = time.perf_counter()
+        res = self.collector.collect(self.progress)
+        low_stats = self._ppo_low(res.low)
+        high_stats = self._ppo_high(res.high)
+        sl = self._sl()
+        for fe in res.episodes:
+            sid = self.structure_ids[fe.structure]
+            self.structure_windows[sid].append(fe.env_return)
+        self.window.add(res.episodes)
+        self.env_steps += res.steps
+        self.updates += 1
+        extra: dict[str, float] = {
+            "subgoal_success": res.subgoals_reached / res.subgoals if res.subgoals else NAN,
+            "goal_success": self.window.avg_success,
+            "high_decisions": 0 if res.high is None else len(res.high.actions),
+            "high_policy_loss": high_stats[0],
+            "high_value_loss": high_stats[1],
+            "high_entropy": high_stats[2],
+            "high_sl_accuracy": sl["high"][1],
+            "high_sl_loss": sl["high"][0],
+        }
+        for sid, w in self.structure_windows.items():
+            extra[f"return_s{sid:02d}"] = float(np.mean(w)) if w else NAN
+        if self.env_steps >= self.next_eval:
+            extra.update(self._periodic_eval())
+        dt = time.perf_counter() - t0
+        self.elapsed += dt
+        stats = self.buffer.stats()
+        w = self.window
+        m = Metrics(
+            env_steps=self.env_steps,
+            updates=self.updates,
+            episodes=w.episodes,
+            time_s=self.elapsed,
+            steps_per_s=res.steps / dt if dt > 0 else NAN,
+            avg_reward=w.avg_return,
+            avg_exploit_reward=w.avg_exploit_return,
+            best_reward=w.best_return,
+            num_cells=int(stats.num_cells),
+            success_ratio=w.avg_success,
+            exploit_prob=float(self.config.agent.buffer.schedule(self.progress)),
+            sl_accuracy=sl["low"][1],
+            sl_loss=sl["low"][0],
+            sl_updates=int(sl["low"][2] + sl["high"][2]),
+            policy_loss=low_stats[0],
+            value_loss=low_stats[1],
+            entropy=low_stats[2],
+            approx_kl=low_stats[3],
+            clip_frac=low_stats[4],
+            sil_loss=NAN,
+            buffer_bytes=int(self.buffer.nbytes),
+            extra=extra,
+        )
+        self.history.append(m)
+        return m
+
+    def _ppo(self, level: _Level, batch: RolloutBatch, num_envs: int) -> tuple[float, ...]:
+        ppo = self.config.agent.ppo
+        cfg = replace(ppo, num_envs=num_envs, minibatches=min(ppo.minibatches, num_envs))
+        s = ppo_update(level.net, level.opt, batch, cfg, self.ppo_rng)
+        return (s.policy_loss, s.value_loss, s.entropy, s.approx_kl, s.clip_fraction)
+
+    def _ppo_low(self, r: LowRollout | None) -> tuple[float, ...]:
+        if r is None:
+            return (NAN,) * 5
+        ppo = self.config.agent.ppo
+        t, n = r.rewards.shape
+        adv, ret = gae(
+            r.rewards, r.values, r.terminated, np.zeros_like(r.terminated), r.last_values,
+            ppo.gamma, ppo.lam,
+        )  # fmt: skip
+        dev = self.device
+        batch = RolloutBatch(
+            obs=_tensor(r.obs, dev),
+            emb=torch.zeros(t, n, 1, device=dev),
+            demo=_tensor(r.cond, dev),
+            demo_mask=None,
+            reset=torch.zeros(t, n, dtype=torch.bool, device=dev),
+            h0=torch.zeros(n, 0, device=dev),
+            actions=_tensor(r.actions, dev),
+            log_probs=_tensor(r.log_probs, dev),
+            values=_tensor(r.values, dev),
+            advantages=_tensor(np.asarray(adv, dtype=np.float32), dev),
+            returns=_tensor(np.asarray(ret, dtype=np.float32), dev),
+        )
+        return self._ppo(self.low, batch, n)
+
+    def _ppo_high(self, b: HighBatch | None) -> tuple[float, ...]:
+        if b is None or len(b.actions) < self.config.agent.ppo.minibatches:
+            return (NAN,) * 5
+        k = len(b.actions)
+        dev = self.device
+
+        def one(x: np.ndarray) -> torch.Tensor:
+            return _tensor(x[None], dev)
+
+        batch = RolloutBatch(
+            obs=one(b.obs),
+            emb=torch.zeros(1, k, 1, device=dev),
+            demo=one(b.cond),
+            demo_mask=one(b.mask),
+            reset=torch.zeros(1, k, dtype=torch.bool, device=dev),
+            h0=torch.zeros(k, 0, device=dev),
+            actions=one(b.actions),
+            log_probs=one(b.log_probs),
+            values=one(b.values),
+            advantages=one(b.advantages),
+            returns=one(b.returns),
+        )
+        return self._ppo(self.high, batch, k)
+
+    # ------------------------------------------------------------------ supervised (C.9)
+
+    def sl_samples(self, demos: Sequence[Any]) -> dict[str, np.ndarray]:
+        """The supervised targets of C.9 from stored trajectories, one row per usable step.
+
+        For a trajectory with cells x_0 .. x_L and goal g = x_L, step t (0 <= t < L) gives:
+        the high level's target, the window action of x_min(t+c, L) seen from x_t, with
+        condition (x_t, g); the low level's target a_t with condition (x_t, that sub-goal).
+        Steps whose target cell is x_t itself (the agent stayed or came back) are left out.
+        Keys: obs, high_cond, mask, high_action, low_cond, low_action.
+        """
+        c = self.geometry.radius
+        ids = {sid: i for i, sid in enumerate(self.structure_ids)}
+        cols: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("obs", "high_cond", "mask", "high_action", "low_cond", "low_action")
+        }
+        for d in demos:
+            L = len(d.actions)
+            if L == 0 or d.obs is None:
+                continue
+            x = cells_from_embedding(d.embeddings, self.height, self.width)  # (L+1, 2)
+            t = np.arange(L)
+            target = x[np.minimum(t + c, L)]
+            keep = (target != x[t]).any(axis=1)
+            if not keep.any():
+                continue
+            t, target = t[keep], target[keep]
+            s_local = ids.get(int(round(float(d.embeddings[0, -1]))))
+            if s_local is None:
+                continue
+            act = self.geometry.action_of(x[t], target)
+            mask = self.geometry.window_mask(np.full(t.size, s_local), x[t])
+            ok = (act >= 0) & mask[np.arange(t.size), np.maximum(act, 0)]
+            t, target, act, mask = t[ok], target[ok], act[ok], mask[ok]
+            hc = np.empty((t.size, COND_DIM), dtype=np.float32)
+            hc[:, 0:2] = x[t]
+            hc[:, 2:4] = x[L]
+            hc[:, 4] = 1.0
+            lc = hc.copy()
+            lc[:, 2:4] = target
+            cols["obs"].append(d.obs[t])
+            cols["high_cond"].append(hc)
+            cols["mask"].append(mask)
+            cols["high_action"].append(act)
+            cols["low_cond"].append(lc)
+            cols["low_action"].append(np.asarray(d.actions)[t].astype(np.int64))
+        if not cols["obs"]:
+            return {}
+        return {k: np.concatenate(v) for k, v in cols.items()}
+
+    def _sl(self) -> dict[str, tuple[float, float, int]]:
+        a = self.config.agent
+        out = {"high": (NAN, NAN, 0), "low": (NAN, NAN, 0)}
+        if len(self.buffer) < a.sl.min_demos:
+            return out
+        j = {k: num_sl_updates(self.sl_accuracy[k], a.sl) for k in ("high", "low")}
+        if max(j.values()) == 0:
+            return out
+        res: dict[str, list[tuple[float, float]]] = {"high": [], "low": []}
+        for u in range(max(j.values())):
+            demos = self.buffer.sample_uniform(a.sl.num_segments, with_obs=True)
+            data = self.sl_samples(demos)
+            if not data:
+                break
+            n = len(data["obs"])
+            pick = self.sl_rng.integers(0, n, size=min(a.hier.sl_samples, n))
+            for name, level, cond_key, mask_key, act_key in (
+                ("high", self.high, "high_cond", "mask", "high_action"),
+                ("low", self.low, "low_cond", None, "low_action"),
+            ):
+                if u >= j[name]:
+                    continue
+                res[name].append(
+                    self._sl_step(
+                        level,
+                        data["obs"][pick],
+                        data[cond_key][pick],
+                        None if mask_key is None else data[mask_key][pick],
+                        data[act_key][pick],
+                    )
+                )
+        for name, r in res.items():
+            if r:
+                loss, acc = (float(np.mean(v)) for v in zip(*r, strict=True))
+                out[name] = (loss, acc, len(r))
+                self.sl_accuracy[name] = acc
+        return out
+
+    def _sl_step(
+        self,
+        level: _Level,
+        obs: np.ndarray,
+        cond: np.ndarray,
+        mask: np.ndarray | None,
+        actions: np.ndarray,
+    ) -> tuple[float, float]:
+        """One gradient step on -log pi(target); returns (loss, accuracy before the step)."""
+        sl = self.config.agent.sl
+        dev = self.device
+        dist, _ = level.net.dist_value(
+            _tensor(obs, dev), _tensor(cond, dev), None if mask is None else _tensor(mask, dev)
+        )
+        target = _tensor(actions, dev)
+        loss = -dist.log_prob(target).mean()
+        acc = float((dist.mode() == target).float().mean())
+        saved = [g["lr"] for g in level.opt.param_groups]
+        if sl.lr is not None:
+            for g in level.opt.param_groups:
+                g["lr"] = sl.lr
+        try:
+            level.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(level.net.parameters(), sl.max_grad_norm)
+            level.opt.step()
+        finally:
+            for g, lr in zip(level.opt.param_groups, saved, strict=True):
+                g["lr"] = lr
+        return float(loss.detach()), acc
+
+    def train(
+        self,
+        steps: int | None = None,
+        run_dir: str | os.PathLike[str] | None = None,
+        progress: bool | None = None,
+        callback: Callable[[Metrics], None] | None = None,
+    ) -> list[Metrics]:
+        """Train through the shared run driver (:func:`hdtsil.driver.train`)."""
+        return driver.train(self, steps, run_dir=run_dir, progress=progress, callback=callback)
+
+    # ------------------------------------------------------------------ acting, evaluation
+
+    def act(
+        self,
+        obs: np.ndarray,
+        cells: np.ndarray,
+        targets: np.ndarray,
+        level: str = "low",
+        mask: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> np.ndarray:
+        """Actions of one level for B worlds: ``obs`` (B, H*s, W*s, 3) map images, ``cells``
+        (B, 2) the agents' cells, ``targets`` (B, 2) the sub-goals (low) or long-term goals
+        (high, with ``mask`` (B, W2) its valid window cells; default from the task's first
+        structure's walls is not guessed: give it)."""
+        b = len(cells)
+        cond = np.empty((b, COND_DIM), dtype=np.float32)
+        cond[:, 0:2], cond[:, 2:4], cond[:, 4] = cells, targets, 1.0
+        if level == "low":
+            return self.low.net.act(obs, cond, None, deterministic=deterministic).action.numpy()
+        if level == "high":
+            if mask is None:
+                raise ValueError("act(level='high') needs the valid-sub-goal mask")
+            return self.high.net.act(obs, cond, mask, deterministic=deterministic).action.numpy()
+        raise ValueError(f"act: level must be 'low' or 'high', got {level!r}")
+
+    def evaluate(
+        self,
+        num_episodes: int = 60,
+        task: Any = None,
+        seed: int = 1_000_003,
+        greedy: bool = False,
+        structures: Sequence[Any] | None = None,
+    ) -> ZeroShotResult:
+        """Zero-shot episodes: the long-term goal is the gold the observation shows, the buffer
+        is neither read nor written, the networks are not updated.
+
+        ``task``: default ``hier.eval_task`` (test6); any maze task with the same map size and
+        actions (``train12`` too). Every env runs the same number of episodes. ``greedy``:
+        both levels take their most probable action (training samples).
+        """
+        if num_episodes < 1:
+            raise ValueError(f"evaluate: num_episodes must be >= 1, got {num_episodes}")
+        task = resolve_task(self.config.agent.hier.eval_task if task is None else task)
+        structs = tuple(task.structures)
+        if not structs or structs[0].shape != (self.height, self.width):
+            raise ValueError(
+                f"evaluate: task {task.name!r} is not a suite of {self.height}x{self.width} mazes"
+            )
+        num_envs = max(
+            k
+            for k in range(1, min(self.config.agent.num_envs, num_episodes) + 1)
+            if num_episodes % k == 0
+        )
+        per_env = num_episodes // num_envs
+        env = self._make_env(task, num_envs)
+        geometry = SubgoalGeometry(structs, self.geometry.radius)
+        col = self._make_collector(env, None, seed, learn=False, geometry=geometry,
+                                   deterministic=greedy)  # fmt: skip
+        ids = tuple(getattr(task, "structure_ids", ()) or range(len(structs)))
+        per: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
+        while any(len(p) < per_env for p in per):
+            res = col.collect(1.0)
+            for fe, goal in zip(res.episodes, col.finished_goals, strict=True):
+                if len(per[fe.env_id]) < per_env:
+                    ep = fe.episode
+                    start = cells_from_embedding(ep.embeddings[0], self.height, self.width)
+                    per[fe.env_id].append((
+                        fe.env_return, ids[fe.structure], len(ep.actions),
+                        bool(fe.success_ratio == 1.0), start, goal, fe.structure,
+                    ))  # fmt: skip
+        rows = [r for p in per for r in p]
+        c = list(zip(*rows, strict=True))
+        return ZeroShotResult(
+            returns=np.asarray(c[0], dtype=np.float64),
+            structure=np.asarray(c[1], dtype=np.int64),
+            lengths=np.asarray(c[2], dtype=np.int64),
+            gold=np.asarray(c[3], dtype=bool),
+            start_cells=np.asarray(c[4], dtype=np.int64).reshape(-1, 2),
+            gold_cells=np.asarray(c[5], dtype=np.int64).reshape(-1, 2),
+            local_structure=np.asarray(c[6], dtype=np.int64),
+        )
+
+    def _periodic_eval(self) -> dict[str, float]:
+        from hdtsil.scoring import score_zero_shot
+
+        h = self.config.agent.hier
+        task = resolve_task(h.eval_task)
+        res = self.evaluate(h.eval_episodes, task=task, seed=1_000_003 + self.updates)
+        s = score_zero_shot(task.structures, res)
+        while self.next_eval <= self.env_steps:
+            self.next_eval += h.eval_every
+        self.last_eval = {
+            "test_return": float(res.returns.mean()),
+            "test_norm_return": float(s.normalized.mean()),
+            "test_gold_rate": float(res.gold.mean()),
+            "test_trap_rate": float(s.trapped.mean()),
+        }
+        return dict(self.last_eval)
+
+    # ------------------------------------------------------------------ persistence
+
+    def checkpoint(self) -> Checkpoint:
+        """Everything needed to continue this agent exactly."""
+        state = {
+            "collector": self.collector.state_dict(),
+            "buffer": self.buffer,
+            "ppo_rng": self.ppo_rng.bit_generator.state,
+            "sl_rng": self.sl_rng.bit_generator.state,
+            "sl_accuracy": dict(self.sl_accuracy),
+            "window": self.window,
+            "structure_windows": {k: list(v) for k, v in self.structure_windows.items()},
+            "next_eval": self.next_eval,
+        }
+        policy = {f"high.{k}": v for k, v in self.high.net.state_dict().items()}
+        policy.update({f"low.{k}": v for k, v in self.low.net.state_dict().items()})
+        return Checkpoint(
+            config=to_dict(self.config),
+            counters={"env_steps": self.env_steps, "updates": self.updates},
+            policy=policy,
+            optimizer={"high": self.high.opt.state_dict(), "low": self.low.opt.state_dict()},
+            state=dumps_state(state),
+            extra={"elapsed": self.elapsed},
+        )
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write a checkpoint file atomically."""
+        save_checkpoint(path, self.checkpoint())
+
+    def save_run(self, run_dir: str | os.PathLike[str]) -> None:
+        """Checkpoint and buffer into a run directory."""
+        run_dir = Path(run_dir)
+        self.save(run_dir / CHECKPOINT_FILE)
+        self.buffer.save(run_dir / BUFFER_FILE)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], task: Any = None) -> HierarchicalDTSIL:
+        """Rebuild an agent from a checkpoint file (or a run directory holding one)."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / CHECKPOINT_FILE
+        ckpt = load_checkpoint(path)
+        try:
+            cfg = from_dict(RunConfig, ckpt.config)
+        except ConfigError as exc:
+            raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
+        agent = cls(cfg.task if task is None else task, cfg)
+        try:
+            agent._restore(ckpt)
+        except CheckpointError:
+            raise
+        except Exception as exc:
+            raise CheckpointError(
+                f"{path}: cannot restore its state ({type(exc).__name__}: {exc}); was it "
+                "written by an incompatible version of hdtsil?"
+            ) from exc
+        return agent
+
+    def _restore(self, ckpt: Checkpoint) -> None:
+        state = loads_state(ckpt.state)
+        for name, level in (("high", self.high), ("low", self.low)):
+            pre = f"{name}."
+            level.net.load_state_dict(
+                {k[len(pre) :]: v for k, v in ckpt.policy.items() if k.startswith(pre)}
+            )
+            level.opt.load_state_dict(ckpt.optimizer[name])
+        self.buffer = state["buffer"]
+        self.collector.load_state_dict(state["collector"])
+        self.collector.sinks = [self.buffer]
+        self.collector.goals.buffer = self.buffer
+        self.ppo_rng.bit_generator.state = state["ppo_rng"]
+        self.sl_rng.bit_generator.state = state["sl_rng"]
+        self.sl_accuracy = dict(state["sl_accuracy"])
+        self.window = state["window"]
+        for k, v in state["structure_windows"].items():
+            self.structure_windows[k] = deque(v, maxlen=self.config.window)
+        self.next_eval = state["next_eval"]
+        self.env_steps = int(ckpt.counters["env_steps"])
+        self.updates = int(ckpt.counters["updates"])
+        self.elapsed = float(ckpt.extra.get("elapsed", 0.0))
+
+    @classmethod
+    def resume(
+        cls, run_dir: str | os.PathLike[str], total_steps: int | None = None
+    ) -> HierarchicalDTSIL:
+        """The agent of a run directory, ready to continue (optionally to a new total)."""
+        agent = cls.load(Path(run_dir) / CHECKPOINT_FILE)
+        if total_steps is not None and total_steps != agent.config.total_steps:
+            agent.config = replace(agent.config, total_steps=int(total_steps))
+        return agent
+
+    def __repr__(self) -> str:
+        return (
+            f"HierarchicalDTSIL(task={self.config.task!r}, seed={self.config.seed}, "
+            f"env_steps={self.env_steps})"
+        )

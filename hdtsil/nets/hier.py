@@ -1,0 +1,398 @@
+"""The two networks of the hierarchical agent (Appendix C.9): small CNNs over the map image.
+
+Both read the Apple-Gold RGB observation as one pixel per cell (``rgb_scale`` squares are
+sampled at their top-left pixel) and are feed-forward: the map shows everything the levels
+need (agent, apples left, gold, terrain), so there is no recurrent state (``hidden_size`` 0).
+
+:class:`SubgoalNet` (high level) sees the map and the long-term goal as a gray image marking
+its cell, and proposes a sub-goal in the window of cells around the agent (``hdtsil.subgoals``):
+
+1. two 1x1 convolutions over [map, goal image] give per-cell features f (what a cell is:
+   wall, floor, rock, apple, gold, the goal);
+2. from f, a per-cell reward map ``u0 = log sigmoid(r(f))`` and step cost
+   ``log p = -softplus(k(f))`` (1x1 convolutions too);
+3. K rounds of value propagation in log space (a value-propagation network, max-plus form):
+   ``u <- max(u, max over the 4 neighbours of (u + log p))``, so u(s) is the best of
+   ``u0(s') - (cost of the cells entered on the way)`` over cells s' within K steps;
+4. the logit of window cell s is ``a * u(s) + l(f)(s)`` (a > 0 learned, l a 1x1 convolution),
+   invalid cells masked; the value head reads u and f around the agent.
+
+Propagation is what makes the proposal generalise to unseen mazes: the same local rule plans
+on any map, and what is learned is which cells are rewarding (the goal) and costly (rock,
+walls). :class:`ReachNet` (low level) sees the map and the sub-goal cropped to the
+``(2c+1) x (2c+1)`` window around the agent (walls beyond the border), through two
+fully-connected layers; sub-goals are at most c steps away, so the window holds everything
+needed to reach one, the same way on every map.
+
+Inputs follow the batch layout of :class:`hdtsil.ppo.RolloutBatch`, so the shared PPO learns
+either level: ``obs`` (T, B, H*s, W*s, 3) uint8; the condition in the ``demo`` slot,
+(T, B, 5) float ``[agent_row, agent_col, target_row, target_col, has_target]`` (target: the
+long-term goal for the high level, the sub-goal for the low level); the high level's valid
+window cells in the ``demo_mask`` slot, (T, B, W2) bool. ``emb``, ``reset`` and ``h0`` are
+accepted and unused.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from hdtsil.nets.heads import CategoricalDist
+from hdtsil.nets.policy import ActOutput, EvalOutput
+
+_MASKED = -1e9
+_FAR = -1e4  # u outside the map: below any reachable value, far above float32 overflow
+_WALL_RGB = (40.0 / 255, 40.0 / 255, 40.0 / 255)  # the crop's border: walls (tasks.apple_gold)
+
+COND_DIM = 5
+"""Width of the condition: agent row, col, target row, col, has-target flag."""
+
+
+def map_cells(obs: Tensor, height: int, width: int) -> Tensor:
+    """(B, 3, H, W) float in [0, 1] from (B, H*s, W*s, 3) uint8 RGB frames."""
+    s = obs.shape[1] // height
+    if obs.shape[1] != height * s or obs.shape[2] != width * s:
+        raise ValueError(
+            f"map frames of shape {tuple(obs.shape[1:])} are not a {height}x{width} map"
+        )
+    x = obs[:, ::s, ::s, :] if s > 1 else obs
+    return x.permute(0, 3, 1, 2).float() / 255.0
+
+
+def _plane(rows: Tensor, cols: Tensor, on: Tensor, height: int, width: int) -> Tensor:
+    """(B, 1, H, W) one-hot image of cells (rows, cols) where ``on``."""
+    b = rows.shape[0]
+    img = torch.zeros(b, height * width, device=rows.device)
+    idx = (rows.clamp(0, height - 1) * width + cols.clamp(0, width - 1)).long()
+    img.scatter_(1, idx[:, None], on.float()[:, None])
+    return img.view(b, 1, height, width)
+
+
+class _Level(nn.Module):
+    """What the shared PPO and SL code need of a feed-forward level network."""
+
+    hidden_size = 0
+    obs_shape: tuple[int, ...]
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def initial_state(self, batch: int) -> Tensor:
+        return torch.zeros(batch, 0, device=self.device)
+
+    @contextlib.contextmanager
+    def demo_cache(self) -> Iterator[None]:
+        yield
+
+    def clear_demo_cache(self) -> None:
+        pass
+
+    def logits_value(
+        self, obs: Tensor, cond: Tensor, mask: Tensor | None
+    ) -> tuple[Tensor, Tensor]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _flat(
+        self, obs: Tensor | np.ndarray, cond: Tensor | np.ndarray, mask: Tensor | np.ndarray | None
+    ) -> tuple[tuple[int, ...], Tensor, Tensor]:
+        dev = self.device
+        obs_t = torch.as_tensor(obs, device=dev)
+        cond_t = torch.as_tensor(cond, dtype=torch.float32, device=dev)
+        lead = tuple(cond_t.shape[:-1])
+        if cond_t.shape[-1] != COND_DIM or tuple(obs_t.shape[: len(lead)]) != lead:
+            raise ValueError(
+                f"{type(self).__name__}: obs {tuple(obs_t.shape)} and condition "
+                f"{tuple(cond_t.shape)} must share leading dims, condition width {COND_DIM}"
+            )
+        logits, value = self.logits_value(
+            obs_t.reshape(-1, *obs_t.shape[len(lead) :]),
+            cond_t.reshape(-1, COND_DIM),
+            None if mask is None else torch.as_tensor(mask, device=dev).reshape(math.prod(lead), -1),
+        )
+        return lead, logits, value
+
+    def dist_value(
+        self, obs: Tensor | np.ndarray, cond: Tensor | np.ndarray, mask: Tensor | np.ndarray | None
+    ) -> tuple[CategoricalDist, Tensor]:
+        """Action distribution and value over any leading shape."""
+        lead, logits, value = self._flat(obs, cond, mask)
+        return CategoricalDist(logits.reshape(*lead, -1)), value.reshape(lead)
+
+    def evaluate_actions(
+        self,
+        obs: Tensor,
+        emb: Tensor,
+        demo: Tensor,
+        demo_mask: Tensor | None,
+        reset: Tensor,
+        h0: Tensor,
+        actions: Tensor,
+    ) -> EvalOutput:
+        """log pi(a), entropy and V over (T, B) (the :class:`hdtsil.ppo.SequencePolicy` call)."""
+        dist, value = self.dist_value(obs, demo, demo_mask)
+        actions = torch.as_tensor(actions, device=self.device)
+        return EvalOutput(dist.log_prob(actions), dist.entropy(), value, h0)
+
+    @torch.no_grad()
+    def act(
+        self,
+        obs: Tensor | np.ndarray,
+        cond: Tensor | np.ndarray,
+        mask: Tensor | np.ndarray | None = None,
+        generator: torch.Generator | None = None,
+        deterministic: bool = False,
+    ) -> ActOutput:
+        """One decision for B worlds: obs (B, ...), cond (B, 5), mask (B, W2) or None."""
+        dist, value = self.dist_value(obs, cond, mask)
+        action = dist.mode() if deterministic else dist.sample(generator)
+        b = value.shape[0]
+        return ActOutput(action, dist.log_prob(action), value, torch.zeros(b, 0))
+
+    @torch.no_grad()
+    def value(
+        self, obs: Tensor | np.ndarray, cond: Tensor | np.ndarray, mask: Tensor | np.ndarray | None
+    ) -> Tensor:
+        """V for B worlds, (B,)."""
+        return self.dist_value(obs, cond, mask)[1]
+
+
+def _candidates(u: Tensor, log_p: Tensor) -> Tensor:
+    """(5, B, H, W): u itself, then u + log p of the up, down, left and right neighbour."""
+    w = F.pad(u + log_p, (1, 1, 1, 1), value=_FAR)
+    return torch.stack([u, w[:, :-2, 1:-1], w[:, 2:, 1:-1], w[:, 1:-1, :-2], w[:, 1:-1, 2:]])
+
+
+class _Propagate(torch.autograd.Function):
+    """Max-plus value propagation with a hand-written backward pass.
+
+    The forward takes the maximum of the five candidates as a tournament of pairwise maxima
+    (up/down, left/right, then the two winners, then the cell itself) and keeps the four
+    comparisons of every round as bool maps; the backward routes each cell's gradient down the
+    same tournament to the one winner (the cell itself, or a neighbour's u and its step cost;
+    ties go to the first of a pair, the cell itself first of all). About ten times faster than
+    autograd through ``torch.maximum``, whose backward handles ties per op.
+    """
+
+    @staticmethod
+    def forward(ctx, u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:  # type: ignore[override]
+        # (H, W, B) layout: the neighbour shifts are then long contiguous runs of the batch
+        u = u0.permute(1, 2, 0).contiguous()
+        lp = log_p.permute(1, 2, 0).contiguous()
+        saved = []
+        for _ in range(iterations):
+            w = F.pad(u + lp, (0, 0, 1, 1, 1, 1), value=_FAR)
+            up, down, left, right = w[:-2, 1:-1], w[2:, 1:-1], w[1:-1, :-2], w[1:-1, 2:]
+            a_ud = up >= down
+            a_lr = left >= right
+            m_ud = torch.maximum(up, down)
+            m_lr = torch.maximum(left, right)
+            a_m = m_ud >= m_lr
+            m = torch.maximum(m_ud, m_lr)
+            a_self = u >= m
+            u = torch.maximum(u, m)
+            saved.append(torch.stack([a_self, a_m, a_ud, a_lr]))
+        ctx.save_for_backward(torch.stack(saved) if saved else u0.new_zeros(0, dtype=torch.bool))
+        return u.permute(2, 0, 1).contiguous()
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, Tensor, None]:  # type: ignore[override]
+        (saved,) = ctx.saved_tensors
+        g = grad.permute(1, 2, 0).contiguous()
+        g_log_p = torch.zeros_like(g)
+        h, w, b = g.shape
+        gw = g.new_zeros(h + 2, w + 2, b)
+        inner = gw[1:-1, 1:-1]
+        for k in range(saved.shape[0] - 1, -1, -1):
+            # float masks: a product is several times cheaper than torch.where here
+            a_self, a_m, a_ud, a_lr = saved[k].to(g.dtype)
+            g_self = g * a_self
+            g_n = g - g_self
+            g_ud = g_n * a_m
+            g_lr = g_n - g_ud
+            g_up = g_ud * a_ud
+            g_left = g_lr * a_lr
+            gw.zero_()
+            gw[:-2, 1:-1] += g_up
+            gw[2:, 1:-1] += g_ud - g_up
+            gw[1:-1, :-2] += g_left
+            gw[1:-1, 2:] += g_lr - g_left
+            g_log_p += inner
+            g = g_self + inner
+        return g.permute(2, 0, 1), g_log_p.permute(2, 0, 1), None
+
+
+def propagate(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:
+    """``iterations`` rounds of ``u <- max(u, max over 4 neighbours of (u + log p))`` on
+    (B, H, W) maps (outside the map counts as unreachable)."""
+    return _Propagate.apply(u0, log_p, int(iterations))
+
+
+def propagate_reference(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:
+    """The same through autograd of plain ops (the tests' reference)."""
+    u = u0
+    for _ in range(int(iterations)):
+        u = _candidates(u, log_p).amax(dim=0)
+    return u
+
+
+def _init(module: nn.Module, gen: torch.Generator) -> None:
+    for m in module.modules():
+        if isinstance(m, nn.Linear | nn.Conv2d):
+            nn.init.orthogonal_(m.weight, math.sqrt(2.0), generator=gen)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+class SubgoalNet(_Level):
+    """High level: value propagation over the map toward the goal (module docstring)."""
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        radius: int,
+        iterations: int = 45,
+        channels: int = 16,
+        obs_shape: tuple[int, ...] | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.height, self.width, self.radius = int(height), int(width), int(radius)
+        self.side = 2 * self.radius + 1
+        self.iterations = int(iterations)
+        self.obs_shape = tuple(obs_shape) if obs_shape is not None else (height, width, 3)
+        ch = int(channels)
+        self.conv1 = nn.Linear(4, ch)  # 1x1 convolutions, as Linear over channels-last maps
+        self.conv2 = nn.Linear(ch, ch)
+        self.reward = nn.Linear(ch, 1)
+        self.cost = nn.Linear(ch, 1)
+        self.local = nn.Linear(ch, 1)
+        self.log_scale = nn.Parameter(torch.tensor(math.log(2.0)))
+        self.v_head = nn.Sequential(nn.Linear(ch + 4, 64), nn.ReLU(), nn.Linear(64, 1))
+        gen = torch.Generator().manual_seed(int(seed))
+        _init(self, gen)
+        for head, gain in ((self.reward, 0.1), (self.cost, 0.1), (self.local, 0.01)):
+            nn.init.orthogonal_(head.weight, gain, generator=gen)
+        nn.init.constant_(self.reward.bias, -4.0)  # every cell starts as unrewarding
+        nn.init.constant_(self.cost.bias, -1.0)  # log p about -0.3 per cell entered
+        nn.init.orthogonal_(self.v_head[-1].weight, 1.0, generator=gen)
+        c = self.radius
+        dr, dc = np.divmod(np.arange(self.side * self.side), self.side)
+        self.register_buffer("_dr", torch.as_tensor(dr - c), persistent=False)
+        self.register_buffer("_dc", torch.as_tensor(dc - c), persistent=False)
+
+    def propagate(self, u: Tensor, log_p: Tensor) -> Tensor:
+        """K rounds of ``u <- max(u, max_nbr(u + log p))`` over (B, H, W)."""
+        return propagate(u, log_p, self.iterations)
+
+    def _window(self, x: Tensor, rows: Tensor, cols: Tensor, fill: float) -> Tensor:
+        """(B, W2) values of the (B, H, W) map ``x`` in the window around (rows, cols)."""
+        c, h, w = self.radius, self.height, self.width
+        padded = F.pad(x, (c, c, c, c), value=fill)
+        r = rows.long()[:, None] + self._dr[None] + c
+        q = cols.long()[:, None] + self._dc[None] + c
+        b = torch.arange(x.shape[0], device=x.device)[:, None]
+        return padded[b, r.clamp(0, h + 2 * c - 1), q.clamp(0, w + 2 * c - 1)]
+
+    def logits_value(
+        self, obs: Tensor, cond: Tensor, mask: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        h, w = self.height, self.width
+        b = obs.shape[0]
+        rows = torch.arange(b, device=obs.device)
+        x = map_cells(obs, h, w).permute(0, 2, 3, 1)  # (B, H, W, 3)
+        ar, ac = cond[:, 0].long().clamp(0, h - 1), cond[:, 1].long().clamp(0, w - 1)
+        # The planning map leaves the agent out (its cell reads as floor): the map then stays
+        # the same over an episode until an apple is eaten, and worlds showing the same map
+        # and goal share one propagation.
+        x = x.clone()
+        x[rows, ar, ac] = 1.0
+        has = cond[:, 4] > 0.5
+        goal = _plane(cond[:, 2].long(), cond[:, 3].long(), has, h, w).permute(0, 2, 3, 1)
+        maps = torch.cat([x, goal], dim=-1)
+        uniq, inverse = torch.unique(maps.reshape(b, -1), dim=0, return_inverse=True)
+        f_u = F.relu(self.conv2(F.relu(self.conv1(uniq.view(-1, h, w, 4)))))
+        u0 = F.logsigmoid(self.reward(f_u)).squeeze(-1)
+        log_p = (-F.softplus(self.cost(f_u))).squeeze(-1).clamp(min=-20.0)
+        u = self.propagate(u0, log_p)[inverse]
+        f = f_u[inverse]
+        win_u = self._window(u, ar, ac, _FAR)
+        win_l = self._window(self.local(f).squeeze(-1), ar, ac, 0.0)
+        logits = self.log_scale.exp() * win_u + win_l
+        if mask is not None:
+            logits = logits.masked_fill(~mask.bool(), _MASKED)
+            best = torch.where(mask.bool(), win_u, torch.full_like(win_u, _FAR)).amax(dim=1)
+        else:
+            best = win_u.amax(dim=1)
+        here = u[rows, ar, ac]
+        feats = torch.cat(
+            [f.mean(dim=(1, 2)), here[:, None], best[:, None], (best - here)[:, None],
+             has.float()[:, None]],
+            dim=1,
+        )  # fmt: skip
+        return logits, self.v_head(feats).squeeze(-1)
+
+
+class ReachNet(_Level):
+    """Low level: the map and the sub-goal in the window around the agent, two FC layers."""
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        radius: int,
+        num_actions: int,
+        units: int = 128,
+        obs_shape: tuple[int, ...] | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.height, self.width, self.radius = int(height), int(width), int(radius)
+        self.side = s = 2 * self.radius + 1
+        self.obs_shape = tuple(obs_shape) if obs_shape is not None else (height, width, 3)
+        self.body = nn.Sequential(
+            nn.Linear(4 * s * s, units), nn.ReLU(), nn.Linear(units, units), nn.ReLU()
+        )
+        self.pi = nn.Linear(units, int(num_actions))
+        self.v = nn.Linear(units, 1)
+        gen = torch.Generator().manual_seed(int(seed))
+        _init(self, gen)
+        nn.init.orthogonal_(self.pi.weight, 0.01, generator=gen)
+        nn.init.orthogonal_(self.v.weight, 1.0, generator=gen)
+        r = torch.arange(s) - self.radius
+        self.register_buffer("_off", r, persistent=False)
+        self.register_buffer(
+            "_wall", torch.tensor(_WALL_RGB, dtype=torch.float32)[:, None, None], persistent=False
+        )
+
+    def crop(self, x: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+        """(B, C, s, s) window of (B, C, H, W) maps around (rows, cols); walls beyond."""
+        c, h, w = self.radius, self.height, self.width
+        b = x.shape[0]
+        padded = self._wall.expand(x.shape[1], h + 2 * c, w + 2 * c).repeat(b, 1, 1, 1)
+        padded[:, :, c : c + h, c : c + w] = x
+        r = (rows.long()[:, None] + self._off[None] + c)[:, :, None]  # (B, s, 1)
+        q = (cols.long()[:, None] + self._off[None] + c)[:, None, :]  # (B, 1, s)
+        bi = torch.arange(b, device=x.device)[:, None, None]
+        return padded.permute(0, 2, 3, 1)[bi, r, q].permute(0, 3, 1, 2)
+
+    def logits_value(
+        self, obs: Tensor, cond: Tensor, mask: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        x = map_cells(obs, self.height, self.width)
+        ar, ac = cond[:, 0].long(), cond[:, 1].long()
+        win = self.crop(x, ar, ac)
+        s, c = self.side, self.radius
+        dr = (cond[:, 2].long() - ar).clamp(-c, c) + c
+        dc = (cond[:, 3].long() - ac).clamp(-c, c) + c
+        target = torch.zeros(x.shape[0], s * s, device=x.device)
+        target.scatter_(1, (dr * s + dc)[:, None], (cond[:, 4] > 0.5).float()[:, None])
+        z = self.body(torch.cat([win.flatten(1), target], dim=1))
+        return self.pi(z), self.v(z).squeeze(-1)
