@@ -1,4 +1,5 @@
-"""Command line of the evaluation package: ``python -m evaluation {curves,trajectories,reach}``.
+"""Command line of the evaluation package:
+``python -m evaluation {curves,trajectories,reach,generalization}``.
 
 Errors (a missing run directory, a malformed metrics file) print one line naming the file and
 exit with status 2.
@@ -43,6 +44,15 @@ def _parser() -> argparse.ArgumentParser:
         help="also report the fraction of points at or above the threshold over the last "
         "LAST steps, and the step from which the metric stays there (default 1e6)",
     )
+    g = sub.add_parser(
+        "generalization", help="zero-shot evaluation of a hierarchical run on unseen mazes"
+    )
+    g.add_argument("run", help="run directory (config.json + checkpoint.pt)")
+    g.add_argument("--tasks", default="test6", help="task to evaluate on (default test6)")
+    g.add_argument("--episodes", type=int, default=100, help="episodes in all (default 100)")
+    g.add_argument("--mazes", default=None, help="evaluate on every *.txt structure of a dir")
+    g.add_argument("--seed", type=int, default=1_000_003, help="seed of the evaluation envs")
+    g.add_argument("--greedy", action="store_true", help="most probable actions")
     return p
 
 
@@ -69,6 +79,20 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             out = plot_run_trajectories(args.run, args.out, maze=args.maze, limit=args.max)
             print(f"wrote {out}")
+        elif args.command == "generalization":
+            from evaluation.generalization import evaluate_run, format_table
+
+            doc = evaluate_run(
+                args.run,
+                task=args.tasks,
+                episodes=args.episodes,
+                mazes=args.mazes,
+                seed=args.seed,
+                greedy=args.greedy,
+                command="python -m evaluation "
+                + " ".join(argv if argv is not None else sys.argv[1:]),
+            )
+            print(format_table(doc))
         else:
             from evaluation.curves import load_run, steps_to_reach, sustained
 
@@ -86,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"last {args.last:g} steps: {held.fraction:.3f} of {held.points} points\t"
                     f"stays from {stays}\t(ran {last} steps)"
                 )
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, RuntimeError) as exc:  # CheckpointError too
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0

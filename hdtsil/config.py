@@ -11,7 +11,8 @@ number of environments and rollout length), ``net`` (:class:`hdtsil.nets.NetConf
 ``algo`` picks one of the paper's methods, all configurations of one loop
 (:mod:`hdtsil.agents.baselines`): ``dtsil``, ``ppo``, ``ppo_exp`` (count-based bonus),
 ``ppo_sil`` (self-imitation learning, Oh et al. 2018), ``dtra`` (replay a stored action
-sequence, then act at random).
+sequence, then act at random); or ``hdtsil``, the hierarchical agent on suites of mazes
+(:mod:`hdtsil.agents.hierarchical`, settings in :class:`HierConfig`).
 
 Overrides are ``path=value`` strings (``ppo.lr=1e-4``, ``seed=3``, ``agent.sl.updates_below=0``):
 the path is resolved in :class:`RunConfig` first and in :class:`AgentConfig` otherwise, the value
@@ -57,6 +58,8 @@ from hdtsil.values import parse_scalar
 
 Algo = Literal["dtsil", "ppo", "ppo_exp", "ppo_sil", "dtra", "hdtsil"]
 ALGOS: tuple[str, ...] = get_args(Algo)
+FLAT_ALGOS: tuple[str, ...] = tuple(a for a in ALGOS if a != "hdtsil")
+"""The methods of the flat agent (FlatDTSIL); ``hdtsil`` is the hierarchical agent's."""
 
 
 class ConfigError(ValueError):

@@ -43,9 +43,9 @@ __all__ = ["SubgoalGeometry", "SubgoalMechanics", "SubgoalStep", "cells_from_emb
 def cells_from_embedding(emb: np.ndarray, height: int, width: int) -> np.ndarray:
     """(N, 2) int64 (row, col) of Apple-Gold embeddings ``(x / W, y / H, ...)``."""
     e = np.asarray(emb)
-    return np.stack(
-        [np.rint(e[..., 1] * height), np.rint(e[..., 0] * width)], axis=-1
-    ).astype(np.int64)
+    return np.stack([np.rint(e[..., 1] * height), np.rint(e[..., 0] * width)], axis=-1).astype(
+        np.int64
+    )
 
 
 class SubgoalGeometry:

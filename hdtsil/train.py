@@ -3,7 +3,9 @@
 Options:
 
 - ``--tasks`` task or suite name from the registry (default ``apple_gold``), ``--algo`` one of
-  dtsil, ppo, ppo_exp, ppo_sil, dtra, ``--steps`` total environment steps (``5e6`` accepted),
+  dtsil, ppo, ppo_exp, ppo_sil, dtra, hdtsil (the hierarchical agent, the default of the maze
+  suites train12 and test6), ``--steps`` total environment steps (``5e6`` accepted),
+  ``--eval_every STEPS`` (hierarchical agent: zero-shot evaluation on test6 at that interval),
   ``--seed``, ``--out`` run directory (default ``runs/<task>_<algo>_s<seed>``);
 - ``--resume``: continue the run in ``--out`` from its checkpoint (its saved config is used;
   ``--steps`` may raise the total; anything else that would change the run is an error);
@@ -83,7 +85,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--tasks", default=None, help="task or suite name (default apple_gold)")
     p.add_argument(
-        "--algo", default=None, choices=ALGOS, help="method (default: the task's, dtsil)"
+        "--algo",
+        default=None,
+        choices=ALGOS,
+        help="method (default: the task's; dtsil, or hdtsil on train12)",
     )
     p.add_argument("--steps", default=None, help="total environment steps, e.g. 5e6")
     p.add_argument("--seed", default=None, help="run seed (default 0)")
@@ -97,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH=VALUE",
         help="override a config field, e.g. --set ppo.lr=1e-4, or a task option, e.g. "
         "--set task.obs_type=rgb (repeatable)",
+    )
+    p.add_argument(
+        "--eval_every",
+        default=None,
+        metavar="STEPS",
+        help="hierarchical agent: evaluate zero-shot on hier.eval_task (test6) every STEPS "
+        "environment steps (same as --set hier.eval_every=STEPS)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     fields_group = p.add_argument_group("config fields (same as --set PATH=VALUE)")
@@ -137,6 +149,8 @@ def _overrides(args: argparse.Namespace) -> list[tuple[str, str]]:
             raise ConfigError(f"--set {item!r} must look like PATH=VALUE (e.g. ppo.lr=1e-4)")
         path, value = item.split("=", 1)
         out.append((path.strip(), value.strip()))
+    if args.eval_every is not None:
+        out.append(("agent.hier.eval_every", str(int(float(args.eval_every)))))
     if args.no_progress:
         out.append(("progress", "false"))
     return out

@@ -197,8 +197,16 @@ class _Decisions:
         self.pending = np.full(num_envs, -1, dtype=np.int64)
         self.rows: list[dict[str, Any]] = []
 
-    def start(self, envs: np.ndarray, obs: np.ndarray, cond: np.ndarray, mask: np.ndarray,
-              actions: np.ndarray, log_probs: np.ndarray, values: np.ndarray) -> None:
+    def start(
+        self,
+        envs: np.ndarray,
+        obs: np.ndarray,
+        cond: np.ndarray,
+        mask: np.ndarray,
+        actions: np.ndarray,
+        log_probs: np.ndarray,
+        values: np.ndarray,
+    ) -> None:
         for k, e in enumerate(envs.tolist()):
             self.pending[e] = len(self.rows)
             self.rows.append({
@@ -361,9 +369,7 @@ class TwoLevelCollector:
         if by_policy.any():
             pol = ids[by_policy]
             cond = self._cond(self.mech.goal, np.ones(self.num_envs))[pol]
-            out = self.high.act(
-                self.obs[pol], cond, masks[by_policy], self.gen, self.deterministic
-            )
+            out = self.high.act(self.obs[pol], cond, masks[by_policy], self.gen, self.deterministic)
             a = out.action.numpy()
             actions[by_policy] = a
             if self.learn:
@@ -535,8 +541,16 @@ class TwoLevelCollector:
         self.mech.load_state_dict(state["mech"])
         self.decisions.load_state_dict(state["decisions"])
         self.recorder = state["recorder"]
-        for k in ("obs", "emb", "cells", "structure", "exploit", "had_goal", "goal_hit",
-                  "episode_goal"):
+        for k in (
+            "obs",
+            "emb",
+            "cells",
+            "structure",
+            "exploit",
+            "had_goal",
+            "goal_hit",
+            "episode_goal",
+        ):
             setattr(self, k, np.asarray(state[k]).copy())
         self.progress = float(state["progress"])
         self.gen.set_state(state["gen"])

@@ -276,6 +276,36 @@ def _register_apple_gold(
 ) -> None:
     """Register an Apple-Gold task; ``embed_maze_id`` for suites of several structures, whose
     ids are ``first_id`` .. ``first_id + count - 1``."""
+    register(apple_gold_task(name, description, structures, embed_maze_id, first_id, count))
+
+
+USER_MAZE_FIRST_ID = 1000
+"""First structure id of a suite built from a user's own maze files (:func:`maze_suite`)."""
+
+
+def maze_suite(
+    name: str, structures: tuple[Structure, ...], first_id: int = USER_MAZE_FIRST_ID
+) -> TaskSpec:
+    """An (unregistered) Apple-Gold suite of the given structures, ids from ``first_id``
+    (far from the built-in suites' 0-17), e.g. a directory of a user's maze files."""
+    structures = _checked(tuple(structures), name)
+    if not structures:
+        raise ValueError(f"task {name!r}: no structures")
+    return apple_gold_task(
+        name, f"{len(structures)} user structures", lambda: structures, True, first_id,
+        len(structures),
+    )  # fmt: skip
+
+
+def apple_gold_task(
+    name: str,
+    description: str,
+    structures: Callable[[], tuple[Structure, ...]],
+    embed_maze_id: bool = False,
+    first_id: int = 0,
+    count: int = 1,
+) -> TaskSpec:
+    """The :class:`TaskSpec` of an Apple-Gold task (see :func:`_register_apple_gold`)."""
     fixed = {"embed_maze_id": embed_maze_id, "maze_id_offset": first_id}
 
     def env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
@@ -291,23 +321,21 @@ def _register_apple_gold(
     def make_vector_env(num_envs: int, **kw: Any) -> AppleGoldVectorEnv:
         return AppleGoldVectorEnv(num_envs, structures(), **env_kwargs(kw))
 
-    register(
-        TaskSpec(
-            name=name,
-            description=description,
-            family="apple_gold",
-            embedding_spec=apple_gold_embedding_spec(*APPLE_GOLD_SHAPE, maze_id=embed_maze_id),
-            env_factory=make_env,
-            vector_env_factory=make_vector_env,
-            structures_factory=structures,
-            options=APPLE_GOLD_OPTIONS,
-            # The release treats the 45-step limit as the end of the task (the observation
-            # holds no clock); the learner's default follows (ppo.bootstrap_truncated).
-            time_limit_terminal=True,
-            # suites of mazes train the hierarchical agent by default (Appendix C.9)
-            default_algo="hdtsil" if embed_maze_id else "dtsil",
-            structure_ids=tuple(range(first_id, first_id + count)),
-        )
+    return TaskSpec(
+        name=name,
+        description=description,
+        family="apple_gold",
+        embedding_spec=apple_gold_embedding_spec(*APPLE_GOLD_SHAPE, maze_id=embed_maze_id),
+        env_factory=make_env,
+        vector_env_factory=make_vector_env,
+        structures_factory=structures,
+        options=APPLE_GOLD_OPTIONS,
+        # The release treats the 45-step limit as the end of the task (the observation
+        # holds no clock); the learner's default follows (ppo.bootstrap_truncated).
+        time_limit_terminal=True,
+        # suites of mazes train the hierarchical agent by default (Appendix C.9)
+        default_algo="hdtsil" if embed_maze_id else "dtsil",
+        structure_ids=tuple(range(first_id, first_id + count)),
     )
 
 

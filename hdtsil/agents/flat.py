@@ -252,6 +252,11 @@ class FlatDTSIL:
     ) -> None:
         self.task = resolve_task(task)
         self.config = cfg = _resolve_config(self.task, config, algo, seed, total_steps)
+        if cfg.agent.algo == "hdtsil":
+            raise ConfigError(
+                "algo 'hdtsil' is the hierarchical agent: use HierarchicalDTSIL "
+                "(hdtsil.agents.AGENTS maps each algo to its agent)"
+            )
         self.algo: AlgoSpec = algo_spec(cfg.agent.algo)
         a = cfg.agent
         runtime.configure(cfg.torch_threads, cfg.tune_allocator)

@@ -145,7 +145,10 @@ class HierarchicalDTSIL:
                 family=self.task.family,
                 time_limit_terminal=getattr(self.task, "time_limit_terminal", None),
             )
-        self.config = cfg = _resolve_config(self.task, config, None, seed, total_steps)
+        cfg = _resolve_config(self.task, config, None, seed, total_steps)
+        if "obs_type" not in cfg.task_options:  # recorded: the agent observes the map image
+            cfg = replace(cfg, task_options={**cfg.task_options, "obs_type": "rgb"})
+        self.config = cfg
         a = cfg.agent
         if a.algo != "hdtsil":
             raise ConfigError(f"HierarchicalDTSIL needs agent.algo 'hdtsil', got {a.algo!r}")

@@ -114,7 +114,9 @@ class _Level(nn.Module):
         logits, value = self.logits_value(
             obs_t.reshape(-1, *obs_t.shape[len(lead) :]),
             cond_t.reshape(-1, COND_DIM),
-            None if mask is None else torch.as_tensor(mask, device=dev).reshape(math.prod(lead), -1),
+            None
+            if mask is None
+            else torch.as_tensor(mask, device=dev).reshape(math.prod(lead), -1),
         )
         return lead, logits, value
 
@@ -301,9 +303,7 @@ class SubgoalNet(_Level):
         b = torch.arange(x.shape[0], device=x.device)[:, None]
         return padded[b, r.clamp(0, h + 2 * c - 1), q.clamp(0, w + 2 * c - 1)]
 
-    def logits_value(
-        self, obs: Tensor, cond: Tensor, mask: Tensor | None
-    ) -> tuple[Tensor, Tensor]:
+    def logits_value(self, obs: Tensor, cond: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
         h, w = self.height, self.width
         b = obs.shape[0]
         rows = torch.arange(b, device=obs.device)
@@ -383,9 +383,7 @@ class ReachNet(_Level):
         bi = torch.arange(b, device=x.device)[:, None, None]
         return padded.permute(0, 2, 3, 1)[bi, r, q].permute(0, 3, 1, 2)
 
-    def logits_value(
-        self, obs: Tensor, cond: Tensor, mask: Tensor | None
-    ) -> tuple[Tensor, Tensor]:
+    def logits_value(self, obs: Tensor, cond: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
         x = map_cells(obs, self.height, self.width)
         ar, ac = cond[:, 0].long(), cond[:, 1].long()
         win = self.crop(x, ar, ac)

@@ -23,7 +23,7 @@ from hdtsil.agents.flat import build_collector
 from hdtsil.buffer import BufferConfig, Episode
 from hdtsil.checkpoint import clone_state
 from hdtsil.collector import EpisodeRecorder
-from hdtsil.config import ALGOS, apply_overrides, default_config, load_json
+from hdtsil.config import ALGOS, FLAT_ALGOS, ConfigError, apply_overrides, default_config, load_json
 from hdtsil.control import CellCounter
 from hdtsil.imitation import DemoFollower
 from hdtsil.nets import NetConfig, TrajectoryPolicy
@@ -358,7 +358,12 @@ def test_every_algo_has_a_spec():
         algo_spec("nope")
 
 
-@pytest.mark.parametrize("algo", ALGOS)
+def test_flat_agent_refuses_the_hierarchical_algo():
+    with pytest.raises(ConfigError, match="HierarchicalDTSIL"):
+        FlatDTSIL("apple_gold", algo="hdtsil")
+
+
+@pytest.mark.parametrize("algo", FLAT_ALGOS)
 def test_smoke_run(algo):
     agent = FlatDTSIL("apple_gold", small_config(algo, "total_steps=2048"))
     before = (

@@ -290,7 +290,10 @@ def test_cli_trains_a_multi_maze_suite_with_the_maze_id_in_the_embedding(tmp_pat
     """train12: the run's buffer keys its cells by maze too (4-dim embedding, exact maze id),
     so one grid square of several mazes is several cells."""
     run = tmp_path / "run"
-    assert main(["--tasks", "train12", "--steps", "512", "--out", str(run), *SMALL]) == 0
+    assert (
+        main(["--tasks", "train12", "--algo", "dtsil", "--steps", "512", "--out", str(run), *SMALL])
+        == 0
+    )
     agent = FlatDTSIL.load(run)
     assert agent.spec.dim == 4 and agent.env_steps == 512
     keys = [e.key for e in agent.buffer.entries()]

@@ -1,0 +1,147 @@
+"""Zero-shot generalisation of a trained hierarchical agent to maze structures it never saw.
+
+``python -m evaluation generalization RUN_DIR --tasks test6 --episodes 100 [--mazes DIR]``
+
+Protocol: the agent of RUN_DIR (its checkpoint) runs ``--episodes`` episodes on the task's
+structures (every world the same number of episodes, start and gold drawn from each
+structure's regions as in training). The long-term goal of every episode is what the
+observation shows: the gold's cell. The trajectory buffer is neither read nor written (no
+entry of the evaluated structures ever exists), the networks are not updated, and actions are
+sampled as in training (``--greedy``: most probable ones).
+
+Per structure and overall: mean return, gold-reached rate, apple-trap rate (episodes that did
+not reach the gold and ended at or below the myopic return of their start and gold: the
+apples' local optimum) and normalised return (each episode's return divided by the exact
+planner's optimum for its start and gold, :mod:`hdtsil.scoring`). A table goes to stdout,
+``generalization_<name>.json`` and ``.csv`` into the run directory.
+
+``--mazes DIR`` evaluates on every ``*.txt`` structure file of a directory (the text format of
+``maze_generator``; a malformed file is refused with the loader's error, naming file and line).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hdtsil.fileio import atomic_write_text
+
+__all__ = ["evaluate_run", "load_maze_dir"]
+
+
+def load_maze_dir(directory: str | os.PathLike[str]) -> Any:
+    """The structures of every ``*.txt`` file in ``directory`` as an unregistered task."""
+    from maze_generator.io import load
+    from tasks.registry import maze_suite
+
+    d = Path(directory)
+    if not d.is_dir():
+        raise ValueError(f"--mazes {d}: not a directory")
+    files = sorted(d.glob("*.txt"))
+    if not files:
+        raise ValueError(f"--mazes {d}: no .txt structure files there")
+    structures = tuple(load(f) for f in files)  # StructureFormatError names file and line
+    return maze_suite(f"mazes:{d.name}", structures)
+
+
+def _summary(returns: np.ndarray, gold: np.ndarray, trapped: np.ndarray, norm: np.ndarray) -> dict:
+    return {
+        "episodes": int(returns.size),
+        "mean_return": float(returns.mean()),
+        "gold_rate": float(gold.mean()),
+        "trap_rate": float(trapped.mean()),
+        "normalized_return": float(norm.mean()),
+    }
+
+
+def _commit() -> dict[str, Any]:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True
+        ).stdout.strip()
+    except OSError:
+        return {"commit": None, "clean": None}
+    return {"commit": head or None, "clean": not dirty if head else None}
+
+
+def evaluate_run(
+    run_dir: str | os.PathLike[str],
+    task: str | None = "test6",
+    episodes: int = 100,
+    mazes: str | os.PathLike[str] | None = None,
+    seed: int = 1_000_003,
+    greedy: bool = False,
+    command: str = "",
+) -> dict[str, Any]:
+    """Evaluate the agent of ``run_dir`` zero-shot; writes the JSON and CSV files and returns
+    the JSON document."""
+    from hdtsil.agents import HierarchicalDTSIL
+    from hdtsil.agents.flat import resolve_task
+    from hdtsil.scoring import score_zero_shot
+
+    run = Path(run_dir)
+    if not (run / "checkpoint.pt").is_file():
+        raise ValueError(f"{run}: no checkpoint.pt (is it a run directory?)")
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    spec = load_maze_dir(mazes) if mazes is not None else resolve_task(task)
+    agent = HierarchicalDTSIL.load(run)
+    cells_before = len(agent.buffer)
+    res = agent.evaluate(episodes, task=spec, seed=seed, greedy=greedy)
+    if len(agent.buffer) != cells_before:  # the protocol; cheap to check
+        raise RuntimeError("zero-shot evaluation changed the buffer")
+    sc = score_zero_shot(spec.structures, res)
+    per = []
+    for local, st in enumerate(spec.structures):
+        sel = res.local_structure == local
+        if not sel.any():
+            continue
+        row = {"structure": st.name, "id": int(res.structure[sel][0])}
+        row.update(_summary(res.returns[sel], res.gold[sel], sc.trapped[sel], sc.normalized[sel]))
+        per.append(row)
+    doc = {
+        "run": str(run),
+        "task": spec.name,
+        "episodes": int(episodes),
+        "seed": int(seed),
+        "greedy": bool(greedy),
+        "env_steps_trained": int(agent.env_steps),
+        "command": command,
+        **_commit(),
+        "overall": _summary(res.returns, res.gold, sc.trapped, sc.normalized),
+        "per_structure": per,
+    }
+    name = spec.name.replace(":", "_").replace("/", "_")
+    atomic_write_text(run / f"generalization_{name}.json", json.dumps(doc, indent=2) + "\n")
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    keys = ["structure", "id", "episodes", "mean_return", "gold_rate", "trap_rate",
+            "normalized_return"]  # fmt: skip
+    w.writerow(keys)
+    for row in [*per, {"structure": "overall", "id": -1, **doc["overall"]}]:
+        w.writerow([row[k] for k in keys])
+    atomic_write_text(run / f"generalization_{name}.csv", buf.getvalue())
+    return doc
+
+
+def format_table(doc: dict[str, Any]) -> str:
+    """The per-structure table of :func:`evaluate_run`'s document."""
+    head = f"{'structure':<16}{'episodes':>9}{'return':>9}{'gold':>7}{'trap':>7}{'norm':>7}"
+    lines = [f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps)", head]
+    for row in [*doc["per_structure"], {"structure": "overall", **doc["overall"]}]:
+        lines.append(
+            f"{row['structure']:<16}{row['episodes']:>9}{row['mean_return']:>9.2f}"
+            f"{row['gold_rate']:>7.2f}{row['trap_rate']:>7.2f}{row['normalized_return']:>7.3f}"
+        )
+    return "\n".join(lines)

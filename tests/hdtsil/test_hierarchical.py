@@ -1,0 +1,412 @@
+"""The hierarchical agent: sub-goal mechanics, value propagation, relabelling, the zero-shot
+protocol, checkpoints, the PettingZoo view and its agreement with the collector, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import tasks
+from hdtsil import HierarchicalDTSIL
+from hdtsil.buffer import BufferConfig, Demo, Episode, TrajectoryBuffer
+from hdtsil.config import ConfigError, apply_overrides, default_config
+from hdtsil.embedding import EmbeddingSpec
+from hdtsil.nets.hier import ReachNet, SubgoalNet, propagate, propagate_reference
+from hdtsil.scoring import score_episodes
+from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
+from hdtsil.two_level import decision_gae, visible_cells
+from maze_generator.io import loads
+from maze_generator.planner import optimal_return
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# A 5x7 maze: a wall splits the floor; the only way between the halves is the door at (2, 3).
+SMALL = loads(
+    """name: small
+#######
+#S.#.G#
+#.....#
+#..#..#
+#######
+""",
+    "<small>",
+)
+
+
+def tiny_config(task: str = "train12", **extra: str):
+    cfg = default_config(task, "hdtsil", family="apple_gold", time_limit_terminal=True)
+    overrides = {
+        "ppo.num_envs": "4",
+        "ppo.num_steps": "16",
+        "ppo.minibatches": "2",
+        "sl.num_segments": "4",
+        "hier.sl_samples": "32",
+        "hier.iterations": "20",
+        "progress": "false",
+        "tensorboard": "false",
+        "total_steps": "640",
+        **extra,
+    }
+    return apply_overrides(cfg, list(overrides.items()))
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def test_window_mask_is_fewest_steps_within_c():
+    g = SubgoalGeometry([SMALL], radius=2)
+    assert g.num_actions == 25
+    mask = g.window_mask(np.array([0]), np.array([[1, 1]]))[0]
+    valid = {tuple(g.offsets[a]) for a in np.flatnonzero(mask)}
+    # from (1, 1): (1, 2) 1 step, (2, 1) 1, (2, 2) 2, (3, 1) 2, (2, 3) the door is 3 steps
+    assert valid == {(0, 1), (1, 0), (1, 1), (2, 0)}
+    # (1, 3) is a wall; (1, 4) lies behind it: 4 steps through the door, not valid for c = 2
+    assert g.action_of(np.array([[1, 1]]), np.array([[1, 1]]))[0] == 12  # the centre
+    assert not mask[12]  # the agent's own cell is never a sub-goal
+    assert g.action_of(np.array([[1, 1]]), np.array([[1, 5]]))[0] == -1  # outside the window
+    # (1, 2) -> (1, 4): two columns apart but 4 steps through the door
+    for c, ok in ((3, False), (4, True)):
+        gc = SubgoalGeometry([SMALL], radius=c)
+        here, there = np.array([[1, 2]]), np.array([[1, 4]])
+        assert gc.window_mask(np.array([0]), here)[0][gc.action_of(here, there)[0]] == ok
+
+
+def test_random_actions_are_uniform_over_valid():
+    g = SubgoalGeometry([SMALL], radius=2)
+    mask = g.window_mask(np.zeros(4000, dtype=np.int64), np.tile([[1, 1]], (4000, 1)))
+    a = g.random_actions(mask, np.random.default_rng(0))
+    assert mask[np.arange(4000), a].all()
+    counts = np.bincount(a, minlength=25)[mask[0]]
+    assert counts.min() > 1000 - 4 * np.sqrt(1000 * 0.75)  # 4 sigma of a fair 1/4 draw
+
+
+# ----------------------------------------------------------------------------- mechanics
+
+
+def test_mechanics_rewards_and_endings():
+    g = SubgoalGeometry([SMALL], radius=2)
+    m = SubgoalMechanics(g, 2, goal_bonus=1.0, reach_reward=1.0, env_reward_scale=0.1)
+    m.set_goals(np.array([0, 1]), np.array([[2, 2], [1, 5]]), np.array([True, False]))
+    assert m.due.all()
+    m.propose(np.array([0, 1]), np.array([[1, 1], [1, 1]]), g.action_of(
+        np.array([[1, 1], [1, 1]]), np.array([[2, 2], [2, 2]])))  # fmt: skip
+    # step 1: world 0 to (2, 1) with an apple (+1), world 1 stays
+    st = m.step(np.array([[2, 1], [1, 1]]), np.array([1.0, 0.0]), np.array([False, False]))
+    np.testing.assert_allclose(st.high_reward, [0.1, 0.0])
+    assert not st.reached.any() and not st.subgoal_done.any()
+    # step 2: world 0 reaches (2, 2) = its sub-goal and its long-term goal; world 1 times out
+    st = m.step(np.array([[2, 2], [1, 1]]), np.array([0.0, 0.0]), np.array([False, False]))
+    np.testing.assert_array_equal(st.reached, [True, False])
+    np.testing.assert_array_equal(st.subgoal_done, [True, True])
+    np.testing.assert_array_equal(st.goal_reached, [True, False])
+    np.testing.assert_allclose(st.low_reward, [1.0, 0.0])
+    np.testing.assert_allclose(st.high_reward, [1.0, 0.0])  # the bonus, once
+    assert m.due.all() and not m.goal_active.any()
+    # the goal is not rewarded twice; an episode end closes the sub-goal
+    m.propose(
+        np.array([0]), np.array([[2, 2]]), g.action_of(np.array([[2, 2]]), np.array([[2, 1]]))
+    )
+    st = m.step(np.array([[2, 2], [1, 1]]), np.array([0.0, 0.0]), np.array([True, False]))
+    assert st.high_reward[0] == 0.0 and st.subgoal_done[0] and not st.reached[0]
+
+
+def test_cells_from_embedding_round_trip():
+    h, w = 13, 17
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    emb = np.stack([cols.ravel() / w, rows.ravel() / h], axis=1).astype(np.float32)
+    np.testing.assert_array_equal(
+        cells_from_embedding(emb, h, w), np.stack([rows.ravel(), cols.ravel()], axis=1)
+    )
+
+
+def test_visible_cells_finds_the_gold_at_any_scale():
+    env = tasks.get("test6").make_vector_env(3, obs_type="rgb", rgb_scale=3)
+    obs, _ = env.reset(seed=4)
+    got = visible_cells(obs, (255, 215, 0), 13, 17)
+    np.testing.assert_array_equal(got, env.gold_cells)
+    assert (visible_cells(np.zeros((1, 13, 17, 3), np.uint8), (255, 215, 0), 13, 17) == -1).all()
+
+
+# ----------------------------------------------------------------------------- networks
+
+
+def test_propagation_matches_autograd_reference():
+    gen = torch.Generator().manual_seed(0)
+    u0 = torch.randn(3, 6, 7, generator=gen, dtype=torch.float64, requires_grad=True)
+    lp = (-torch.rand(3, 6, 7, generator=gen, dtype=torch.float64)).requires_grad_()
+    a, b = propagate(u0, lp, 9), propagate_reference(u0, lp, 9)
+    torch.testing.assert_close(a, b)
+    g = torch.randn(a.shape, generator=gen, dtype=torch.float64)
+    for x, y in zip(
+        torch.autograd.grad(a, (u0, lp), g), torch.autograd.grad(b, (u0, lp), g), strict=True
+    ):
+        torch.testing.assert_close(x, y)
+
+
+def test_propagation_is_shortest_path_with_costs():
+    # one rewarding cell, unit cost 1 per cell entered: u = -(steps to the goal)
+    u0 = torch.full((1, 4, 5), -100.0)
+    u0[0, 3, 4] = 0.0
+    lp = torch.full((1, 4, 5), -1.0)
+    u = propagate(u0, lp, 20)[0]
+    rows, cols = torch.meshgrid(torch.arange(4), torch.arange(5), indexing="ij")
+    torch.testing.assert_close(u, -((3 - rows) + (4 - cols)).float())
+
+
+def test_level_networks_shapes_and_masking():
+    obs = torch.randint(0, 256, (2, 3, 13, 17, 3), dtype=torch.uint8)
+    cond = torch.tensor([[4.0, 4.0, 9.0, 9.0, 1.0]]).expand(2, 3, 5)
+    mask = torch.zeros(2, 3, 121, dtype=torch.bool)
+    mask[..., 7] = True
+    hi = SubgoalNet(13, 17, 5, iterations=10)
+    d, v = hi.dist_value(obs, cond, mask)
+    assert d.logits.shape == (2, 3, 121) and v.shape == (2, 3)
+    assert (d.mode() == 7).all()
+    torch.testing.assert_close(d.log_prob(d.mode()), torch.zeros(2, 3))
+    assert torch.isfinite(d.entropy()).all()
+    lo = ReachNet(13, 17, 5, 5)
+    d, v = lo.dist_value(obs, cond, None)
+    assert d.logits.shape == (2, 3, 5) and v.shape == (2, 3)
+
+
+def test_reach_net_crop_pads_with_walls():
+    lo = ReachNet(5, 7, 2, 5)
+    x = torch.rand(1, 3, 5, 7)
+    win = lo.crop(x, torch.tensor([0]), torch.tensor([0]))
+    assert win.shape == (1, 3, 5, 5)
+    torch.testing.assert_close(win[0, :, 2:, 2:], x[0, :, :3, :3])
+    torch.testing.assert_close(win[0, :, 0, 0], torch.full((3,), 40 / 255))
+
+
+# ----------------------------------------------------------------------------- GAE
+
+
+def test_decision_gae_semi_mdp_by_hand():
+    env = np.array([0, 1, 0])
+    r = np.array([1.0, 2.0, 0.5])
+    v = np.array([0.2, 0.3, 0.4], dtype=np.float32)
+    dur = np.array([2, 3, 1])
+    term = np.array([False, True, False])
+    nxt = np.array([0.0, 0.0, 0.7], dtype=np.float32)
+    g, lam = 0.9, 0.8
+    adv, ret = decision_gae(env, r, v, dur, term, nxt, g, lam)
+    a2 = 0.5 + g * 0.7 - 0.4
+    a0 = 1.0 + g**2 * 0.4 - 0.2 + (g * lam) ** 2 * a2
+    a1 = 2.0 - 0.3
+    np.testing.assert_allclose(adv, [a0, a1, a2], rtol=1e-6)
+    np.testing.assert_allclose(ret, adv + v, rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------- buffer groups
+
+
+def test_buffer_groups_sample_within_the_structure():
+    spec = EmbeddingSpec(dim=4, location_dims=(0, 1), delta=(1 / 17, 1 / 13))
+    buf = TrajectoryBuffer(spec, BufferConfig(group_dims=(3,), top_k=1), seed=0)
+    eps = []
+    for s, best in ((2, 3.0), (7, 5.0)):
+        e = np.array([[i / 17, 1 / 13, 0.0, s] for i in range(4)], np.float32)
+        eps.append(Episode(e, np.zeros(3, np.int64), np.array([0, 0, best], np.float32)))
+    buf.add_episodes(eps)
+    assert buf.stats().num_starts == 2
+    for s in (2, 7):
+        start = np.array([[0.5, 0.5, 0.0, s]] * 50, np.float32)
+        demos = buf.sample(50, 0.5, start_embeddings=start)
+        assert {float(d.embeddings[-1, 3]) for d in demos} == {float(s)}
+        assert buf.top(1, start[0])[0].total_reward == (3.0 if s == 2 else 5.0)
+    assert buf.sample(1, 0.5, start_embeddings=np.array([[0, 0, 0, 9]], np.float32))[0].is_zero
+    back = TrajectoryBuffer.from_bytes(buf.to_bytes())
+    assert back.config.group_dims == (3,) and len(back) == len(buf)
+    with pytest.raises(ValueError, match="group_dims"):
+        BufferConfig(group_dims=(3,), random_initial=True)
+    with pytest.raises(ValueError, match="start_embeddings"):
+        buf.sample(1, 0.5)
+
+
+# ----------------------------------------------------------------------------- the agent
+
+
+@pytest.fixture(scope="module")
+def agent():
+    return HierarchicalDTSIL("train12", tiny_config())
+
+
+def test_relabelling_from_a_hand_made_trajectory(agent):
+    # structure 0 of train12; a path of cells right along a floor row, then a stay
+    s = agent.structures[0]
+    row = next(r for r in range(13) if (s.grid[r, 1:6] != 0).all())
+    cells = [(row, 1), (row, 2), (row, 3), (row, 4), (row, 5), (row, 6), (row, 6)]
+    cells = [c for c in cells if s.grid[c] != 0]
+    emb = np.array([[c / 17, r / 13, 0.0, 0.0] for r, c in cells], np.float32)
+    actions = np.array([3] * (len(cells) - 2) + [4], np.int64)
+    obs = np.zeros((len(cells), 13, 17, 3), np.uint8)
+    d = Demo(emb, actions, np.zeros(len(actions), np.float32), obs, exploit=False)
+    data = agent.sl_samples([d])
+    L, c = len(actions), agent.geometry.radius
+    want_t = [t for t in range(L) if cells[min(t + c, L)] != cells[t]]
+    assert len(data["high_action"]) == len(want_t)
+    for k, t in enumerate(want_t):
+        target = np.array(cells[min(t + c, L)])
+        got = agent.geometry.target(np.array([cells[t]]), data["high_action"][k : k + 1])[0]
+        np.testing.assert_array_equal(got, target)
+        np.testing.assert_array_equal(data["high_cond"][k], [*cells[t], *cells[L], 1.0])
+        np.testing.assert_array_equal(data["low_cond"][k], [*cells[t], *target, 1.0])
+        assert data["low_action"][k] == actions[t]
+
+
+def test_zero_shot_protocol_keeps_test_structures_out(agent):
+    for _ in range(3):
+        agent.iterate()
+    ids = {int(e.demo.embeddings[-1, 3]) for e in agent.buffer.entries()}
+    assert ids <= set(range(12)) and ids
+    before = agent.buffer.to_bytes()
+    params = [p.detach().clone() for p in agent.high.net.parameters()]
+    res = agent.evaluate(8, task="test6")
+    assert agent.buffer.to_bytes() == before
+    assert all(torch.equal(a, b) for a, b in zip(params, agent.high.net.parameters(), strict=True))
+    assert set(res.structure.tolist()) <= set(range(12, 18))
+    assert len(res.returns) == 8
+    env = tasks.get("test6").make_vector_env(1, obs_type="rgb")
+    for i in range(8):  # each episode's goal is its gold, from its structure's gold region
+        st = env.structures[res.local_structure[i]]
+        assert tuple(res.gold_cells[i]) in st.gold_cells
+        assert tuple(res.start_cells[i]) in st.start_cells
+        assert res.gold[i] == (res.returns[i] >= 9.0)
+
+
+def test_scores_against_the_planner():
+    s = tasks.get("test6").structures[0]
+    start, gold = s.start_cells[0], s.gold_cells[0]
+    opt = optimal_return(s, start, gold)
+    sc = score_episodes(
+        [s], np.array([0, 0]), np.array([start, start]), np.array([gold, gold]),
+        np.array([opt, 1.0]), np.array([True, False]),
+    )  # fmt: skip
+    np.testing.assert_allclose(sc.normalized, [1.0, 1.0 / opt])
+    np.testing.assert_array_equal(sc.trapped, [False, True])
+
+
+def test_resume_continues_exactly(tmp_path):
+    a = HierarchicalDTSIL("train12", tiny_config(seed="3"))
+    for _ in range(2):
+        a.iterate()
+    a.save(tmp_path / "ckpt.pt")
+    b = HierarchicalDTSIL.load(tmp_path / "ckpt.pt")
+    ma, mb = a.iterate(), b.iterate()
+    for name in ("avg_reward", "num_cells", "policy_loss", "sl_loss"):
+        assert np.isclose(ma.get(name), mb.get(name), equal_nan=True), name
+    for x, y in zip(a.low.net.parameters(), b.low.net.parameters(), strict=True):
+        torch.testing.assert_close(x, y)
+    assert a.buffer.to_bytes() == b.buffer.to_bytes()
+
+
+def test_refuses_flat_tasks_and_vector_observations():
+    with pytest.raises(ConfigError, match="structures"):
+        HierarchicalDTSIL("deepsea10", replace(tiny_config(), task="deepsea10"))
+    with pytest.raises(ConfigError, match="obs_type"):
+        HierarchicalDTSIL("train12", tiny_config(**{"task.obs_type": "vector"}))
+
+
+# ----------------------------------------------------------------------------- PettingZoo
+
+
+def test_parallel_api():
+    from pettingzoo.test import parallel_api_test
+
+    parallel_api_test(tasks.make_multiagent("hdtsil_hierarchy_v0", task="test6"), num_cycles=120)
+
+
+def test_pettingzoo_env_agrees_with_the_collector(agent):
+    """A seeded episode run by the agent's collector, replayed through the PettingZoo env with
+    the same sub-goals and moves, gives the same rewards and endings step for step."""
+    env1 = agent.task.make_vector_env(1, obs_type="rgb")
+    col = agent._make_collector(env1, agent.buffer.__class__(agent.spec, agent.config.agent.buffer),
+                                seed=11, learn=False)  # fmt: skip
+    log = []
+    mech_step = col.mech.step
+    propose = col.mech.propose
+
+    def spy_propose(ids, cells, actions):
+        log.append(("propose", cells[0].copy(), np.asarray(actions)[0]))
+        propose(ids, cells, actions)
+
+    def spy_step(cells, reward, ended):
+        st = mech_step(cells, reward, ended)
+        log.append(("step", st.low_reward[0], st.high_reward[0], bool(st.subgoal_done[0]),
+                    bool(st.goal_reached[0]), bool(ended[0])))  # fmt: skip
+        return st
+
+    low_act = col.low.act
+    moves = []
+
+    def spy_act(*a, **k):
+        out = low_act(*a, **k)
+        moves.append(int(out.action[0]))
+        return out
+
+    col.mech.propose, col.mech.step, col.low.act = spy_propose, spy_step, spy_act
+    goal0 = col.mech.goal[0].copy()
+    col.num_steps = 45
+    col.collect(0.0)
+    pz = tasks.make_multiagent("hdtsil_hierarchy_v0", task="train12")
+    pz.reset(seed=11, options={"goal": tuple(goal0)} if col.mech.goal_active.any() else None)
+    k = 0
+    for t, move in enumerate(moves):
+        manager = 0
+        if log[k][0] == "propose":
+            manager = int(log[k][2])
+            k += 1
+        _, rew, term, trunc, info = pz.step({"manager": manager, "worker": move})
+        _, low, high, done, goal, ended = log[k]
+        k += 1
+        assert rew["worker"] == pytest.approx(low), t
+        assert rew["manager"] == pytest.approx(high), t
+        assert info["worker"]["subgoal_done"] == done, t
+        assert info["worker"]["goal_reached"] == goal, t
+        assert (term["worker"] or trunc["worker"]) == ended, t
+        if ended:
+            break
+    assert t > 3
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_train_and_generalization(tmp_path):
+    run = tmp_path / "run"
+    py = sys.executable
+    train = [
+        py, "-m", "hdtsil.train", "--tasks", "train12", "--steps", "128", "--out", str(run),
+        "--no-progress", "--set", "ppo.num_envs=4", "--set", "ppo.num_steps=16",
+        "--set", "ppo.minibatches=2", "--set", "hier.iterations=20", "--eval_every", "64",
+        "--set", "hier.eval_episodes=4", "--set", "tensorboard=false",
+    ]  # fmt: skip
+    p = subprocess.run(train, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["agent"]["algo"] == "hdtsil" and cfg["task_options"]["obs_type"] == "rgb"
+    header = (run / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert {"subgoal_success", "goal_success", "test_norm_return", "return_s00"} <= set(header)
+    ev = [py, "-m", "evaluation", "generalization", str(run), "--tasks", "test6",
+          "--episodes", "6"]  # fmt: skip
+    p = subprocess.run(ev, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "overall" in p.stdout
+    doc = json.loads((run / "generalization_test6.json").read_text())
+    assert doc["overall"]["episodes"] == 6
+    assert (run / "generalization_test6.csv").read_text().splitlines()[-1].startswith("overall")
+    bad = tmp_path / "mazes"
+    bad.mkdir()
+    (bad / "broken.txt").write_text("name: x\n###\n#S.\n###\n")
+    p = subprocess.run([*ev, "--mazes", str(bad)], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2 and "broken.txt" in p.stderr
+    p = subprocess.run([*ev[:4], str(tmp_path / "nowhere")], cwd=ROOT, capture_output=True,
+                       text=True)  # fmt: skip
+    assert p.returncode == 2
