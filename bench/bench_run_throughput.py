@@ -9,6 +9,8 @@ with J = 10 SL updates against those with J = 1 (``sl_updates``). Results go to
 ``bench/results/train_run.json``::
 
     python bench/bench_run_throughput.py --algos dtsil,ppo --steps 10e6 --seed 0
+    python bench/bench_run_throughput.py --tasks train12 --algos hdtsil --steps 1e6 \
+        --out bench/results/hierarchy/throughput.json
 
 ``--summarise DIR [DIR ...]`` reads finished run directories instead of training.
 """
@@ -63,6 +65,7 @@ def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algos", default="dtsil,ppo", help="comma-separated --algo values")
+    p.add_argument("--tasks", default="apple_gold", help="task of the runs (train12: hdtsil)")
     p.add_argument("--steps", default="10e6")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--runs", default="runs/throughput", help="parent of the run directories")
@@ -75,8 +78,8 @@ def main() -> int:
         results = [summarise(Path(d)) for d in args.summarise]
     else:
         for algo in args.algos.split(","):
-            run = Path(args.runs) / f"{algo}_s{args.seed}"
-            cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", "apple_gold", "--algo", algo,
+            run = Path(args.runs) / f"{args.tasks}_{algo}_s{args.seed}"
+            cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", args.tasks, "--algo", algo,
                    "--steps", args.steps, "--seed", str(args.seed), "--out", str(run),
                    "--no-progress", "--log_every", "2", "--torch_threads", "1"]  # fmt: skip
             t0 = time.perf_counter()
@@ -87,7 +90,7 @@ def main() -> int:
             results.append(r)
     write_record(
         args.out,
-        "training throughput of whole runs on Apple-Gold (env steps/s)",
+        f"training throughput of whole runs on {args.tasks} (env steps/s)",
         results,
         load_before,
     )

@@ -382,7 +382,12 @@ class TwoLevelCollector:
         self.mech.propose(ids, self.cells[ids], actions)
 
     def collect(self, progress: float = 0.0) -> TwoLevelResult:
-        """Run ``num_steps`` steps of every world; ``progress`` drives the goal schedule."""
+        """Run ``num_steps`` steps of every world; ``progress`` drives the goal schedule. The
+        high level remembers its value maps during the rollout (its ``demo_cache()``)."""
+        with self.high.demo_cache():
+            return self._collect(progress)
+
+    def _collect(self, progress: float) -> TwoLevelResult:
         self.progress = float(progress)
         T, n = self.num_steps, self.num_envs
         learn = self.learn

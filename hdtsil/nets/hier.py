@@ -9,7 +9,8 @@ its cell, and proposes a sub-goal in the window of cells around the agent (``hdt
 
 1. two 1x1 convolutions over [map, goal image] give per-cell features f (what a cell is:
    wall, floor, rock, apple, gold, the goal);
-2. from f, a per-cell reward map ``u0 = log sigmoid(r(f))`` and step cost
+2. from f, a per-cell reward map ``u0 = log sigmoid(r(f) + w_g [goal cell])`` (w_g a
+   learned scalar, initially 20: the goal is rewarding from the start) and step cost
    ``log p = -softplus(k(f))`` (1x1 convolutions too);
 3. K rounds of value propagation in log space (a value-propagation network, max-plus form):
    ``u <- max(u, max over the 4 neighbours of (u + log p))``, so u(s) is the best of
@@ -277,14 +278,22 @@ class SubgoalNet(_Level):
         self.cost = nn.Linear(ch, 1)
         self.local = nn.Linear(ch, 1)
         self.log_scale = nn.Parameter(torch.tensor(math.log(2.0)))
+        # The goal's cell enters the reward map through its own weight, initially large: the
+        # goal is rewarding from the start, so its value propagates and the gradients of the
+        # first updates reach the costs along the paths to it (a learned reward map alone
+        # starts flat, and a flat map propagates nothing).
+        self.goal_weight = nn.Parameter(torch.tensor(20.0))
         self.v_head = nn.Sequential(nn.Linear(ch + 4, 64), nn.ReLU(), nn.Linear(64, 1))
         gen = torch.Generator().manual_seed(int(seed))
         _init(self, gen)
         for head, gain in ((self.reward, 0.1), (self.cost, 0.1), (self.local, 0.01)):
             nn.init.orthogonal_(head.weight, gain, generator=gen)
-        nn.init.constant_(self.reward.bias, -4.0)  # every cell starts as unrewarding
+        nn.init.constant_(self.reward.bias, -15.0)  # every other cell starts unrewarding
         nn.init.constant_(self.cost.bias, -1.0)  # log p about -0.3 per cell entered
         nn.init.orthogonal_(self.v_head[-1].weight, 1.0, generator=gen)
+        self._cache: dict[bytes, Tensor] = {}
+        self._cache_version = -1
+        self._caching = False
         c = self.radius
         dr, dc = np.divmod(np.arange(self.side * self.side), self.side)
         self.register_buffer("_dr", torch.as_tensor(dr - c), persistent=False)
@@ -293,6 +302,42 @@ class SubgoalNet(_Level):
     def propagate(self, u: Tensor, log_p: Tensor) -> Tensor:
         """K rounds of ``u <- max(u, max_nbr(u + log p))`` over (B, H, W)."""
         return propagate(u, log_p, self.iterations)
+
+    def _weights_version(self) -> int:
+        return sum(p._version for p in self.parameters())
+
+    @contextlib.contextmanager
+    def demo_cache(self) -> Iterator[None]:
+        """Within this context (a rollout, when the weights do not change) propagations
+        without gradients are remembered per planning map and goal; emptied on entry and exit.
+        """
+        self._cache = {}
+        self._caching = True
+        try:
+            yield
+        finally:
+            self._caching = False
+            self._cache = {}
+
+    def _cached_propagate(self, maps: Tensor, u0: Tensor, log_p: Tensor) -> Tensor:
+        """:meth:`propagate` without gradients, remembering the result per planning map.
+
+        While acting, a world shows the same planning map (the agent left out) and goal at
+        every decision of an episode until an apple is eaten, so most decisions find their
+        values here. Only inside :meth:`demo_cache`; emptied as well if a parameter's version
+        changes (not every optimiser bumps it: the fused Adam does not) and kept bounded."""
+        version = self._weights_version()
+        if version != self._cache_version or len(self._cache) > 4096:
+            self._cache = {}
+            self._cache_version = version
+        keys = [m.numpy().tobytes() for m in maps.cpu()]
+        todo = [i for i, k in enumerate(keys) if k not in self._cache]
+        if todo:
+            idx = torch.as_tensor(todo, device=u0.device)
+            fresh = self.propagate(u0[idx], log_p[idx])
+            for j, i in enumerate(todo):
+                self._cache[keys[i]] = fresh[j]
+        return torch.stack([self._cache[k] for k in keys])
 
     def _window(self, x: Tensor, rows: Tensor, cols: Tensor, fill: float) -> Tensor:
         """(B, W2) values of the (B, H, W) map ``x`` in the window around (rows, cols)."""
@@ -319,9 +364,15 @@ class SubgoalNet(_Level):
         maps = torch.cat([x, goal], dim=-1)
         uniq, inverse = torch.unique(maps.reshape(b, -1), dim=0, return_inverse=True)
         f_u = F.relu(self.conv2(F.relu(self.conv1(uniq.view(-1, h, w, 4)))))
-        u0 = F.logsigmoid(self.reward(f_u)).squeeze(-1)
+        u0 = F.logsigmoid(
+            self.reward(f_u).squeeze(-1) + self.goal_weight * uniq.view(-1, h, w, 4)[..., 3]
+        )
         log_p = (-F.softplus(self.cost(f_u))).squeeze(-1).clamp(min=-20.0)
-        u = self.propagate(u0, log_p)[inverse]
+        if torch.is_grad_enabled() or not self._caching:
+            u_u = self.propagate(u0, log_p)
+        else:
+            u_u = self._cached_propagate(uniq, u0, log_p)
+        u = u_u[inverse]
         f = f_u[inverse]
         win_u = self._window(u, ar, ac, _FAR)
         win_l = self._window(self.local(f).squeeze(-1), ar, ac, 0.0)

@@ -410,3 +410,25 @@ def test_cli_train_and_generalization(tmp_path):
     p = subprocess.run([*ev[:4], str(tmp_path / "nowhere")], cwd=ROOT, capture_output=True,
                        text=True)  # fmt: skip
     assert p.returncode == 2
+
+
+def test_acting_cache_gives_the_same_values_and_follows_the_weights():
+    net = SubgoalNet(13, 17, 5, iterations=12)
+    obs = torch.randint(0, 256, (6, 13, 17, 3), dtype=torch.uint8)
+    obs[3:] = obs[:3]  # repeated maps
+    cond = torch.tensor([[4.0, 4.0, 9.0, 9.0, 1.0]] * 6)
+    mask = torch.ones(6, 121, dtype=torch.bool)
+    with torch.no_grad(), net.demo_cache():
+        cold = net.dist_value(obs, cond, mask)[0].logits
+        assert len(net._cache) == 3
+        warm = net.dist_value(obs, cond, mask)[0].logits  # from the cache
+    assert not net._cache  # emptied with the context
+    grad = net.dist_value(obs, cond, mask)[0].logits  # with gradients: no cache
+    torch.testing.assert_close(cold, warm)
+    torch.testing.assert_close(cold, grad.detach())
+    with torch.no_grad(), net.demo_cache():
+        net.dist_value(obs, cond, mask)
+        net.cost.bias.add_(1.0)  # a parameter changes (version bump): the cache must not answer
+        after = net.dist_value(obs, cond, mask)[0].logits
+    torch.testing.assert_close(after, net.dist_value(obs, cond, mask)[0].logits.detach())
+    assert not torch.equal(after, cold)
