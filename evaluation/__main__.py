@@ -61,9 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "curves":
-            from evaluation.curves import DEFAULT_PANELS, load_run, plot_curves
+            from evaluation.curves import DEFAULT_PANELS, HIERARCHY_PANELS, load_run, plot_curves
 
-            titles = dict(DEFAULT_PANELS)
+            titles = {**dict(HIERARCHY_PANELS), **dict(DEFAULT_PANELS)}
             panels = [(c, titles.get(c, c.replace("_", " "))) for c in args.panels.split(",")]
             runs = [load_run(d) for d in args.runs]
             for run in runs:

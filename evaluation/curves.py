@@ -37,6 +37,7 @@ ALGO_COLOURS = {
     "ppo_sil": "#2ca02c",
     "ppo_exp": "#ff7f0e",
     "dtra": "#9467bd",
+    "hdtsil": "#8c564b",
 }
 ALGO_LABELS = {
     "dtsil": "DTSIL",
@@ -44,7 +45,16 @@ ALGO_LABELS = {
     "ppo_sil": "PPO+SIL",
     "ppo_exp": "PPO+EXP",
     "dtra": "DTRA",
+    "hdtsil": "hierarchical DTSIL",
 }
+
+HIERARCHY_PANELS: tuple[tuple[str, str], ...] = (
+    ("avg_reward", "training average reward"),
+    ("best_reward", "training best reward"),
+    ("num_cells", "number of cells"),
+    ("test_norm_return", "test-set normalised return"),
+)
+"""Panels in the style of the paper's Figure 16 (hierarchical agent on the maze suites)."""
 
 
 @dataclass(frozen=True)
@@ -195,9 +205,11 @@ def plot_curves(
         for ax, (column, _name) in zip(axes[0], panels, strict=True):
             present = [r for r in members if column in r.columns]
             for run in present:
+                y = smooth(run.columns[column], smoothing)
+                ok = np.isfinite(y)  # sparse columns (periodic evaluations) as lines
                 ax.plot(
-                    run.steps,
-                    smooth(run.columns[column], smoothing),
+                    run.steps[ok],
+                    y[ok],
                     color=colour,
                     alpha=0.25,
                     linewidth=0.8,
