@@ -1,13 +1,16 @@
-"""Zero-shot generalisation of a trained hierarchical agent to maze structures it never saw.
+"""Zero-shot generalisation of a trained agent to maze structures it never saw.
 
 ``python -m evaluation generalization RUN_DIR --tasks test6 --episodes 100 [--mazes DIR]``
 
 Protocol: the agent of RUN_DIR (its checkpoint) runs ``--episodes`` episodes on the task's
 structures (every world the same number of episodes, start and gold drawn from each
-structure's regions as in training). The long-term goal of every episode is what the
-observation shows: the gold's cell. The trajectory buffer is neither read nor written (no
-entry of the evaluated structures ever exists), the networks are not updated, and actions are
-sampled as in training (``--greedy``: most probable ones).
+structure's regions as in training). For the hierarchical agent the long-term goal of every
+episode is what the observation shows: the gold's cell, and the trajectory buffer is neither
+read nor written (no entry of the evaluated structures ever exists). A flat agent (PPO,
+PPO+EXP, flat DTSIL trained on train12) runs its own evaluation: the policy as trained, flat
+DTSIL following exploitation demonstrations from a copy of its training buffer (there is
+nothing of the unseen structures in it). The networks are not updated, the buffer is
+unchanged (checked), and actions are sampled as in training (``--greedy``: most probable ones).
 
 Per structure and overall: mean return, gold-reached rate, apple-trap rate (episodes that did
 not reach the gold and ended at or below the myopic return of their start and gold: the
@@ -86,8 +89,9 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Evaluate the agent of ``run_dir`` zero-shot; writes the JSON and CSV files and returns
     the JSON document."""
-    from hdtsil.agents import HierarchicalDTSIL
+    from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL
     from hdtsil.agents.flat import resolve_task
+    from hdtsil.config import load_json
     from hdtsil.scoring import score_zero_shot
 
     run = Path(run_dir)
@@ -96,10 +100,18 @@ def evaluate_run(
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     spec = load_maze_dir(mazes) if mazes is not None else resolve_task(task)
-    agent = HierarchicalDTSIL.load(run)
-    cells_before = len(agent.buffer)
-    res = agent.evaluate(episodes, task=spec, seed=seed, greedy=greedy)
-    if len(agent.buffer) != cells_before:  # the protocol; cheap to check
+    algo = load_json((run / "config.json").read_text(), str(run / "config.json")).agent.algo
+    if algo == "hdtsil":
+        agent: Any = HierarchicalDTSIL.load(run)
+        before = agent.buffer.to_bytes()
+        res = agent.evaluate(episodes, task=spec, seed=seed, greedy=greedy)
+    else:  # a flat agent: its own evaluation (exploitation demos from its training buffer)
+        agent = FlatDTSIL.load(run)
+        before = agent.buffer.to_bytes()
+        res = agent.evaluate(episodes, exploit=True, seed=seed, task=spec, greedy=greedy)
+        if res.gold_cells is None:
+            raise ValueError(f"{run}: the task's envs do not report gold cells")
+    if agent.buffer.to_bytes() != before:  # the protocol
         raise RuntimeError("zero-shot evaluation changed the buffer")
     sc = score_zero_shot(spec.structures, res)
     per = []
@@ -112,6 +124,7 @@ def evaluate_run(
         per.append(row)
     doc = {
         "run": str(run),
+        "algo": algo,
         "task": spec.name,
         "episodes": int(episodes),
         "seed": int(seed),

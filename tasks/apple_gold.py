@@ -47,10 +47,13 @@ Info
     episode's structure index (as a float), so that the same square of two different mazes is
     a different state (multi-structure suites need it: the trajectory buffer, the imitation
     reward and the count bonus see only the embedding). ``info["maze_id"]``: index of the
-    episode's structure in the env's list.
+    episode's structure in the env's list; ``info["gold_cell"]``: (row, col) of the episode's
+    gold (int64; for a vector env (N, 2), of the episode the returned observation belongs to),
+    for evaluations that score an episode against the planner's optimum.
 
 Version history
-    v0: initial version (this project); ``embed_maze_id`` option added (default off, so the
+    v0: initial version (this project); ``info["gold_cell"]`` added; ``embed_maze_id`` option
+    added (default off, so the
     embedding of existing uses is unchanged).
 """
 
@@ -441,7 +444,11 @@ class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
         values = [col / self.width, row / self.height, self._cum_positive]
         if self.embed_maze_id:
             values.append(self._maze + self.maze_id_offset)
-        return {"embedding": np.array(values, dtype=np.float32), "maze_id": self._maze}
+        return {
+            "embedding": np.array(values, dtype=np.float32),
+            "maze_id": self._maze,
+            "gold_cell": np.array(self._gold, dtype=np.int64),
+        }
 
 
 _ROW_TABLE_MAX_ROWS = 1 << 18
@@ -707,7 +714,11 @@ class AppleGoldVectorEnv(VectorEnv):
         else:
             self._image[:] = self._paint(None)
             obs = self._image.reshape(self.observation_space.shape).copy()
-        return obs, {"embedding": self._pre_embedding[rows], "maze_id": self._maze.copy()}
+        return obs, {
+            "embedding": self._pre_embedding[rows],
+            "maze_id": self._maze.copy(),
+            "gold_cell": self.gold_cells,
+        }
 
     def step(
         self, actions: Any
@@ -784,6 +795,7 @@ class AppleGoldVectorEnv(VectorEnv):
             "final_embedding": final_embedding,
             "final_obs": final_obs,
             "maze_id": self._maze.copy(),
+            "gold_cell": self.gold_cells,
             "episode_return": episode_return,
             "episode_length": episode_length,
         }

@@ -102,10 +102,46 @@ class EvalResult(NamedTuple):
     """(k,) global structure id of each episode's maze (-1 for tasks without structures)."""
     lengths: np.ndarray
     """(k,) episode lengths."""
+    start_cells: np.ndarray | None = None
+    """(k, 2) (row, col) where each episode started (location embeddings only, else None)."""
+    gold_cells: np.ndarray | None = None
+    """(k, 2) the episode's gold (envs reporting ``info["gold_cell"]``, else None)."""
+    gold: np.ndarray | None = None
+    """(k,) bool the episode ended on its gold (None where gold cells are not reported)."""
+    local_structure: np.ndarray | None = None
+    """(k,) index of each episode's structure in the evaluated task's list (-1 if none)."""
 
     def per_structure(self) -> dict[int, np.ndarray]:
         """Returns grouped by structure id (for suites of mazes)."""
         return {int(s): self.returns[self.structure == s] for s in np.unique(self.structure)}
+
+
+class _GoldAtStart:
+    """An evaluation vector env, remembering the gold cell each episode started with.
+
+    Delegates everything to ``env``; ``golds[i]`` lists, in order, the ``info["gold_cell"]``
+    of each episode of sub-env i that has ended (empty when the env does not report it)."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.golds: list[list[np.ndarray]] = [[] for _ in range(env.num_envs)]
+        self._now: np.ndarray | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def reset(self, **kw: Any) -> Any:
+        obs, info = self.env.reset(**kw)
+        self._now = np.asarray(info["gold_cell"]).copy() if "gold_cell" in info else None
+        return obs, info
+
+    def step(self, actions: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        if self._now is not None and "gold_cell" in info:
+            for i in np.flatnonzero(np.logical_or(terminated, truncated)).tolist():
+                self.golds[i].append(self._now[i].copy())
+            self._now = np.asarray(info["gold_cell"]).copy()
+        return obs, reward, terminated, truncated, info
 
 
 def resolve_task(task: Any) -> Any:
@@ -500,7 +536,7 @@ class FlatDTSIL:
         per_env = num_episodes // num_envs
         if self.policy is not None:
             self.policy.clear_demo_cache()
-        env = self._make_env(task, num_envs)
+        env = _GoldAtStart(self._make_env(task, num_envs))
         if env.single_action_space != self.collector.action_space:
             raise ValueError(
                 f"evaluate: task {task.name!r} acts in {env.single_action_space}, the agent in "
@@ -526,26 +562,47 @@ class FlatDTSIL:
         )
         col.sinks = []  # evaluation episodes do not enter even the copied buffer
         ids = tuple(getattr(task, "structure_ids", ()) or ())
-        per: list[list[tuple[float, float, int, int]]] = [[] for _ in range(num_envs)]
+        loc = tuple(self.spec.location_dims)
+        structures = tuple(getattr(task, "structures", ()) or ())
+        hw = structures[0].shape if structures else None
+        per: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
+        done_per_env = [0] * num_envs
         prog = 1.0 if exploit else self.progress
         col.resample_demos(prog)
         while any(len(p) < per_env for p in per):
             res = col.collect(prog)
             for fe in res.episodes:
-                if len(per[fe.env_id]) < per_env:
+                i = fe.env_id
+                k = done_per_env[i]
+                done_per_env[i] += 1
+                if len(per[i]) < per_env:
                     sid = ids[fe.structure] if ids and fe.structure >= 0 else fe.structure
-                    per[fe.env_id].append(
-                        (fe.env_return, fe.success_ratio, int(sid), len(fe.episode.actions))
-                    )
+                    emb = fe.episode.embeddings
+                    start = end = None
+                    if hw is not None and len(loc) == 2:  # (x / W, y / H) as in Apple-Gold
+                        h, w = hw
+                        start = (round(float(emb[0, loc[1]]) * h), round(float(emb[0, loc[0]]) * w))
+                        end = (round(float(emb[-1, loc[1]]) * h), round(float(emb[-1, loc[0]]) * w))
+                    gold = env.golds[i][k] if k < len(env.golds[i]) else None
+                    per[i].append(
+                        (fe.env_return, fe.success_ratio, int(sid), len(fe.episode.actions),
+                         start, gold, None if gold is None or end is None
+                         else bool(tuple(gold) == end), fe.structure)
+                    )  # fmt: skip
         if self.policy is not None:
             self.policy.clear_demo_cache()
         rows = [r for p in per for r in p]
         cols = list(zip(*rows, strict=True))
+        known = all(r[4] is not None and r[5] is not None for r in rows)
         return EvalResult(
             returns=np.asarray(cols[0], dtype=np.float64),
             success_ratio=np.asarray(cols[1], dtype=np.float64),
             structure=np.asarray(cols[2], dtype=np.int64),
             lengths=np.asarray(cols[3], dtype=np.int64),
+            start_cells=np.asarray(cols[4], dtype=np.int64).reshape(-1, 2) if known else None,
+            gold_cells=np.asarray(cols[5], dtype=np.int64).reshape(-1, 2) if known else None,
+            gold=np.asarray(cols[6], dtype=bool) if known else None,
+            local_structure=np.asarray(cols[7], dtype=np.int64),
         )
 
     # ------------------------------------------------------------------ persistence

@@ -432,3 +432,16 @@ def test_acting_cache_gives_the_same_values_and_follows_the_weights():
         after = net.dist_value(obs, cond, mask)[0].logits
     torch.testing.assert_close(after, net.dist_value(obs, cond, mask)[0].logits.detach())
     assert not torch.equal(after, cold)
+
+
+def test_flat_evaluation_reports_start_and_gold_cells():
+    from hdtsil import FlatDTSIL
+
+    a = FlatDTSIL("train12", algo="ppo", config=None)
+    res = a.evaluate(6, task="test6")
+    structs = tasks.get("test6").structures
+    for i in range(6):
+        st = structs[res.local_structure[i]]
+        assert tuple(res.start_cells[i]) in st.start_cells
+        assert tuple(res.gold_cells[i]) in st.gold_cells
+        assert res.gold[i] == (res.returns[i] >= 7.0)

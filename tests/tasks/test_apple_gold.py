@@ -163,7 +163,8 @@ def test_make_vec_uses_the_native_vector_env() -> None:
     assert envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
     obs, info = envs.reset(seed=0)
     assert obs.shape == (3, 5) and envs.observation_space.contains(obs)
-    assert set(info) == {"embedding", "maze_id"}
+    assert set(info) == {"embedding", "maze_id", "gold_cell"}
+    np.testing.assert_array_equal(info["gold_cell"], envs.gold_cells)
 
 
 @pytest.mark.parametrize(
