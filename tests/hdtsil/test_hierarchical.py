@@ -445,3 +445,19 @@ def test_flat_evaluation_reports_start_and_gold_cells():
         assert tuple(res.start_cells[i]) in st.start_cells
         assert tuple(res.gold_cells[i]) in st.gold_cells
         assert res.gold[i] == (res.returns[i] >= 7.0)
+
+
+def test_maze_dir_becomes_a_suite_with_ids_apart(tmp_path):
+    from evaluation.generalization import load_maze_dir
+    from maze_generator.io import save
+
+    for s in tasks.get("test6").structures[:2]:
+        save(s, tmp_path / f"{s.name}.txt")
+    spec = load_maze_dir(tmp_path)
+    assert [s.name for s in spec.structures] == [s.name for s in tasks.get("test6").structures[:2]]
+    assert spec.structure_ids == (1000, 1001)
+    env = spec.make_vector_env(2, obs_type="rgb")
+    _, info = env.reset(seed=0)
+    assert set(info["embedding"][:, 3].tolist()) <= {1000.0, 1001.0}
+    with pytest.raises(ValueError, match="no .txt"):
+        load_maze_dir(tmp_path / "empty" if (tmp_path / "empty").mkdir() is None else tmp_path)
