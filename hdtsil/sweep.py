@@ -1,0 +1,408 @@
+"""Sweeps: grids of ordinary training runs executed as Ray tasks (the ``dist`` extra).
+
+::
+
+    python -m hdtsil.sweep --tasks apple_gold --algos dtsil,ppo --seeds 0-2 --steps 1e7 \\
+        --set ppo.lr=1e-4,2.5e-4 --out sweeps/ag [--address ADDR] [--threshold 8.4]
+    python -m hdtsil.sweep --file sweep.json --out sweeps/ag
+
+The grid is tasks x algos x seeds x every ``--set PATH=V1,V2,...`` (a comma list makes an axis;
+a single value applies to every run); a JSON file gives the same keys (``tasks``, ``algos``,
+``seeds``, ``steps``, ``set``: ``{"ppo.lr": [1e-4, 2.5e-4]}``). Each run is an ordinary run
+directory ``OUT/<task>_<algo>_s<seed>[_<axis>=<value>...]`` made by ``python -m hdtsil.train``
+(its output in ``train.log`` there), run as one Ray task with ``--cpus-per-run`` CPUs (default
+1): on a local Ray started on this machine's cores (its workers at the ordinary niceness 0,
+not Ray's default 15), or on an existing cluster with
+``--address`` (the sweep directory must then be on storage every node sees, and the nodes need
+this repository's environment).
+
+Resumable: run the same command again and finished runs (metrics at the target step) are
+skipped, stopped ones resumed from their checkpoint (``--resume``), runs that never wrote a
+checkpoint start again. A failed run is reported with the end of its log and does not stop the
+others; the exit status is 1 when any failed.
+
+At the end: ``OUT/summary.json`` and ``OUT/summary.md``, one row per group of seeds (task,
+algo, overrides): runs, final average reward (last logged row) mean and spread over seeds, and
+with ``--threshold`` the steps at which each seed's ``--metric`` first reached it (``evaluation
+reach``); and ``OUT/curves[_<group>].png`` through ``evaluation curves``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["RunSpec", "SweepSpec", "main", "parse_seeds", "plan_runs", "run_state"]
+
+EXIT_USAGE = 2
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class SweepError(ValueError):
+    """A malformed sweep: the message names the argument or the file and key."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep."""
+
+    name: str
+    task: str
+    algo: str
+    seed: int
+    steps: int
+    overrides: tuple[tuple[str, str], ...] = ()
+    group: str = ""
+    """Runs differing only by seed share a group (the summary's rows)."""
+
+    def argv(self, out: Path, resume: bool) -> list[str]:
+        """Arguments of ``python -m hdtsil.train`` for this run in ``out``."""
+        if resume:
+            return ["--out", str(out), "--resume", "--steps", str(self.steps), "--no-progress"]
+        args = ["--tasks", self.task, "--algo", self.algo, "--seed", str(self.seed),
+                "--steps", str(self.steps), "--out", str(out), "--no-progress"]  # fmt: skip
+        for path, value in self.overrides:
+            args += ["--set", f"{path}={value}"]
+        return args
+
+
+@dataclass
+class SweepSpec:
+    """The grid: tasks x algos x seeds x override axes."""
+
+    tasks: list[str]
+    algos: list[str]
+    seeds: list[int]
+    steps: int
+    axes: dict[str, list[str]] = field(default_factory=dict)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-2"`` -> [0, 1, 2]; ``"0,3,5"``; mixed ``"0-1,4"``."""
+    out: list[int] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)-(\d+)", part)
+        try:
+            if m:
+                lo, hi = int(m.group(1)), int(m.group(2))
+                if hi < lo:
+                    raise ValueError
+                out += list(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise SweepError(f"--seeds: {text!r} is not a list of seeds like 0-2 or 0,3") from None
+    if not out or len(set(out)) != len(out):
+        raise SweepError(f"--seeds: {text!r} must name distinct seeds")
+    return out
+
+
+def _steps(raw: Any, where: str) -> int:
+    try:
+        value = float(raw)
+    except (TypeError, ValueError):
+        raise SweepError(f"{where}: {raw!r} is not a number of steps") from None
+    if not value >= 1 or value != int(value):
+        raise SweepError(f"{where}: {raw!r} must be a positive whole number of steps")
+    return int(value)
+
+
+def _slug(value: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.+-]+", "-", value).strip("-") or "x"
+
+
+def plan_runs(spec: SweepSpec) -> list[RunSpec]:
+    """Every run of the grid, in a stable order (task, algo, overrides, seed)."""
+    axes = list(spec.axes.items())
+    runs = []
+    for task, algo in itertools.product(spec.tasks, spec.algos):
+        for combo in itertools.product(*(vals for _, vals in axes)):
+            overrides = tuple((path, v) for (path, _), v in zip(axes, combo, strict=True))
+            tag = "".join(
+                f"_{path.split('.')[-1]}={_slug(v)}"
+                for (path, vals), v in zip(axes, combo, strict=True)
+                if len(vals) > 1
+            )
+            group = f"{task}_{algo}{tag}"
+            for seed in spec.seeds:
+                runs.append(
+                    RunSpec(
+                        f"{task}_{algo}_s{seed}{tag}",
+                        task,
+                        algo,
+                        seed,
+                        spec.steps,
+                        overrides,
+                        group,
+                    )  # fmt: skip
+                )
+    return runs
+
+
+def _spec_from_args(args: argparse.Namespace) -> SweepSpec:
+    data: dict[str, Any] = {}
+    if args.file is not None:
+        path = Path(args.file)
+        try:
+            data = json.loads(path.read_text())
+        except OSError as exc:
+            raise SweepError(f"--file {path}: cannot read ({exc.strerror})") from None
+        except json.JSONDecodeError as exc:
+            raise SweepError(f"{path}, line {exc.lineno}: not JSON ({exc.msg})") from None
+        if not isinstance(data, dict):
+            raise SweepError(f"{path}: a sweep file is a JSON object")
+        unknown = set(data) - {"tasks", "algos", "seeds", "steps", "set"}
+        if unknown:
+            raise SweepError(f"{path}: unknown keys {sorted(unknown)}")
+
+    def listed(key: str, cli: str | None) -> list[str]:
+        raw = cli if cli is not None else data.get(key)
+        if raw is None:
+            raise SweepError(f"--{key} is required (or '{key}' in --file)")
+        items = raw.split(",") if isinstance(raw, str) else [str(x) for x in raw]
+        items = [x.strip() for x in items if x.strip()]
+        if not items:
+            raise SweepError(f"--{key}: empty")
+        return items
+
+    tasks = listed("tasks", args.tasks)
+    algos = listed("algos", args.algos)
+    seeds_raw = args.seeds if args.seeds is not None else data.get("seeds", "0")
+    seeds = (
+        parse_seeds(seeds_raw)
+        if isinstance(seeds_raw, str)
+        else parse_seeds(",".join(str(int(s)) for s in seeds_raw))
+    )
+    steps = _steps(args.steps if args.steps is not None else data.get("steps"), "--steps")
+    axes: dict[str, list[str]] = {}
+    for path, values in (data.get("set") or {}).items():
+        vals = values if isinstance(values, list) else [values]
+        axes[str(path)] = [json.dumps(v) if isinstance(v, bool) else str(v) for v in vals]
+    for item in args.set:
+        if "=" not in item:
+            raise SweepError(f"--set {item!r} must look like PATH=VALUE[,VALUE...]")
+        path, raw = item.split("=", 1)
+        axes[path.strip()] = [v.strip() for v in raw.split(",") if v.strip()]
+        if not axes[path.strip()]:
+            raise SweepError(f"--set {item!r}: no value")
+    from hdtsil.config import ALGOS
+
+    for algo in algos:
+        if algo not in ALGOS:
+            raise SweepError(f"--algos: unknown algo {algo!r}; known: {', '.join(ALGOS)}")
+    import tasks.registry as registry
+
+    for task in tasks:
+        if task not in registry.REGISTRY:
+            raise SweepError(
+                f"--tasks: unknown task {task!r}; known: {', '.join(registry.names())}"
+            )
+    return SweepSpec(tasks, algos, seeds, steps, axes)
+
+
+def _check_overrides(runs: Sequence[RunSpec]) -> None:
+    """Every run's config resolves (a bad --set fails before anything starts)."""
+    from hdtsil.config import ConfigError, apply_overrides, default_config
+    from tasks.registry import get
+
+    for r in runs:
+        t = get(r.task)
+        base = default_config(r.task, r.algo, family=t.family,
+                              time_limit_terminal=t.time_limit_terminal)  # fmt: skip
+        try:
+            cfg = apply_overrides(base, list(r.overrides))
+            t.check_options(cfg.task_options)
+        except (ConfigError, ValueError) as exc:
+            raise SweepError(f"run {r.name}: {exc}") from None
+
+
+def _last_step(run_dir: Path) -> int:
+    try:
+        with open(run_dir / "metrics.csv", newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError:
+        return 0
+    if len(rows) < 2:
+        return 0
+    try:
+        return int(float(rows[-1][rows[0].index("env_steps")]))
+    except (ValueError, IndexError):
+        return 0
+
+
+def run_state(run_dir: Path, steps: int) -> str:
+    """``finished`` (a checkpoint and metrics at the target), ``stopped`` (a checkpoint
+    short of it) or ``new`` (nothing resumable: started from step 0)."""
+    if not (run_dir / "checkpoint.pt").is_file() or not (run_dir / "config.json").is_file():
+        return "new"
+    return "finished" if _last_step(run_dir) >= steps else "stopped"
+
+
+def _train_task(argv: list[str], log: str, cwd: str) -> tuple[int, str]:
+    """Body of the Ray task: one training run as a subprocess, its output to ``log``."""
+    with open(log, "a") as f:
+        f.write(f"$ python -m hdtsil.train {' '.join(argv)}\n")
+        f.flush()
+        p = subprocess.run(
+            [sys.executable, "-m", "hdtsil.train", *argv], stdout=f, stderr=subprocess.STDOUT,
+            cwd=cwd,
+        )  # fmt: skip
+    tail = Path(log).read_text().splitlines()[-5:]
+    return p.returncode, "\n".join(tail)
+
+
+def summarise(out: Path, runs: Sequence[RunSpec], metric: str, threshold: float | None) -> dict:
+    """The summary document (and the curve figures) of a finished sweep."""
+    from evaluation.curves import load_run, plot_curves, steps_to_reach
+
+    groups: dict[str, list[RunSpec]] = {}
+    for r in runs:
+        groups.setdefault(r.group, []).append(r)
+    rows = []
+    for group, members in groups.items():
+        data = [load_run(out / r.name) for r in members if (out / r.name / "metrics.csv").is_file()]
+        finals = [float(d.columns["avg_reward"][-1]) for d in data if d.steps.size]
+        row: dict[str, Any] = {
+            "group": group,
+            "task": members[0].task,
+            "algo": members[0].algo,
+            "overrides": dict(members[0].overrides),
+            "seeds": [r.seed for r in members],
+            "runs_with_metrics": len(data),
+            "final_avg_reward_mean": float(np.mean(finals)) if finals else None,
+            "final_avg_reward_std": float(np.std(finals)) if finals else None,
+        }
+        if threshold is not None:
+            reach = []
+            for d in data:
+                if metric not in d.columns:
+                    raise SweepError(f"{d.path}/metrics.csv: no column {metric!r}")
+                reach.append(steps_to_reach(d, metric, threshold))
+            row[f"first_step_{metric}_ge_{threshold:g}"] = reach
+        rows.append(row)
+        if data:
+            name = "curves.png" if len(groups) == 1 else f"curves_{_slug(group)}.png"
+            plot_curves(data, out / name, title=group)
+    doc = {"sweep": str(out), "metric": metric, "threshold": threshold, "groups": rows}
+    (out / "summary.json").write_text(json.dumps(doc, indent=2) + "\n")
+    lines = ["| group | seeds | final avg reward (mean ± std) |" + (
+        f" first step {metric} >= {threshold:g} |" if threshold is not None else ""),
+        "|---|---|---|" + ("---|" if threshold is not None else "")]  # fmt: skip
+    for row in rows:
+        m, s = row["final_avg_reward_mean"], row["final_avg_reward_std"]
+        cell = "-" if m is None else f"{m:.3f} ± {s:.3f}"
+        line = f"| {row['group']} | {len(row['seeds'])} | {cell} |"
+        if threshold is not None:
+            reach = row[f"first_step_{metric}_ge_{threshold:g}"]
+            line += " " + ", ".join("never" if x is None else str(x) for x in reach) + " |"
+        lines.append(line)
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    return doc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m hdtsil.sweep",
+        description="Run a grid of training runs as Ray tasks; see the module docstring.",
+    )
+    p.add_argument("--tasks", default=None, help="comma-separated task names")
+    p.add_argument("--algos", default=None, help="comma-separated methods")
+    p.add_argument("--seeds", default=None, help="seeds: 0-2, or 0,3,5 (default 0)")
+    p.add_argument("--steps", default=None, help="environment steps per run, e.g. 1e7")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=V1[,V2...]",
+                   help="config override; a comma list is a grid axis (repeatable)")  # fmt: skip
+    p.add_argument("--file", default=None, help="a JSON sweep file (same keys)")
+    p.add_argument("--out", required=True, help="sweep directory (one run directory per run)")
+    p.add_argument("--address", default=None, help="an existing Ray cluster (default: local)")
+    p.add_argument("--cpus-per-run", type=float, default=1.0, help="Ray CPUs per run")
+    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray")
+    p.add_argument("--metric", default="avg_reward", help="metrics column of the summary")
+    p.add_argument("--threshold", type=float, default=None, help="report steps to reach it")
+    p.add_argument("--dry-run", action="store_true", help="list the runs and their state")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        spec = _spec_from_args(args)
+        runs = plan_runs(spec)
+        _check_overrides(runs)
+    except SweepError as exc:
+        parser.exit(EXIT_USAGE, f"{parser.prog}: error: {exc}\n")
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        parser.exit(EXIT_USAGE, f"{parser.prog}: error: --out {out}: {exc.strerror}\n")
+    states = {r.name: run_state(out / r.name, r.steps) for r in runs}
+    for r in runs:
+        print(f"{r.name}: {states[r.name]}")
+    if args.dry_run:
+        return 0
+    todo = [r for r in runs if states[r.name] != "finished"]
+    failed: list[str] = []
+    if todo:
+        import ray
+
+        if args.address is None:
+            # Ray starts its workers at niceness 15 unless told otherwise; the runs are the
+            # work of the sweep and should not yield to everything else on the machine.
+            os.environ.setdefault("RAY_worker_niceness", "0")
+            ray.init(num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=args.address, log_to_driver=False)
+        try:
+            remote = ray.remote(num_cpus=args.cpus_per_run, max_retries=0)(_train_task)
+            pending = {}
+            for r in todo:
+                run_dir = (out / r.name).resolve()
+                run_dir.mkdir(parents=True, exist_ok=True)
+                argv_r = r.argv(run_dir, resume=states[r.name] == "stopped")
+                ref = remote.remote(argv_r, str(run_dir / "train.log"), str(ROOT))
+                pending[ref] = r
+            t0 = time.time()
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                r = pending.pop(done[0])
+                try:
+                    code, tail = ray.get(done[0])
+                except Exception as exc:  # the task itself failed (node lost, ...)
+                    code, tail = -1, f"{type(exc).__name__}: {exc}"
+                took = time.time() - t0
+                if code == 0:
+                    print(f"[{took:7.0f}s] {r.name}: done ({_last_step(out / r.name)} steps)")
+                else:
+                    failed.append(r.name)
+                    print(f"[{took:7.0f}s] {r.name}: FAILED (exit {code})\n{tail}")
+        finally:
+            ray.shutdown()
+    try:
+        summarise(out, runs, args.metric, args.threshold)
+        print(f"wrote {out / 'summary.md'}")
+    except (SweepError, ValueError, OSError) as exc:
+        print(f"summary: {exc}", file=sys.stderr)
+        return 1
+    if failed:
+        print(f"{len(failed)} run(s) failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

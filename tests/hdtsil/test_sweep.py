@@ -1,0 +1,102 @@
+"""Sweeps on Ray: the grid, run states, a two-run sweep, resuming one finished and one stopped."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from hdtsil import train
+from hdtsil.log import read_metrics
+from hdtsil.sweep import SweepError, SweepSpec, main, parse_seeds, plan_runs, run_state
+
+TINY = {
+    "ppo.num_envs": "4", "ppo.num_steps": "16", "ppo.minibatches": "2", "sl.min_demos": "1",
+    "sl.num_segments": "8", "sl.updates_below": "2", "net.hidden_size": "32",
+    "net.attention_units": "32", "net.embed_units": "16", "tensorboard": "false",
+}  # fmt: skip
+TINY_SET = [x for k, v in TINY.items() for x in ("--set", f"{k}={v}")]
+
+
+def test_seeds_and_grid():
+    assert parse_seeds("0-2") == [0, 1, 2]
+    assert parse_seeds("0-1,4") == [0, 1, 4]
+    for bad in ("2-0", "a", "1,1", ""):
+        with pytest.raises(SweepError, match="seeds"):
+            parse_seeds(bad)
+    spec = SweepSpec(["apple_gold"], ["dtsil", "ppo"], [0, 1], 100,
+                     {"ppo.lr": ["1e-4", "2e-4"], "ppo.clip": ["0.2"]})  # fmt: skip
+    runs = plan_runs(spec)
+    assert len(runs) == 8
+    names = [r.name for r in runs]
+    assert len(set(names)) == 8 and "apple_gold_dtsil_s1_lr=1e-4" in names
+    r = next(r for r in runs if r.name == "apple_gold_ppo_s0_lr=2e-4")
+    assert dict(r.overrides) == {"ppo.lr": "2e-4", "ppo.clip": "0.2"}
+    assert r.group == "apple_gold_ppo_lr=2e-4"
+
+
+def test_bad_sweeps_exit_2_before_anything_runs(tmp_path, capsys):
+    out = tmp_path / "sw"
+    with pytest.raises(SystemExit) as e:
+        main(["--tasks", "nope", "--algos", "ppo", "--steps", "64", "--out", str(out)])
+    assert e.value.code == 2 and "unknown task 'nope'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["--tasks", "apple_gold", "--algos", "ppo", "--steps", "64", "--out", str(out),
+              "--set", "ppo.nope=1"])  # fmt: skip
+    assert e.value.code == 2 and "ppo.nope" in capsys.readouterr().err
+    bad = tmp_path / "s.json"
+    bad.write_text('{"tasks": ["apple_gold"],\n "algos": ')
+    with pytest.raises(SystemExit) as e:
+        main(["--file", str(bad), "--out", str(out)])
+    assert e.value.code == 2 and "s.json, line 2" in capsys.readouterr().err
+    assert not any(out.iterdir()) if out.exists() else True
+
+
+@pytest.fixture(scope="module")
+def ray_ok():
+    pytest.importorskip("ray")  # the optional `dist` extra
+
+
+def test_sweep_runs_resumes_and_survives_a_failed_run(tmp_path, ray_ok):
+    """Three runs on a local Ray: two train, one fails (its directory holds a damaged
+    checkpoint) without stopping them; then, with one run finished and one stopped, the same
+    sweep skips the first and resumes the second."""
+    out = tmp_path / "sw"
+    broken = out / "apple_gold_ppo_exp_s0"
+    broken.mkdir(parents=True)
+    (broken / "config.json").write_text("{}")
+    (broken / "checkpoint.pt").write_text("not a checkpoint")
+    base = ["--tasks", "apple_gold", "--algos", "ppo,dtra,ppo_exp", "--seeds", "0",
+            "--out", str(out), "--num-cpus", "2", *TINY_SET]  # fmt: skip
+    assert main([*base, "--steps", "64", "--threshold", "0.5"]) == 1  # one failed
+    ppo, dtra = out / "apple_gold_ppo_s0", out / "apple_gold_dtra_s0"
+    for d in (ppo, dtra):
+        assert read_metrics(d / "metrics.csv")["env_steps"][-1] == 64
+        assert (d / "checkpoint.pt").is_file() and (d / "train.log").is_file()
+    assert "cannot" in (broken / "train.log").read_text()
+    doc = json.loads((out / "summary.json").read_text())
+    assert {g["group"] for g in doc["groups"]} == {
+        "apple_gold_ppo", "apple_gold_dtra", "apple_gold_ppo_exp"
+    }  # fmt: skip
+    assert (out / "summary.md").is_file() and list(out.glob("curves*.png"))
+
+    # ppo finished at 128 (extended outside the sweep), dtra stopped at 64: sweep to 128
+    assert train.main(["--out", str(ppo), "--resume", "--steps", "128", "--no-progress"]) == 0
+    before = (ppo / "metrics.csv").stat().st_mtime_ns
+    assert run_state(ppo, 128) == "finished" and run_state(dtra, 128) == "stopped"
+    assert main([*base, "--steps", "128"]) == 1  # the broken run still fails
+    assert (ppo / "metrics.csv").stat().st_mtime_ns == before  # skipped, untouched
+    steps = read_metrics(dtra / "metrics.csv")["env_steps"]
+    assert steps == sorted(set(steps)) and steps[-1] == 128  # resumed: no duplicate rows
+    assert "--resume" in (dtra / "train.log").read_text()
+
+
+def test_run_state(tmp_path):
+    d = Path(tmp_path)
+    assert run_state(d, 10) == "new"
+    (d / "config.json").write_text("{}")
+    (d / "checkpoint.pt").write_bytes(b"x")
+    assert run_state(d, 10) == "stopped"
+    (d / "metrics.csv").write_text("env_steps,updates\n5,1\n12,2\n")
+    assert run_state(d, 10) == "finished"
