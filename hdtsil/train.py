@@ -8,7 +8,9 @@ Options:
   ``--eval_every STEPS`` (hierarchical agent: zero-shot evaluation on test6 at that interval),
   ``--seed``, ``--out`` run directory (default ``runs/<task>_<algo>_s<seed>``);
 - ``--resume``: continue the run in ``--out`` from its checkpoint (its saved config is used;
-  ``--steps`` may raise the total; anything else that would change the run is an error);
+  ``--steps`` may raise the total; anything else that would change the run is an error); a
+  run stopped before its first checkpoint (config.json only) starts again from step 0 with
+  its config, its metrics rewritten;
 - config fields: ``--set ppo.lr=1e-4`` (repeatable), or one flag per field, ``--ppo.lr 1e-4``
   (``--help`` lists them all with their docstrings);
 - ``--config FILE``: start from a config.json instead of the task family's defaults;
@@ -166,8 +168,10 @@ def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
             raise ConfigError("--resume needs --out, the run directory to continue")
         out = Path(args.out)
         cfg_path = out / "config.json"
-        if not (out / "checkpoint.pt").is_file() or not cfg_path.is_file():
-            raise ConfigError(f"--resume: {out} holds no checkpoint.pt and config.json to resume")
+        if not cfg_path.is_file():
+            raise ConfigError(
+                f"--resume: {out} holds no config.json (and no checkpoint.pt) to resume"
+            )
         saved = load_json(cfg_path.read_text(), str(cfg_path))
         if args.algo is not None and args.algo != saved.agent.algo:
             raise ConfigError(
@@ -249,8 +253,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hdtsil.driver import CHECKPOINT_FILE
 
     cls = agent_class(cfg.agent.algo)
+    fresh = args.resume and not (out / CHECKPOINT_FILE).is_file()
+    if fresh:  # stopped before its first checkpoint: nothing was lost but the steps
+        print(f"{out}: no checkpoint yet, starting again from step 0 with its config.json")
     try:
-        if args.resume:
+        if args.resume and not fresh:
             agent = cls.load(out)  # the checkpoint's task; built with its torch_threads
             agent.config = cfg
             runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it

@@ -203,7 +203,7 @@ def test_cli_unwritable_directory_exits_2(tmp_path, capsys):
 
 def test_cli_refuses_to_overwrite_or_resume_nothing(tmp_path, capsys):
     assert _run(["--out", str(tmp_path / "empty"), "--resume"]) == 2
-    assert "holds no checkpoint.pt" in capsys.readouterr().err
+    assert "holds no config.json" in capsys.readouterr().err
     run = tmp_path / "run"
     assert main(["--out", str(run), "--steps", "64", *SMALL]) == 0
     assert _run(["--out", str(run), "--steps", "128", *SMALL]) == 2
@@ -363,3 +363,20 @@ def test_cli_ctrl_c_in_a_real_process_saves_a_checkpoint_and_exits_130(tmp_path)
     assert f"interrupted at {steps} steps" in err
     rows = read_metrics(run / "metrics.csv")
     assert rows["env_steps"][-1] == steps  # the last logged iteration is the saved one
+
+
+def test_resume_before_the_first_checkpoint_starts_again_from_step_0(tmp_path):
+    """A run killed before its first checkpoint left config.json (and some metrics rows):
+    --resume trains it from step 0 with that config, the old rows replaced."""
+    run = tmp_path / "run"
+    assert main(["--out", str(run), "--steps", "64", "--seed", "5", *SMALL]) == 0
+    (run / "checkpoint.pt").unlink()
+    for f in run.glob("buffer*"):
+        f.unlink()
+    with open(run / "metrics.csv", "a") as f:  # a row logged after the kill point
+        f.write(",".join(["999"] * len(read_metrics(run / "metrics.csv"))) + "\n")
+    assert main(["--out", str(run), "--resume", "--steps", "128", "--no-progress"]) == 0
+    steps = read_metrics(run / "metrics.csv")["env_steps"]
+    assert steps == [64.0, 128.0]  # the stale rows are gone, the run starts from 0
+    assert load_json((run / "config.json").read_text()).seed == 5
+    assert (run / "checkpoint.pt").is_file()
