@@ -48,8 +48,9 @@ class SILConfig:
     """Transitions kept; the oldest are overwritten."""
     batch_size: int = 512
     """Transitions per SIL update."""
-    num_updates: int = 4
-    """M: SIL updates after each PPO update."""
+    num_updates: float = 4
+    """M: SIL updates per PPO update; fractional M runs them on average (M = 0.5: one every
+    second PPO update; the learner carries the remainder from update to update)."""
     value_coef: float = 0.01
     """beta^sil: weight of the SIL value loss."""
     gamma: float = 0.99
@@ -335,14 +336,22 @@ def sil_update(
     optimizer: torch.optim.Optimizer,
     buffer: SILBuffer,
     config: SILConfig,
+    num_updates: int | None = None,
 ) -> SILStats:
-    """M = ``config.num_updates`` SIL gradient steps (none until ``min_size`` transitions),
-    refreshing the sampled transitions' priorities after each."""
-    if config.num_updates == 0 or len(buffer) < config.min_size:
+    """``num_updates`` SIL gradient steps (default ``config.num_updates``, which must then be
+    whole; none until ``min_size`` transitions), refreshing the sampled transitions'
+    priorities after each."""
+    if num_updates is None:
+        if config.num_updates != int(config.num_updates):
+            raise ValueError(
+                f"sil_update: a fractional M ({config.num_updates}) needs num_updates per call"
+            )
+        num_updates = int(config.num_updates)
+    if num_updates == 0 or len(buffer) < config.min_size:
         return SILStats(float("nan"), float("nan"), float("nan"), 0)
     params = [p for group in optimizer.param_groups for p in group["params"]]
     sums = np.zeros(3)
-    for _ in range(config.num_updates):
+    for _ in range(num_updates):
         batch = buffer.sample(config.batch_size)
         batch = type(batch)(
             *(x.to(policy.device) if isinstance(x, torch.Tensor) else x for x in batch)
@@ -358,5 +367,5 @@ def sil_update(
             float(terms.value.detach()),
             float(terms.valid_fraction),
         ]
-    means = sums / config.num_updates
-    return SILStats(*means.tolist(), config.num_updates)
+    means = sums / num_updates
+    return SILStats(*means.tolist(), num_updates)

@@ -112,6 +112,8 @@ class Learner:
         self.sil_buffer = sil_buffer
         self.sl_accuracy: float | None = None
         """Accuracy of the last SL updates (None before any): picks J (Table 1)."""
+        self.sil_credit = 0.0
+        """Fractional SIL updates owed (a fractional M accumulates here)."""
 
     def update(self, result: CollectResult) -> LearnStats:
         """Learn from one rollout and the episodes that finished in it."""
@@ -144,7 +146,11 @@ class Learner:
         if self.algo.sil:
             assert self.sil_buffer is not None
             self.add_to_replay(result.episodes)
-            sil = sil_update(self.policy, self.optimizer, self.sil_buffer, cfg.sil)
+            # M may be fractional: whole updates now, the remainder carried to the next call
+            self.sil_credit += float(cfg.sil.num_updates)
+            m = int(math.floor(self.sil_credit + 1e-9))
+            self.sil_credit -= m
+            sil = sil_update(self.policy, self.optimizer, self.sil_buffer, cfg.sil, m)
             if sil.num_updates > 0:
                 sil_loss = float(sil.policy_loss + cfg.sil.value_coef * sil.value_loss)
 
@@ -194,6 +200,7 @@ class Learner:
             "sl_rng": self.sl_rng.bit_generator.state,
             "sl_accuracy": self.sl_accuracy,
             "sil_buffer": None if self.sil_buffer is None else self.sil_buffer.state_dict(),
+            "sil_credit": self.sil_credit,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -201,6 +208,7 @@ class Learner:
         self.ppo_rng.bit_generator.state = state["ppo_rng"]
         self.sl_rng.bit_generator.state = state["sl_rng"]
         self.sl_accuracy = state["sl_accuracy"]
+        self.sil_credit = float(state.get("sil_credit", 0.0))
         if self.sil_buffer is not None and state["sil_buffer"] is not None:
             self.sil_buffer.load_state_dict(state["sil_buffer"])
 

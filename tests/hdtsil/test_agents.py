@@ -507,3 +507,35 @@ def test_act_and_evaluate():
     after = agent.collector.state_dict()
     np.testing.assert_array_equal(after["obs"], state_before["obs"])
     assert torch.equal(after["controller"]["generator"], state_before["controller"]["generator"])
+
+
+def test_fractional_sil_updates_alternate(monkeypatch):
+    """M = 0.5: one SIL update every second PPO update, M = 1.5: 1, 2, 1, 2, ...; the owed
+    remainder is part of the learner's checkpoint state."""
+    import hdtsil.agents.loop as loop
+
+    calls: list[int] = []
+    real = loop.sil_update
+
+    def spy(policy, optimizer, buffer, config, num_updates=None):
+        out = real(policy, optimizer, buffer, config, num_updates)
+        calls.append(out.num_updates)
+        return out
+
+    monkeypatch.setattr(loop, "sil_update", spy)
+    for m, want in ((0.5, [0, 1, 0, 1, 0, 1]), (1.5, [1, 2, 1, 2, 1, 2])):
+        calls.clear()
+        agent = FlatDTSIL(
+            "apple_gold", small_config("ppo_sil", f"sil.num_updates={m}", "sil.min_size=1")
+        )
+        for _ in range(4):  # until the replay holds finished episodes
+            agent.iterate()
+        calls.clear()
+        for _ in range(6):
+            agent.iterate()
+        assert calls == want
+        assert agent.learner.state_dict()["sil_credit"] == pytest.approx(0.0)
+        agent.iterate()
+        assert agent.learner.state_dict()["sil_credit"] == pytest.approx(m % 1)
+    with pytest.raises(ValueError, match="fractional"):
+        real(None, None, None, agent.config.agent.sil)  # M = 1.5 without a count
