@@ -266,17 +266,9 @@ def _split_structures(split: str) -> tuple[Structure, ...]:
     return _checked(tuple(load_split(split)), split)
 
 
-def _register_apple_gold(
-    name: str,
-    description: str,
-    structures: Callable[[], tuple[Structure, ...]],
-    embed_maze_id: bool = False,
-    first_id: int = 0,
-    count: int = 1,
-) -> None:
-    """Register an Apple-Gold task; ``embed_maze_id`` for suites of several structures, whose
-    ids are ``first_id`` .. ``first_id + count - 1``."""
-    register(apple_gold_task(name, description, structures, embed_maze_id, first_id, count))
+def _register_apple_gold(*args: Any, **kwargs: Any) -> None:
+    """Register an Apple-Gold task (arguments of :func:`apple_gold_task`)."""
+    register(apple_gold_task(*args, **kwargs))
 
 
 USER_MAZE_FIRST_ID = 1000
@@ -305,7 +297,8 @@ def apple_gold_task(
     first_id: int = 0,
     count: int = 1,
 ) -> TaskSpec:
-    """The :class:`TaskSpec` of an Apple-Gold task (see :func:`_register_apple_gold`)."""
+    """The :class:`TaskSpec` of an Apple-Gold task; ``embed_maze_id`` for suites of several
+    structures, whose ids are ``first_id`` .. ``first_id + count - 1``."""
     fixed = {"embed_maze_id": embed_maze_id, "maze_id_offset": first_id}
 
     def env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:

@@ -39,7 +39,6 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import replace
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -48,15 +47,13 @@ import torch
 from hdtsil import driver, runtime
 from hdtsil.agents.baselines import AlgoSpec, algo_spec
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
+from hdtsil.agents.persist import RunFiles
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.checkpoint import (
     Checkpoint,
-    CheckpointError,
     clone_state,
     dumps_state,
-    load_checkpoint,
     loads_state,
-    save_checkpoint,
 )
 from hdtsil.collector import Collector
 from hdtsil.config import (
@@ -65,7 +62,6 @@ from hdtsil.config import (
     RunConfig,
     component_seeds,
     default_config,
-    from_dict,
     to_dict,
 )
 from hdtsil.control import (
@@ -261,7 +257,7 @@ def _resolve_config(
     return replace(cfg, task_options=options)
 
 
-class FlatDTSIL:
+class FlatDTSIL(RunFiles):
     """DTSIL (or a baseline, by ``config.agent.algo``) on one task, with its own components.
 
     Args:
@@ -624,40 +620,6 @@ class FlatDTSIL:
             extra={"elapsed": self.elapsed},
         )
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Write a checkpoint file atomically."""
-        save_checkpoint(path, self.checkpoint())
-
-    def save_run(self, run_dir: str | os.PathLike[str]) -> None:
-        """Checkpoint and buffer into a run directory."""
-        run_dir = Path(run_dir)
-        self.save(run_dir / CHECKPOINT_FILE)
-        self.buffer.save(run_dir / BUFFER_FILE)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str], task: Any = None) -> FlatDTSIL:
-        """Rebuild an agent from a checkpoint file (or a run directory holding one); ``task``
-        is the task object (default: the checkpoint's task name, looked up)."""
-        path = Path(path)
-        if path.is_dir():
-            path = path / CHECKPOINT_FILE
-        ckpt = load_checkpoint(path)
-        try:
-            cfg = from_dict(RunConfig, ckpt.config)
-        except ConfigError as exc:
-            raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
-        agent = cls(cfg.task if task is None else task, cfg)
-        try:
-            agent._restore(ckpt)
-        except CheckpointError:
-            raise
-        except Exception as exc:  # unpickling or loading state written by other code
-            raise CheckpointError(
-                f"{path}: cannot restore its state ({type(exc).__name__}: {exc}); was it "
-                "written by an incompatible version of hdtsil?"
-            ) from exc
-        return agent
-
     def _restore(self, ckpt: Checkpoint) -> None:
         state = loads_state(ckpt.state)
         if self.policy is not None:
@@ -675,14 +637,6 @@ class FlatDTSIL:
         self.env_steps = int(ckpt.counters["env_steps"])
         self.updates = int(ckpt.counters["updates"])
         self.elapsed = float(ckpt.extra.get("elapsed", 0.0))
-
-    @classmethod
-    def resume(cls, run_dir: str | os.PathLike[str], total_steps: int | None = None) -> FlatDTSIL:
-        """The agent of a run directory, ready to continue (optionally to a new total)."""
-        agent = cls.load(Path(run_dir) / CHECKPOINT_FILE)
-        if total_steps is not None and total_steps != agent.config.total_steps:
-            agent.config = replace(agent.config, total_steps=int(total_steps))
-        return agent
 
     def __repr__(self) -> str:
         return (

@@ -47,7 +47,6 @@ import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -57,16 +56,14 @@ from torch import nn
 from hdtsil import driver, runtime
 from hdtsil.agents.flat import _resolve_config, resolve_task
 from hdtsil.agents.loop import EpisodeWindow
+from hdtsil.agents.persist import RunFiles
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.checkpoint import (
     Checkpoint,
-    CheckpointError,
     dumps_state,
-    load_checkpoint,
     loads_state,
-    save_checkpoint,
 )
-from hdtsil.config import ConfigError, RunConfig, component_seeds, from_dict, to_dict
+from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
 from hdtsil.log import Metrics
 from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
 from hdtsil.ppo import RolloutBatch, gae, make_optimizer, ppo_update
@@ -114,7 +111,7 @@ def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a)).to(dev)
 
 
-class HierarchicalDTSIL:
+class HierarchicalDTSIL(RunFiles):
     """The two-level DTSIL agent on a suite of maze structures (module docstring).
 
     Args:
@@ -633,39 +630,6 @@ class HierarchicalDTSIL:
             extra={"elapsed": self.elapsed},
         )
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Write a checkpoint file atomically."""
-        save_checkpoint(path, self.checkpoint())
-
-    def save_run(self, run_dir: str | os.PathLike[str]) -> None:
-        """Checkpoint and buffer into a run directory."""
-        run_dir = Path(run_dir)
-        self.save(run_dir / CHECKPOINT_FILE)
-        self.buffer.save(run_dir / BUFFER_FILE)
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str], task: Any = None) -> HierarchicalDTSIL:
-        """Rebuild an agent from a checkpoint file (or a run directory holding one)."""
-        path = Path(path)
-        if path.is_dir():
-            path = path / CHECKPOINT_FILE
-        ckpt = load_checkpoint(path)
-        try:
-            cfg = from_dict(RunConfig, ckpt.config)
-        except ConfigError as exc:
-            raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
-        agent = cls(cfg.task if task is None else task, cfg)
-        try:
-            agent._restore(ckpt)
-        except CheckpointError:
-            raise
-        except Exception as exc:
-            raise CheckpointError(
-                f"{path}: cannot restore its state ({type(exc).__name__}: {exc}); was it "
-                "written by an incompatible version of hdtsil?"
-            ) from exc
-        return agent
-
     def _restore(self, ckpt: Checkpoint) -> None:
         state = loads_state(ckpt.state)
         for name, level in (("high", self.high), ("low", self.low)):
@@ -688,16 +652,6 @@ class HierarchicalDTSIL:
         self.env_steps = int(ckpt.counters["env_steps"])
         self.updates = int(ckpt.counters["updates"])
         self.elapsed = float(ckpt.extra.get("elapsed", 0.0))
-
-    @classmethod
-    def resume(
-        cls, run_dir: str | os.PathLike[str], total_steps: int | None = None
-    ) -> HierarchicalDTSIL:
-        """The agent of a run directory, ready to continue (optionally to a new total)."""
-        agent = cls.load(Path(run_dir) / CHECKPOINT_FILE)
-        if total_steps is not None and total_steps != agent.config.total_steps:
-            agent.config = replace(agent.config, total_steps=int(total_steps))
-        return agent
 
     def __repr__(self) -> str:
         return (
