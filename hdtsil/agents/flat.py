@@ -35,9 +35,7 @@ its options come from ``config.task_options``, checked against those it declares
 from __future__ import annotations
 
 import math
-import os
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from typing import Any, NamedTuple
 
@@ -45,9 +43,9 @@ import numpy as np
 import torch
 
 from hdtsil import driver, runtime
+from hdtsil.agents.base import AgentBase
 from hdtsil.agents.baselines import AlgoSpec, algo_spec
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
-from hdtsil.agents.persist import RunFiles
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.checkpoint import (
     Checkpoint,
@@ -257,7 +255,7 @@ def _resolve_config(
     return replace(cfg, task_options=options)
 
 
-class FlatDTSIL(RunFiles):
+class FlatDTSIL(AgentBase):
     """DTSIL (or a baseline, by ``config.agent.algo``) on one task, with its own components.
 
     Args:
@@ -386,12 +384,6 @@ class FlatDTSIL(RunFiles):
 
     # ------------------------------------------------------------------ training
 
-    @property
-    def progress(self) -> float:
-        """Fraction of ``config.total_steps`` done (drives the exploitation schedule), <= 1."""
-        total = self.config.total_steps
-        return min(self.env_steps / total, 1.0) if total > 0 else 1.0
-
     def iterate(self) -> Metrics:
         """One collect-then-update iteration; returns its metrics row."""
         t0 = time.perf_counter()
@@ -436,18 +428,6 @@ class FlatDTSIL(RunFiles):
             sil_loss=s.sil_loss,
             buffer_bytes=int(self.buffer.nbytes),
         )
-
-    def train(
-        self,
-        steps: int | None = None,
-        run_dir: str | os.PathLike[str] | None = None,
-        progress: bool | None = None,
-        callback: Callable[[Metrics], None] | None = None,
-    ) -> list[Metrics]:
-        """Train for ``steps`` more environment steps (default: up to ``config.total_steps``)
-        through the shared run driver (:func:`hdtsil.driver.train`, which documents targets,
-        run directories, checkpoints and Ctrl-C). Returns this call's metrics."""
-        return driver.train(self, steps, run_dir=run_dir, progress=progress, callback=callback)
 
     # ------------------------------------------------------------------ acting
 

@@ -42,10 +42,9 @@ checkpoints, ``--resume``. With ``hier.eval_every`` the agent evaluates zero-sho
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any, NamedTuple
 
@@ -54,9 +53,9 @@ import torch
 from torch import nn
 
 from hdtsil import driver, runtime
+from hdtsil.agents.base import AgentBase
 from hdtsil.agents.flat import _resolve_config, resolve_task
 from hdtsil.agents.loop import EpisodeWindow
-from hdtsil.agents.persist import RunFiles
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.checkpoint import (
     Checkpoint,
@@ -111,7 +110,7 @@ def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a)).to(dev)
 
 
-class HierarchicalDTSIL(RunFiles):
+class HierarchicalDTSIL(AgentBase):
     """The two-level DTSIL agent on a suite of maze structures (module docstring).
 
     Args:
@@ -256,12 +255,6 @@ class HierarchicalDTSIL(RunFiles):
         )
 
     # ------------------------------------------------------------------ training
-
-    @property
-    def progress(self) -> float:
-        """Fraction of ``config.total_steps`` done (drives the exploitation schedule), <= 1."""
-        total = self.config.total_steps
-        return min(self.env_steps / total, 1.0) if total > 0 else 1.0
 
     def iterate(self) -> Metrics:
         """One collect-then-update iteration; returns its metrics row."""
@@ -494,16 +487,6 @@ class HierarchicalDTSIL(RunFiles):
             for g, lr in zip(level.opt.param_groups, saved, strict=True):
                 g["lr"] = lr
         return float(loss.detach()), acc
-
-    def train(
-        self,
-        steps: int | None = None,
-        run_dir: str | os.PathLike[str] | None = None,
-        progress: bool | None = None,
-        callback: Callable[[Metrics], None] | None = None,
-    ) -> list[Metrics]:
-        """Train through the shared run driver (:func:`hdtsil.driver.train`)."""
-        return driver.train(self, steps, run_dir=run_dir, progress=progress, callback=callback)
 
     # ------------------------------------------------------------------ acting, evaluation
 

@@ -1,13 +1,15 @@
-"""Saving, loading and resuming agents: the part every agent shares (flat and hierarchical).
+"""What every agent shares (flat and hierarchical): progress, the driver, files, resuming.
 
-An agent class using :class:`RunFiles` provides ``checkpoint() -> Checkpoint`` (everything
+An agent class deriving from :class:`AgentBase` provides ``checkpoint() -> Checkpoint`` (everything
 needed to continue it), ``_restore(ckpt)`` (the inverse, on an agent freshly built from the
-checkpoint's config), a ``buffer`` with ``save(path)`` and a constructor ``cls(task, config)``.
+checkpoint's config), a ``buffer`` with ``save(path)``, the driver's ``iterate()`` and
+counters, and a constructor ``cls(task, config)``.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, TypeVar
@@ -15,15 +17,36 @@ from typing import Any, TypeVar
 from hdtsil import driver
 from hdtsil.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hdtsil.config import ConfigError, RunConfig, from_dict
+from hdtsil.log import Metrics
 
-A = TypeVar("A", bound="RunFiles")
+A = TypeVar("A", bound="AgentBase")
 
 
-class RunFiles:
-    """save / save_run / load / resume on top of an agent's checkpoint() and _restore()."""
+class AgentBase:
+    """progress, train, save / save_run / load / resume, on top of the agent's iterate(),
+    checkpoint() and _restore()."""
 
     config: RunConfig
     buffer: Any
+    env_steps: int
+
+    @property
+    def progress(self) -> float:
+        """Fraction of ``config.total_steps`` done (drives the exploitation schedule), <= 1."""
+        total = self.config.total_steps
+        return min(self.env_steps / total, 1.0) if total > 0 else 1.0
+
+    def train(
+        self,
+        steps: int | None = None,
+        run_dir: str | os.PathLike[str] | None = None,
+        progress: bool | None = None,
+        callback: Callable[[Metrics], None] | None = None,
+    ) -> list[Metrics]:
+        """Train for ``steps`` more environment steps (default: up to ``config.total_steps``)
+        through the shared run driver (:func:`hdtsil.driver.train`, which documents targets,
+        run directories, checkpoints and Ctrl-C). Returns this call's metrics."""
+        return driver.train(self, steps, run_dir=run_dir, progress=progress, callback=callback)  # type: ignore[arg-type]
 
     def checkpoint(self) -> Any:  # pragma: no cover - provided by the agent
         raise NotImplementedError
