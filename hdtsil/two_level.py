@@ -37,6 +37,7 @@ from hdtsil.nets.hier import COND_DIM
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 
 __all__ = [
+    "GOLD_COLOR",
     "GoalSource",
     "HighBatch",
     "LowRollout",
@@ -45,6 +46,11 @@ __all__ = [
     "decision_gae",
     "visible_cells",
 ]
+
+
+GOLD_COLOR = (255, 215, 0)
+"""The gold's colour in Apple-Gold's RGB observation (``tasks.apple_gold.PALETTE``, checked by
+the tests): what the zero-shot goal is read from."""
 
 
 def visible_cells(obs: np.ndarray, color: Sequence[int], height: int, width: int) -> np.ndarray:

@@ -30,10 +30,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.two_level import visible_cells
+from hdtsil.two_level import GOLD_COLOR, visible_cells
 
 ENV_NAME = "hdtsil_hierarchy_v0"
-GOLD_COLOR = (255, 215, 0)
 
 __all__ = ["ENV_NAME", "HierarchyParallelEnv", "make"]
 

@@ -22,6 +22,14 @@ from hdtsil.log import Metrics
 A = TypeVar("A", bound="AgentBase")
 
 
+def eval_envs(num_episodes: int, max_envs: int) -> tuple[int, int]:
+    """(envs, episodes per env) of an evaluation: as many envs as the largest divisor of
+    ``num_episodes`` not above ``max_envs``, so that every env runs the same number of episodes
+    and short episodes are not favoured over long ones."""
+    envs = max(k for k in range(1, min(max_envs, num_episodes) + 1) if num_episodes % k == 0)
+    return envs, num_episodes // envs
+
+
 class AgentBase:
     """progress, train, save / save_run / load / resume, on top of the agent's iterate(),
     checkpoint() and _restore()."""

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from hdtsil import driver, runtime
-from hdtsil.agents.base import AgentBase
+from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.baselines import AlgoSpec, algo_spec
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
 from hdtsil.buffer import TrajectoryBuffer
@@ -77,6 +77,7 @@ from hdtsil.log import Metrics
 from hdtsil.nets import TrajectoryPolicy
 from hdtsil.ppo import make_optimizer
 from hdtsil.sil import SILBuffer
+from hdtsil.subgoals import cells_from_embedding
 
 CHECKPOINT_FILE = driver.CHECKPOINT_FILE
 CONFIG_FILE = driver.CONFIG_FILE
@@ -506,10 +507,7 @@ class FlatDTSIL(AgentBase):
                 f"evaluate: task {task.name!r} has {task.embedding_spec.dim}-dim embeddings, "
                 f"the agent was built for {self.spec.dim} ({self.task.name!r})"
             )
-        num_envs = max(
-            k for k in range(1, min(a.num_envs, num_episodes) + 1) if num_episodes % k == 0
-        )
-        per_env = num_episodes // num_envs
+        num_envs, per_env = eval_envs(num_episodes, a.num_envs)
         if self.policy is not None:
             self.policy.clear_demo_cache()
         env = _GoldAtStart(self._make_env(task, num_envs))
@@ -538,7 +536,7 @@ class FlatDTSIL(AgentBase):
         )
         col.sinks = []  # evaluation episodes do not enter even the copied buffer
         ids = tuple(getattr(task, "structure_ids", ()) or ())
-        loc = tuple(self.spec.location_dims)
+        loc = list(self.spec.location_dims)
         structures = tuple(getattr(task, "structures", ()) or ())
         hw = structures[0].shape if structures else None
         per: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
@@ -553,12 +551,10 @@ class FlatDTSIL(AgentBase):
                 done_per_env[i] += 1
                 if len(per[i]) < per_env:
                     sid = ids[fe.structure] if ids and fe.structure >= 0 else fe.structure
-                    emb = fe.episode.embeddings
                     start = end = None
                     if hw is not None and len(loc) == 2:  # (x / W, y / H) as in Apple-Gold
-                        h, w = hw
-                        start = (round(float(emb[0, loc[1]]) * h), round(float(emb[0, loc[0]]) * w))
-                        end = (round(float(emb[-1, loc[1]]) * h), round(float(emb[-1, loc[0]]) * w))
+                        ends = cells_from_embedding(fe.episode.embeddings[[0, -1]][:, loc], *hw)
+                        start, end = tuple(ends[0].tolist()), tuple(ends[1].tolist())
                     gold = env.golds[i][k] if k < len(env.golds[i]) else None
                     per[i].append(
                         (fe.env_return, fe.success_ratio, int(sid), len(fe.episode.actions),

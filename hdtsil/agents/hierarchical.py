@@ -53,7 +53,7 @@ import torch
 from torch import nn
 
 from hdtsil import driver, runtime
-from hdtsil.agents.base import AgentBase
+from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.flat import _resolve_config, resolve_task
 from hdtsil.agents.loop import EpisodeWindow
 from hdtsil.buffer import TrajectoryBuffer
@@ -68,11 +68,9 @@ from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
 from hdtsil.ppo import RolloutBatch, gae, make_optimizer, ppo_update
 from hdtsil.sl import num_sl_updates
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.two_level import GoalSource, HighBatch, LowRollout, TwoLevelCollector
+from hdtsil.two_level import GOLD_COLOR, GoalSource, HighBatch, LowRollout, TwoLevelCollector
 
 NAN = float("nan")
-GOLD_COLOR = (255, 215, 0)
-"""The gold's colour in Apple-Gold's RGB observation (``tasks.apple_gold.PALETTE``)."""
 
 CHECKPOINT_FILE = driver.CHECKPOINT_FILE
 BUFFER_FILE = driver.BUFFER_FILE
@@ -132,16 +130,9 @@ class HierarchicalDTSIL(AgentBase):
         self.task = resolve_task(task)
         if algo not in (None, "hdtsil"):
             raise ConfigError(f"HierarchicalDTSIL trains algo 'hdtsil', not {algo!r}")
-        if config is None:
-            from hdtsil.config import default_config
-
-            config = default_config(
-                self.task.name,
-                "hdtsil",
-                family=self.task.family,
-                time_limit_terminal=getattr(self.task, "time_limit_terminal", None),
-            )
-        cfg = _resolve_config(self.task, config, None, seed, total_steps)
+        cfg = _resolve_config(
+            self.task, config, "hdtsil" if config is None else None, seed, total_steps
+        )
         if "obs_type" not in cfg.task_options:  # recorded: the agent observes the map image
             cfg = replace(cfg, task_options={**cfg.task_options, "obs_type": "rgb"})
         self.config = cfg
@@ -500,9 +491,10 @@ class HierarchicalDTSIL(AgentBase):
         deterministic: bool = True,
     ) -> np.ndarray:
         """Actions of one level for B worlds: ``obs`` (B, H*s, W*s, 3) map images, ``cells``
-        (B, 2) the agents' cells, ``targets`` (B, 2) the sub-goals (low) or long-term goals
-        (high, with ``mask`` (B, W2) its valid window cells; default from the task's first
-        structure's walls is not guessed: give it)."""
+        (B, 2) the agents' cells, ``targets`` (B, 2) the sub-goals (``level="low"``: moves) or
+        the long-term goals (``level="high"``: window actions; ``mask`` (B, W2), the valid
+        window cells, is then required, e.g. ``agent.geometry.window_mask(structure, cells)``).
+        """
         b = len(cells)
         cond = np.empty((b, COND_DIM), dtype=np.float32)
         cond[:, 0:2], cond[:, 2:4], cond[:, 4] = cells, targets, 1.0
@@ -537,12 +529,7 @@ class HierarchicalDTSIL(AgentBase):
             raise ValueError(
                 f"evaluate: task {task.name!r} is not a suite of {self.height}x{self.width} mazes"
             )
-        num_envs = max(
-            k
-            for k in range(1, min(self.config.agent.num_envs, num_episodes) + 1)
-            if num_episodes % k == 0
-        )
-        per_env = num_episodes // num_envs
+        num_envs, per_env = eval_envs(num_episodes, self.config.agent.num_envs)
         env = self._make_env(task, num_envs)
         geometry = SubgoalGeometry(structs, self.geometry.radius)
         col = self._make_collector(env, None, seed, learn=False, geometry=geometry,

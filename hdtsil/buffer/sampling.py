@@ -89,20 +89,7 @@ class _SamplingMixin:
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
             raise ValueError(f"sample: n must be a non-negative int, got {n!r}")
         p = float(self.config.schedule(progress))
-        if self.config.random_initial:
-            if start_embeddings is None:
-                raise ValueError("sample: random-initial mode needs start_embeddings (n, D)")
-            se = np.asarray(start_embeddings)
-            if se.shape != (n, self.spec.dim):
-                raise ValueError(
-                    f"sample: start_embeddings has shape {se.shape}, expected ({n}, "
-                    f"{self.spec.dim})"
-                )
-            sid = self._start_ids(self.spec.cell_keys(se), insert=False)
-        elif self.config.group_dims:
-            sid = self._group_ids(start_embeddings, n)
-        else:
-            sid = np.zeros(n, dtype=np.int64)
+        sid = self._start_groups(start_embeddings, n, "sample")
         u = self._rng.random(n)
         v = self._rng.random(n)
         if len(self) == 0:
@@ -127,16 +114,24 @@ class _SamplingMixin:
                 out.append(self._demo(int(tab.order[pos[i]]), False))
         return out
 
-    def _group_ids(self, embeddings: np.ndarray | None, n: int) -> np.ndarray:
-        """Group id of each of n embeddings (``config.group_dims``); -1 for unseen groups."""
+    def _start_groups(self, embeddings: np.ndarray | None, n: int, caller: str) -> np.ndarray:
+        """The id of the entry group each of n start embeddings draws from: its start cell in
+        random-initial mode, the cell's ``group_dims`` with groups, else the one group 0;
+        -1 for a start or group not seen yet."""
+        if not (self.config.random_initial or self.config.group_dims):
+            return np.zeros(n, dtype=np.int64)
+        mode = "random-initial mode" if self.config.random_initial else "a buffer with group_dims"
         if embeddings is None:
-            raise ValueError("sample: a buffer with group_dims needs start_embeddings (n, D)")
+            raise ValueError(f"{caller}: {mode} needs start_embeddings ({n}, D)")
         e = np.asarray(embeddings)
         if e.shape != (n, self.spec.dim):
             raise ValueError(
-                f"sample: start_embeddings has shape {e.shape}, expected ({n}, {self.spec.dim})"
+                f"{caller}: start_embeddings has shape {e.shape}, expected ({n}, {self.spec.dim})"
             )
-        return self._start_ids(self._group_keys(self.spec.cell_keys(e)), insert=False)
+        keys = self.spec.cell_keys(e)
+        if self.config.group_dims:
+            keys = self._group_keys(keys)
+        return self._start_ids(keys, insert=False)
 
     def sample_uniform(self, n: int, with_obs: bool = False) -> list[Demo]:
         """n entries drawn uniformly (with replacement), e.g. for supervised imitation.
@@ -154,21 +149,10 @@ class _SamplingMixin:
         """The best k (default top_k) trajectories, best first (exploitation candidates)."""
         if len(self) == 0:
             return []
-        s = 0
-        if self.config.random_initial:
-            if start_embedding is None:
-                raise ValueError("top in random-initial mode needs the start embedding")
-            s = int(
-                self._start_ids(self.spec.cell_keys(np.asarray(start_embedding)[None]), False)[0]
-            )
-            if s < 0:
-                return []
-        elif self.config.group_dims:
-            if start_embedding is None:
-                raise ValueError("top with group_dims needs an embedding of the group")
-            s = int(self._group_ids(np.asarray(start_embedding)[None], 1)[0])
-            if s < 0:
-                return []
+        e = None if start_embedding is None else np.asarray(start_embedding)[None]
+        s = int(self._start_groups(e, 1, "top")[0])
+        if s < 0:
+            return []
         tab = self._sampling()
         ids = tab.top(s, k)
         return [self._demo(int(i), True) for i in ids]

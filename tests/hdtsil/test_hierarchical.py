@@ -126,6 +126,13 @@ def test_cells_from_embedding_round_trip():
     )
 
 
+def test_the_goal_colour_is_the_gold_of_the_palette():
+    from hdtsil.two_level import GOLD_COLOR
+    from tasks.apple_gold import PALETTE
+
+    assert GOLD_COLOR == tuple(int(c) for c in PALETTE[4])
+
+
 def test_visible_cells_finds_the_gold_at_any_scale():
     env = tasks.get("test6").make_vector_env(3, obs_type="rgb", rgb_scale=3)
     obs, _ = env.reset(seed=4)
