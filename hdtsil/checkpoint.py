@@ -6,15 +6,19 @@ unfinished episodes, recurrent state), the trajectory buffer, every random gener
 counters. Same seed, same run: a run of N steps equals a run of N/2 steps, a resume, and N/2
 more (tests/hdtsil/test_checkpoint.py and test_train.py check this).
 
+A checkpoint holds plain data only (:mod:`hdtsil.safestate`): each component gives an explicit
+state of arrays and plain values with its kind and version, and the file is read with
+``torch.load(weights_only=True)``, so loading a checkpoint or a shared agent file never runs
+code from it. A file that is not a checkpoint, is truncated, of another version or crafted is
+refused with a :class:`CheckpointError` naming it.
+
 A checkpoint file is written atomically (:func:`hdtsil.fileio.atomic_write`), so a crash leaves
 either the old file or the new one, never half of one.
 """
 
 from __future__ import annotations
 
-import io
 import os
-import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,9 +27,14 @@ import numpy as np
 import torch
 
 from hdtsil.fileio import atomic_write_bytes
+from hdtsil.safestate import StateError, from_bytes, to_bytes
 
-CHECKPOINT_VERSION = 1
-"""Bumped whenever the layout of :class:`Checkpoint` changes incompatibly."""
+CHECKPOINT_VERSION = 2
+"""Bumped whenever the layout of :class:`Checkpoint` changes incompatibly (2: plain data, no
+pickled objects)."""
+
+CHECKPOINT_FORMAT = "hdtsil-checkpoint"
+"""The ``format`` field every checkpoint file carries."""
 
 
 class CheckpointError(RuntimeError):
@@ -36,7 +45,7 @@ class CheckpointError(RuntimeError):
 
 
 def numpy_rng_state(rng: np.random.Generator) -> dict[str, Any]:
-    """The complete state of a numpy Generator (a plain, picklable dict)."""
+    """The complete state of a numpy Generator (a plain dict)."""
     return rng.bit_generator.state
 
 
@@ -73,9 +82,9 @@ class Checkpoint:
     torch_rng: dict[str, torch.Tensor] = field(default_factory=dict)
     """Torch generator states by component name."""
     numpy_rng: dict[str, dict[str, Any]] = field(default_factory=dict)
-    """Numpy generator states by component name (components that are not pickled whole)."""
-    state: bytes = b""
-    """Pickled collector, buffer and learner state (environment included)."""
+    """Numpy generator states by component name."""
+    state: dict[str, Any] = field(default_factory=dict)
+    """Collector, buffer and learner state (environment included), as plain data."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Anything else an agent wants back (e.g. adaptive SL accuracy, metric windows)."""
     version: int = CHECKPOINT_VERSION
@@ -83,50 +92,41 @@ class Checkpoint:
 
 
 def save_checkpoint(path: str | os.PathLike[str], ckpt: Checkpoint) -> None:
-    """Write a checkpoint atomically (torch serialisation of the dataclass' fields)."""
+    """Write a checkpoint atomically; a component state that is not plain data is refused
+    (:class:`CheckpointError` naming where) before anything is written."""
     payload = {name: getattr(ckpt, name) for name in Checkpoint.__dataclass_fields__}
-
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    payload["format"] = CHECKPOINT_FORMAT
+    try:
+        data = to_bytes(payload, "checkpoint")
+    except StateError as exc:
+        raise CheckpointError(f"{path}: {exc}") from exc
+    atomic_write_bytes(path, data)
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
-    """Read a checkpoint written by :func:`save_checkpoint`; trusted files only (it unpickles)."""
+    """Read a checkpoint written by :func:`save_checkpoint` (plain data only, see the module
+    docstring); any other file is refused with a :class:`CheckpointError` naming it."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint there")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises several kinds for a damaged file
+        payload = from_bytes(path.read_bytes(), str(path))
+    except StateError as exc:
+        raise CheckpointError(str(exc)) from exc
+    except OSError as exc:
         raise CheckpointError(f"{path}: cannot read checkpoint ({exc})") from exc
-    if not isinstance(payload, dict) or "version" not in payload:
+    if not isinstance(payload, dict) or payload.pop("format", None) != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not an hdtsil checkpoint")
-    if payload["version"] != CHECKPOINT_VERSION:
+    if payload.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(
-            f"{path}: checkpoint version {payload['version']}, this code reads {CHECKPOINT_VERSION}"
+            f"{path}: checkpoint version {payload.get('version')}, this code reads "
+            f"{CHECKPOINT_VERSION}"
         )
     unknown = set(payload) - set(Checkpoint.__dataclass_fields__)
-    if unknown:
-        raise CheckpointError(f"{path}: unknown checkpoint fields {sorted(unknown)}")
+    missing = {"config", "counters", "policy", "optimizer"} - set(payload)
+    if unknown or missing:
+        raise CheckpointError(
+            f"{path}: not an hdtsil checkpoint (unknown fields {sorted(unknown)}, missing "
+            f"{sorted(missing)})"
+        )
     return Checkpoint(**payload)
-
-
-def dumps_state(obj: Any) -> bytes:
-    """Pickle an object graph (environment, follower, buffer, ...) for :attr:`Checkpoint.state`.
-
-    Plain pickle: a component that keeps numpy views of its own arrays must rebind them when
-    unpickled (``AppleGoldVectorEnv.__setstate__`` does), since pickle stores every array as a
-    copy of its own.
-    """
-    return pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-
-
-def loads_state(data: bytes) -> Any:
-    """Inverse of :func:`dumps_state`; trusted data only."""
-    return pickle.loads(data)
-
-
-def clone_state(obj: Any) -> Any:
-    """A deep copy through :func:`dumps_state`."""
-    return loads_state(dumps_state(obj))

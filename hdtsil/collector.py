@@ -53,6 +53,7 @@ from hdtsil.control import (
     action_layout,
 )
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.safestate import StateError, check_stamp, stamp
 
 __all__ = [
     "CellCounter",
@@ -218,6 +219,41 @@ class EpisodeRecorder:
             self.hidden[rows, t] = hidden
         self.returns += rewards
         self.t += 1
+
+    _FIELDS = ("t", "emb", "actions", "rewards", "returns", "obs", "hidden")
+
+    def state_dict(self) -> dict[str, Any]:
+        """The running episodes (copies of the padded arrays, capacity included)."""
+        return stamp("EpisodeRecorder", 1, **{k: _copy(getattr(self, k)) for k in self._FIELDS})
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` of a recorder built with the same arguments."""
+        state = check_stamp(state, "EpisodeRecorder", 1, "recorder")
+        for k in self._FIELDS:
+            mine, theirs = getattr(self, k), state[k]
+            if (mine is None) != (theirs is None):
+                raise StateError(
+                    f"recorder.{k}: {'absent' if theirs is None else 'present'} in the state, "
+                    f"{'absent' if mine is None else 'present'} in this recorder"
+                )
+            if mine is None:
+                continue
+            theirs = np.asarray(theirs)
+            # the time axis (capacity) may have grown; every other axis and the dtype must match
+            if theirs.dtype != mine.dtype or theirs.shape[:1] + theirs.shape[2:] != (
+                mine.shape[:1] + mine.shape[2:]
+            ):
+                raise StateError(
+                    f"recorder.{k}: {theirs.dtype} {theirs.shape} in the state, this recorder "
+                    f"holds {mine.dtype} {mine.shape}"
+                )
+        t = np.asarray(state["t"])
+        cap = np.asarray(state["rewards"]).shape[1]
+        if t.size and (t.min() < 0 or t.max() > cap):
+            raise StateError(f"recorder.t: steps outside the capacity {cap}")
+        for k in self._FIELDS:
+            setattr(self, k, _copy(state[k]))
+        self.capacity = int(cap)
 
     def episode(self, i: int) -> tuple[Episode, np.ndarray | None]:
         """Copy out env i's running episode (and its hidden states)."""
@@ -508,30 +544,54 @@ class Collector:
     # ------------------------------------------------------------------ checkpoints
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything that lives across rollouts except the policy's weights and the buffer."""
+        """Everything that lives across rollouts except the policy's weights and the buffer,
+        as plain data (:mod:`hdtsil.safestate`); the env gives its own ``state_dict()``."""
         return {
-            "env": self.env,
+            "env": env_state(self.env),
             "demos": None if self.demos is None else self.demos.state_dict(),
             "controller": self.controller.state_dict(),
             "reward": self.reward.state_dict(),
-            "recorder": self.recorder,
-            "obs": self.obs,
-            "emb": self.emb,
-            "reset": self.reset,
-            "structure": self.structure,
-            "progress": self.progress,
+            "recorder": self.recorder.state_dict(),
+            "obs": _copy(self.obs),
+            "emb": self.emb.copy(),
+            "reset": self.reset.copy(),
+            "structure": self.structure.copy(),
+            "progress": float(self.progress),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (the env and recorder objects are replaced)."""
-        self.env = state["env"]
+        """Restore :meth:`state_dict` into this collector (built with the same arguments)."""
+        load_env_state(self.env, state["env"])
         if self.demos is not None:
             self.demos.load_state_dict(state["demos"])
         self.controller.load_state_dict(state["controller"])
         self.reward.load_state_dict(state["reward"])
-        self.recorder = state["recorder"]
-        self.obs = state["obs"]
-        self.emb = state["emb"]
-        self.reset = state["reset"]
-        self.structure = state["structure"]
-        self.progress = state["progress"]
+        self.recorder.load_state_dict(state["recorder"])
+        self.obs = _copy(state["obs"])
+        self.emb = np.asarray(state["emb"], dtype=np.float32).copy()
+        self.reset = np.asarray(state["reset"], dtype=bool).copy()
+        self.structure = np.asarray(state["structure"], dtype=np.int64).copy()
+        self.progress = float(state["progress"])
+
+
+def _copy(a: Any) -> Any:
+    """A copy of an array (None stays None)."""
+    return None if a is None else np.array(a, copy=True)
+
+
+def env_state(env: Any) -> dict[str, Any]:
+    """A vector env's checkpoint state: its ``state_dict()`` (every env a checkpointed run
+    steps must have one, holding plain data: :mod:`hdtsil.safestate`)."""
+    if not callable(getattr(env, "state_dict", None)):
+        raise StateError(
+            f"{type(env).__name__} has no state_dict(): a run's vector env must give its "
+            "state as plain data to be checkpointed (docs/interfaces.md)"
+        )
+    return env.state_dict()
+
+
+def load_env_state(env: Any, state: dict[str, Any]) -> None:
+    """Inverse of :func:`env_state`, into an env built with the run's arguments."""
+    if not callable(getattr(env, "load_state_dict", None)):
+        raise StateError(f"{type(env).__name__} has no load_state_dict()")
+    env.load_state_dict(state)

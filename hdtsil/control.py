@@ -33,6 +33,7 @@ from gymnasium import spaces
 
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.imitation import DemoFollower, StepResult
+from hdtsil.safestate import StateError, restore_generator
 
 
 class Condition(NamedTuple):
@@ -258,7 +259,7 @@ class ReplayRandomController:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.random.bit_generator.state = state["random"]
+        restore_generator(self.random, state["random"], "controller.random")
         self._demo_actions = state["demo_actions"].copy()
         self._demo_len = state["demo_len"].copy()
         self._t = state["t"].copy()
@@ -316,11 +317,14 @@ class DemoSource:
         )
 
     def state_dict(self) -> dict[str, Any]:
-        return {"follower": self.follower, "exploit": self.exploit.copy()}
+        return {"follower": self.follower.state_dict(), "exploit": self.exploit.copy()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.follower = state["follower"]
-        self.exploit = state["exploit"].copy()
+        self.follower.load_state_dict(state["follower"])
+        exploit = np.asarray(state["exploit"], dtype=bool)
+        if exploit.shape != self.exploit.shape:
+            raise StateError(f"demos.exploit: shape {exploit.shape}, expected {self.exploit.shape}")
+        self.exploit = exploit.copy()
 
 
 # ----------------------------------------------------------------------------- rewards

@@ -48,11 +48,12 @@ episode ended, then ``set_demo(ended_env_ids, new_demos)``.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import NamedTuple, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.safestate import StateError, check_stamp, stamp
 
 RewardFn = Callable[[np.ndarray], np.ndarray]
 """Maps environment rewards (N,) to the f(r) of Eq. 1, elementwise."""
@@ -256,6 +257,41 @@ class DemoFollower:
         part[~mask] = 0.0
         self._part[ids] = part
         self._mask[ids] = mask
+
+    # ----------------------------------------------------------------- checkpoints
+
+    _ARRAYS = ("_keys", "_emb", "_length", "_u", "_p", "_part", "_mask")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Every env's demo, position and shown part (copies), as plain data."""
+        return stamp(
+            "DemoFollower", 1, capacity=self._cap,
+            **{k.lstrip("_"): getattr(self, k).copy() for k in self._ARRAYS},
+        )  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` of a follower built with the same arguments."""
+        state = check_stamp(state, "DemoFollower", 1, "follower")
+        cap, n, d = int(state["capacity"]), self.num_envs, self.spec.dim
+        shapes = {
+            "_keys": (d, n, cap), "_emb": (n, cap, d), "_length": (n,), "_u": (n,), "_p": (n,),
+            "_part": (n, self.part_len + 1, d), "_mask": (n, self.part_len + 1),
+        }  # fmt: skip
+        new = {}
+        for k in self._ARRAYS:
+            a = np.asarray(state[k.lstrip("_")])
+            if a.shape != shapes[k] or a.dtype != getattr(self, k).dtype:
+                raise StateError(
+                    f"follower.{k.lstrip('_')}: {a.dtype} {a.shape} in the state, expected "
+                    f"{getattr(self, k).dtype} {shapes[k]}"
+                )
+            new[k] = a.copy()
+        if (new["_length"] >= cap).any() or (new["_u"] > new["_length"]).any():
+            raise StateError("follower: demo lengths or positions outside the stored demos")
+        for k, v in new.items():
+            setattr(self, k, v)
+        self._cap = cap
+        self._row_base = np.arange(n, dtype=np.int64)[:, None] * cap
 
     # ----------------------------------------------------------------- the hot path
 

@@ -36,6 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from hdtsil.nets.policy import TrajectoryPolicy
+from hdtsil.safestate import restore_generator
 
 _PRIORITY_EPS = 1e-6
 
@@ -280,7 +281,7 @@ class SILBuffer:
         self.max_priority = float(state["max_priority"])
         self.pos = int(state["pos"])
         self.size = size
-        self.rng.bit_generator.state = state["rng"]
+        restore_generator(self.rng, state["rng"], "sil_buffer.rng")
 
 
 class SILTerms(NamedTuple):

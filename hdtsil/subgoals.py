@@ -186,14 +186,22 @@ class SubgoalMechanics:
         self.goal_active &= ~(goal_hit | ended)
         return SubgoalStep(low, high.astype(np.float32), reached, done, goal_hit)
 
+    _FIELDS = ("subgoal", "steps_left", "active", "goal", "goal_active")
+
     def state_dict(self) -> dict[str, Any]:
         """Plain arrays (copies)."""
-        return {
-            k: getattr(self, k).copy()
-            for k in ("subgoal", "steps_left", "active", "goal", "goal_active")
-        }
+        return {k: getattr(self, k).copy() for k in self._FIELDS}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`."""
-        for k, v in state.items():
-            setattr(self, k, np.asarray(v).copy())
+        """Restore :meth:`state_dict` (same number of envs)."""
+        new = {}
+        for k in self._FIELDS:
+            mine, v = getattr(self, k), np.asarray(state[k])
+            if v.shape != mine.shape or v.dtype != mine.dtype:
+                raise ValueError(
+                    f"subgoals.{k}: {v.dtype} {v.shape} in the state, expected "
+                    f"{mine.dtype} {mine.shape}"
+                )
+            new[k] = v.copy()
+        for k, v in new.items():
+            setattr(self, k, v)

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -260,6 +259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.resume and not fresh:
             agent = cls.load(out)  # the checkpoint's task; built with its torch_threads
             agent.config = cfg
+            agent.sync_run(out)  # the buffer file agrees with the checkpoint again
             runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it
         else:
             agent = cls(registry.get(cfg.task), cfg)
@@ -268,7 +268,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         registry.UnknownTaskError,
         ConfigError,
         ValueError,
-        pickle.UnpicklingError,
         OSError,
     ) as exc:
         message = str(exc) or type(exc).__name__

@@ -31,9 +31,16 @@ import numpy as np
 import torch
 
 from hdtsil.buffer import Episode
-from hdtsil.collector import EpisodeRecorder, EpisodeSink, FinishedEpisode
+from hdtsil.collector import (
+    EpisodeRecorder,
+    EpisodeSink,
+    FinishedEpisode,
+    env_state,
+    load_env_state,
+)
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets.hier import COND_DIM
+from hdtsil.safestate import StateError, restore_generator
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 
 __all__ = [
@@ -253,8 +260,12 @@ class _Decisions:
         return {"pending": self.pending.copy(), "rows": [dict(r) for r in self.rows]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.pending = state["pending"].copy()
-        self.rows = [dict(r) for r in state["rows"]]
+        pending = np.asarray(state["pending"], dtype=np.int64)
+        rows = [dict(r) for r in state["rows"]]
+        if pending.shape != self.pending.shape or pending.max(initial=-1) >= len(rows):
+            raise StateError("decisions: pending indices do not match the stored decisions")
+        self.pending = pending.copy()
+        self.rows = rows
 
 
 class TwoLevelCollector:
@@ -529,29 +540,29 @@ class TwoLevelCollector:
     def state_dict(self) -> dict[str, Any]:
         """Everything that lives across rollouts except the networks and the buffer."""
         return {
-            "env": self.env,
+            "env": env_state(self.env),
             "mech": self.mech.state_dict(),
             "decisions": self.decisions.state_dict(),
-            "recorder": self.recorder,
-            "obs": self.obs,
-            "emb": self.emb,
-            "cells": self.cells,
-            "structure": self.structure,
-            "progress": self.progress,
-            "exploit": self.exploit,
-            "had_goal": self.had_goal,
-            "goal_hit": self.goal_hit,
-            "episode_goal": self.episode_goal,
+            "recorder": self.recorder.state_dict(),
+            "obs": self.obs.copy(),
+            "emb": self.emb.copy(),
+            "cells": self.cells.copy(),
+            "structure": self.structure.copy(),
+            "progress": float(self.progress),
+            "exploit": self.exploit.copy(),
+            "had_goal": self.had_goal.copy(),
+            "goal_hit": self.goal_hit.copy(),
+            "episode_goal": self.episode_goal.copy(),
             "gen": self.gen.get_state(),
             "rng": self.rng.bit_generator.state,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`."""
-        self.env = state["env"]
+        load_env_state(self.env, state["env"])
         self.mech.load_state_dict(state["mech"])
         self.decisions.load_state_dict(state["decisions"])
-        self.recorder = state["recorder"]
+        self.recorder.load_state_dict(state["recorder"])
         for k in (
             "obs",
             "emb",
@@ -565,4 +576,4 @@ class TwoLevelCollector:
             setattr(self, k, np.asarray(state[k]).copy())
         self.progress = float(state["progress"])
         self.gen.set_state(state["gen"])
-        self.rng.bit_generator.state = state["rng"]
+        restore_generator(self.rng, state["rng"], "collector.rng")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium.utils import seeding
@@ -34,3 +35,67 @@ def reseed_sub_envs(
     for i in fresh:
         rngs[i] = seeding.np_random(seeds[i])[0]
     return rngs, fresh
+
+
+def vector_env_state(
+    env: object, kind: str, version: int, config: dict[str, Any], arrays: Sequence[str]
+) -> dict[str, Any]:
+    """A native vector env's checkpoint state as plain data: its kind and layout version, the
+    constructor arguments that fix its layout (``config``), each sub-env generator's state and
+    copies of the named array attributes."""
+    rngs = env._rngs
+    return {
+        "kind": kind,
+        "version": int(version),
+        "config": dict(config),
+        "rngs": None if rngs is None else [r.bit_generator.state for r in rngs],
+        "arrays": {name: np.array(getattr(env, name), copy=True) for name in arrays},
+        "started": bool(env._started),
+    }
+
+
+def load_vector_env_state(
+    env: object,
+    state: Any,
+    kind: str,
+    version: int,
+    config: dict[str, Any],
+    arrays: Sequence[str],
+) -> None:
+    """Restore :func:`vector_env_state` into ``env``, built with the same ``config``; every
+    check is made before anything is changed (a ValueError names the field)."""
+    if not isinstance(state, dict) or state.get("kind") != kind:
+        got = state.get("kind") if isinstance(state, dict) else type(state).__name__
+        raise ValueError(f"env state: a {got} state, expected {kind}")
+    if state.get("version") != version:
+        raise ValueError(
+            f"env state: {kind} version {state.get('version')}, this code reads {version}"
+        )
+    theirs = state.get("config")
+    if theirs != config:
+        raise ValueError(f"env state: built with {theirs}, this env with {config}")
+    new: dict[str, np.ndarray] = {}
+    for name in arrays:
+        mine, value = getattr(env, name), np.asarray(state["arrays"][name])
+        if value.shape != mine.shape or value.dtype != mine.dtype:
+            raise ValueError(
+                f"env state: {name} is {value.dtype} {value.shape}, expected "
+                f"{mine.dtype} {mine.shape}"
+            )
+        new[name] = value.copy()
+    rngs = None
+    if state["rngs"] is not None:
+        n = env.num_envs
+        if len(state["rngs"]) != n:
+            raise ValueError(f"env state: {len(state['rngs'])} generator states for {n} envs")
+        rngs = []
+        for i, s in enumerate(state["rngs"]):
+            if not isinstance(s, dict) or s.get("bit_generator") != "PCG64":
+                raise ValueError(f"env state: generator {i} is not a PCG64 state")
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = s
+            rngs.append(rng)
+    for name, value in new.items():
+        getattr(env, name)[...] = value  # in place: views of these arrays stay bound
+    env._rngs = rngs
+    env._started = bool(state["started"])

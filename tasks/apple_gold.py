@@ -59,6 +59,7 @@ Version history
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Final
@@ -70,7 +71,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from maze_generator.structure import APPLE, FLOOR, ROCK, WALL, Structure, builtin
-from tasks._vector import reseed_sub_envs
+from tasks._vector import load_vector_env_state, reseed_sub_envs, vector_env_state
 
 __all__ = [
     "ACTION_DELTAS",
@@ -670,6 +671,38 @@ class AppleGoldVectorEnv(VectorEnv):
         state.setdefault("maze_id_offset", 0)
         self.__dict__.update(state)
         self._bind_state_rows()
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    _STATE_ARRAYS = (
+        "_state", "_return", "_pre_state", "_pre_embedding", "_pre_obs", "_pre_sticky",
+        "_next_row", "_image",
+    )  # fmt: skip
+
+    def _layout(self) -> dict[str, Any]:
+        """The constructor arguments that fix this env's state arrays and dynamics."""
+        digest = hashlib.sha256()
+        for s in self.structures:
+            digest.update(repr((s.name, s.grid.shape, s.start_cells, s.gold_cells,
+                                s.time_limit)).encode())  # fmt: skip
+            digest.update(s.grid.tobytes())
+        return {
+            "num_envs": self.num_envs, "structures": digest.hexdigest(),
+            "obs_type": self.obs_type, "rgb_scale": self.rgb_scale,
+            "sticky_prob": self.sticky_prob, "start_anywhere": self.start_anywhere,
+            "episodes_ahead": self._ahead, "embed_maze_id": self.embed_maze_id,
+            "maze_id_offset": self.maze_id_offset,
+        }  # fmt: skip
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that changes as the env steps, as plain data (running episodes, the
+        pre-drawn episodes, each sub-env's generator, the image)."""
+        return vector_env_state(self, "AppleGoldVectorEnv", 1, self._layout(), self._STATE_ARRAYS)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` into an env built with the same arguments."""
+        load_vector_env_state(
+            self, state, "AppleGoldVectorEnv", 1, self._layout(), self._STATE_ARRAYS
+        )
 
     # -- state accessors -------------------------------------------------------------------------
     def _local(self, keys: np.ndarray) -> np.ndarray:

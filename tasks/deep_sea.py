@@ -66,7 +66,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from tasks._vector import reseed_sub_envs
+from tasks._vector import load_vector_env_state, reseed_sub_envs, vector_env_state
 
 __all__ = [
     "ENV_ID",
@@ -323,6 +323,25 @@ class DeepSeaVectorEnv(VectorEnv):
             "episode_length": episode_length,
         }
         return obs, reward, terminated, truncated, info
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    _STATE_ARRAYS = ("_row", "_col", "_return", "_pre_u", "_next", "_fails")
+
+    def _layout(self) -> dict[str, Any]:
+        return {
+            "num_envs": self.num_envs, "size": self.size, "stochastic": self.stochastic,
+            "mapping_seed": self.mapping_seed, "episodes_ahead": self._ahead,
+        }  # fmt: skip
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that changes as the env steps, as plain data."""
+        return vector_env_state(self, "DeepSeaVectorEnv", 1, self._layout(), self._STATE_ARRAYS)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` into an env built with the same arguments."""
+        load_vector_env_state(
+            self, state, "DeepSeaVectorEnv", 1, self._layout(), self._STATE_ARRAYS
+        )
 
     # -- internals -------------------------------------------------------------------------------
     def _obs(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:

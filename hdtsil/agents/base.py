@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 from hdtsil import driver
 from hdtsil.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hdtsil.config import ConfigError, RunConfig, from_dict
+from hdtsil.fileio import atomic_write_bytes
 from hdtsil.log import Metrics
 
 A = TypeVar("A", bound="AgentBase")
@@ -67,10 +68,25 @@ class AgentBase:
         save_checkpoint(path, self.checkpoint())
 
     def save_run(self, run_dir: str | os.PathLike[str]) -> None:
-        """Checkpoint and buffer into a run directory."""
+        """Checkpoint, then buffer file, into a run directory, each written atomically.
+
+        The buffer file holds the very bytes of the checkpoint's buffer state (the store as it
+        is, so a checkpoint never changes the run). A crash between the two writes leaves the
+        new checkpoint with the previous buffer file; :meth:`sync_run` (called on every
+        resume) rewrites the buffer file from the checkpoint, so the two agree again.
+        """
         run_dir = Path(run_dir)
-        self.save(run_dir / driver.CHECKPOINT_FILE)
-        self.buffer.save(run_dir / driver.BUFFER_FILE)
+        ckpt = self.checkpoint()
+        save_checkpoint(run_dir / driver.CHECKPOINT_FILE, ckpt)
+        atomic_write_bytes(run_dir / driver.BUFFER_FILE, ckpt.state["buffer"]["data"])
+
+    def sync_run(self, run_dir: str | os.PathLike[str]) -> None:
+        """Make a run directory's buffer file agree with this agent (restored from its
+        checkpoint): rewritten unless it already holds the same bytes."""
+        path = Path(run_dir) / driver.BUFFER_FILE
+        data = self.buffer.state_dict()["data"]
+        if not path.is_file() or path.read_bytes() != data:
+            atomic_write_bytes(path, data)
 
     @classmethod
     def load(cls: type[A], path: str | os.PathLike[str], task: Any = None) -> A:
@@ -102,4 +118,5 @@ class AgentBase:
         agent = cls.load(Path(run_dir) / driver.CHECKPOINT_FILE)
         if total_steps is not None and total_steps != agent.config.total_steps:
             agent.config = replace(agent.config, total_steps=int(total_steps))
+        agent.sync_run(run_dir)
         return agent

@@ -47,12 +47,7 @@ from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.baselines import AlgoSpec, algo_spec
 from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.checkpoint import (
-    Checkpoint,
-    clone_state,
-    dumps_state,
-    loads_state,
-)
+from hdtsil.checkpoint import Checkpoint
 from hdtsil.collector import Collector
 from hdtsil.config import (
     AgentConfig,
@@ -517,7 +512,7 @@ class FlatDTSIL(AgentBase):
                 f"{self.collector.action_space}"
             )
         follower = self._make_follower(num_envs) if self.algo.uses_demo else None
-        buffer = clone_state(self.buffer)
+        buffer = self.buffer.copy()
         col = build_collector(
             env,
             self.spec,
@@ -583,33 +578,29 @@ class FlatDTSIL(AgentBase):
         """Everything needed to continue this agent exactly (see hdtsil.checkpoint)."""
         state = {
             "collector": self.collector.state_dict(),
-            "buffer": self.buffer,
+            "buffer": self.buffer.state_dict(),
             "learner": self.learner.state_dict(),
-            "window": self.window,
+            "window": self.window.state_dict(),
         }
         return Checkpoint(
             config=to_dict(self.config),
             counters={"env_steps": self.env_steps, "updates": self.updates},
             policy=self.policy.state_dict() if self.policy is not None else {},
             optimizer=self.optimizer.state_dict() if self.optimizer is not None else {},
-            state=dumps_state(state),
+            state=state,
             extra={"elapsed": self.elapsed},
         )
 
     def _restore(self, ckpt: Checkpoint) -> None:
-        state = loads_state(ckpt.state)
+        state = ckpt.state
         if self.policy is not None:
             self.policy.load_state_dict(ckpt.policy)
         if self.optimizer is not None:
             self.optimizer.load_state_dict(ckpt.optimizer)
-        self.buffer = state["buffer"]
+        self.buffer.load_state_dict(state["buffer"])  # the collector and learner hold it
         self.collector.load_state_dict(state["collector"])
-        self.collector.sinks = [self.buffer]
-        if self.collector.demos is not None:
-            self.collector.demos.buffer = self.buffer
-        self.learner.buffer = self.buffer
         self.learner.load_state_dict(state["learner"])
-        self.window = state["window"]
+        self.window.load_state_dict(state["window"])
         self.env_steps = int(ckpt.counters["env_steps"])
         self.updates = int(ckpt.counters["updates"])
         self.elapsed = float(ckpt.extra.get("elapsed", 0.0))

@@ -57,15 +57,12 @@ from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.flat import _resolve_config, resolve_task
 from hdtsil.agents.loop import EpisodeWindow
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.checkpoint import (
-    Checkpoint,
-    dumps_state,
-    loads_state,
-)
+from hdtsil.checkpoint import Checkpoint
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
 from hdtsil.log import Metrics
 from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
 from hdtsil.ppo import RolloutBatch, gae, make_optimizer, ppo_update
+from hdtsil.safestate import restore_generator
 from hdtsil.sl import num_sl_updates
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.two_level import GOLD_COLOR, GoalSource, HighBatch, LowRollout, TwoLevelCollector
@@ -581,13 +578,14 @@ class HierarchicalDTSIL(AgentBase):
         """Everything needed to continue this agent exactly."""
         state = {
             "collector": self.collector.state_dict(),
-            "buffer": self.buffer,
+            "buffer": self.buffer.state_dict(),
             "ppo_rng": self.ppo_rng.bit_generator.state,
             "sl_rng": self.sl_rng.bit_generator.state,
             "sl_accuracy": dict(self.sl_accuracy),
-            "window": self.window,
-            "structure_windows": {k: list(v) for k, v in self.structure_windows.items()},
-            "next_eval": self.next_eval,
+            "window": self.window.state_dict(),
+            "structure_windows": {int(k): list(v) for k, v in self.structure_windows.items()},
+            "next_eval": float(self.next_eval),  # inf without periodic evaluation
+            "last_eval": dict(self.last_eval),
         }
         policy = {f"high.{k}": v for k, v in self.high.net.state_dict().items()}
         policy.update({f"low.{k}": v for k, v in self.low.net.state_dict().items()})
@@ -596,29 +594,29 @@ class HierarchicalDTSIL(AgentBase):
             counters={"env_steps": self.env_steps, "updates": self.updates},
             policy=policy,
             optimizer={"high": self.high.opt.state_dict(), "low": self.low.opt.state_dict()},
-            state=dumps_state(state),
+            state=state,
             extra={"elapsed": self.elapsed},
         )
 
     def _restore(self, ckpt: Checkpoint) -> None:
-        state = loads_state(ckpt.state)
+        state = ckpt.state
         for name, level in (("high", self.high), ("low", self.low)):
             pre = f"{name}."
             level.net.load_state_dict(
                 {k[len(pre) :]: v for k, v in ckpt.policy.items() if k.startswith(pre)}
             )
             level.opt.load_state_dict(ckpt.optimizer[name])
-        self.buffer = state["buffer"]
+        self.buffer.load_state_dict(state["buffer"])  # the collector and goal source hold it
         self.collector.load_state_dict(state["collector"])
-        self.collector.sinks = [self.buffer]
-        self.collector.goals.buffer = self.buffer
-        self.ppo_rng.bit_generator.state = state["ppo_rng"]
-        self.sl_rng.bit_generator.state = state["sl_rng"]
+        restore_generator(self.ppo_rng, state["ppo_rng"], "ppo_rng")
+        restore_generator(self.sl_rng, state["sl_rng"], "sl_rng")
         self.sl_accuracy = dict(state["sl_accuracy"])
-        self.window = state["window"]
+        self.window.load_state_dict(state["window"])
         for k, v in state["structure_windows"].items():
-            self.structure_windows[k] = deque(v, maxlen=self.config.window)
-        self.next_eval = state["next_eval"]
+            self.structure_windows[int(k)] = deque((float(x) for x in v), maxlen=self.config.window)
+        nxt = float(state["next_eval"])
+        self.next_eval = nxt if math.isinf(nxt) else int(nxt)
+        self.last_eval = dict(state.get("last_eval", self.last_eval))
         self.env_steps = int(ckpt.counters["env_steps"])
         self.updates = int(ckpt.counters["updates"])
         self.elapsed = float(ckpt.extra.get("elapsed", 0.0))

@@ -28,6 +28,7 @@ from hdtsil.agents.baselines import AlgoSpec
 from hdtsil.collector import CollectResult, FinishedEpisode, Rollout
 from hdtsil.config import AgentConfig
 from hdtsil.ppo import RolloutBatch, gae, ppo_update
+from hdtsil.safestate import check_stamp, restore_generator, stamp
 from hdtsil.sil import SILBuffer, sil_update
 from hdtsil.sl import sl_update
 
@@ -205,8 +206,8 @@ class Learner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict`."""
-        self.ppo_rng.bit_generator.state = state["ppo_rng"]
-        self.sl_rng.bit_generator.state = state["sl_rng"]
+        restore_generator(self.ppo_rng, state["ppo_rng"], "learner.ppo_rng")
+        restore_generator(self.sl_rng, state["sl_rng"], "learner.sl_rng")
         self.sl_accuracy = state["sl_accuracy"]
         self.sil_credit = float(state.get("sil_credit", 0.0))
         if self.sil_buffer is not None and state["sil_buffer"] is not None:
@@ -234,6 +235,22 @@ class EpisodeWindow:
                 self.success.append(fe.success_ratio)
             self.best = max(self.best, fe.env_return)
             self.episodes += 1
+
+    def state_dict(self) -> dict[str, Any]:
+        """The windows, best return and episode count, as plain data."""
+        return stamp(
+            "EpisodeWindow", 1, size=self.size, returns=list(self.returns),
+            exploit_returns=list(self.exploit_returns), success=list(self.success),
+            best=float(self.best), episodes=int(self.episodes),
+        )  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` (the window keeps this object's size)."""
+        state = check_stamp(state, "EpisodeWindow", 1, "window")
+        for k in ("returns", "exploit_returns", "success"):
+            setattr(self, k, deque((float(v) for v in state[k]), maxlen=self.size))
+        self.best = float(state["best"])
+        self.episodes = int(state["episodes"])
 
     @staticmethod
     def _mean(values: deque[float]) -> float:

@@ -67,15 +67,8 @@ Package layout (one module per job)
 
 from __future__ import annotations
 
-# Private names of the single-module version stay importable here (``x as x``): the tests'
-# tools and the classes that buffers pickled by that version name (hdtsil.buffer._Grow, ...).
 from hdtsil.buffer.core import TrajectoryBuffer
-from hdtsil.buffer.fileformat import _PREAMBLE as _PREAMBLE
 from hdtsil.buffer.fileformat import FORMAT_VERSION
-from hdtsil.buffer.index import _KeyIndex as _KeyIndex
-from hdtsil.buffer.index import _row_hash as _row_hash
-from hdtsil.buffer.sampling import _SamplingTables as _SamplingTables
-from hdtsil.buffer.table import _Grow as _Grow
 from hdtsil.buffer.types import (
     BufferConfig,
     BufferEntry,

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Iterator
-from typing import Any
 
 import numpy as np
 
@@ -30,18 +29,6 @@ from hdtsil.buffer.table import (
 from hdtsil.buffer.types import BufferConfig, BufferEntry, BufferStats, Demo
 from hdtsil.buffer.update import _UpdateMixin
 from hdtsil.embedding import EmbeddingSpec
-
-# Attributes of buffers pickled before the tables existed (one _Grow per array): table, column.
-_OLD_PICKLE_COLUMNS = {
-    "_e_key": ("_entries", "key"), "_e_start": ("_entries", "start"),
-    "_e_ep": ("_entries", "ep"), "_e_step": ("_entries", "step"),
-    "_e_count": ("_entries", "count"), "_e_ret": ("_entries", "ret"),
-    "_e_obs": ("_entries", "obs"), "_start_keys": ("_start_keys", "key"),
-    "_ep_off": ("_episodes", "off"), "_ep_len": ("_episodes", "len"),
-    "_ep_obs_off": ("_episodes", "obs_off"), "_ep_obs_len": ("_episodes", "obs_len"),
-    "_emb": ("_rows", "emb"), "_act": ("_rows", "act"), "_rew": ("_rows", "rew"),
-    "_obs": ("_obs", "obs"),
-}  # fmt: skip
 
 
 class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
@@ -81,26 +68,6 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
         """Every table of parallel arrays, in file order."""
         return (self._entries, self._start_keys, self._episodes, self._rows, self._obs)
 
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        """Unpickle; a buffer pickled by the single-module version is moved into tables."""
-        if "_e_key" in state:
-            state = dict(state)
-            spec, config = state["spec"], state["config"]
-            d = spec.dim
-            w = 2 * d if config.random_initial else d
-            tables = {
-                "_entries": entry_table(w),
-                "_start_keys": start_table(d),
-                "_episodes": episode_table(),
-                "_rows": row_table(d),
-                "_obs": obs_table(),
-            }
-            for old, (table, col) in _OLD_PICKLE_COLUMNS.items():
-                tables[table].grows[col] = state.pop(old)
-            state.update(tables)
-            state["_tables"] = None  # rebuilt on the next draw, identical
-        self.__dict__.update(state)
-
     def __len__(self) -> int:
         return len(self._entries)
 
@@ -109,11 +76,10 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
         """Bytes the buffer holds: allocated arrays plus an estimate of its Python dicts."""
         total = sum(t.nbytes for t in self._storage())
         total += self._index.nbytes
-        total += sys.getsizeof(self._starts) + len(self._starts) * (sys.getsizeof(b"") + 8 * 4)
-        if self._by_end:
-            total += sys.getsizeof(self._by_end) + sum(
-                sys.getsizeof(v) + 64 for v in self._by_end.values()
-            )
+        # Python dicts by their lengths (sys.getsizeof of a dict depends on how it was filled,
+        # so a restored buffer would report another size for the same content)
+        total += len(self._starts) * (sys.getsizeof(b"") + 8 * 4 + 16)
+        total += sum(64 + 8 * len(v) + 16 for v in self._by_end.values())
         return int(total)
 
     # -- reading -------------------------------------------------------------------------------

@@ -54,9 +54,12 @@ class _FileMixin:
         """Every column of every table by file name, in file order."""
         return {name: arr for table in self._storage() for name, arr in table.arrays()}
 
-    def to_bytes(self) -> bytes:
-        """The file format of :meth:`save`, in memory. Compacts the store first."""
-        self.compact()
+    def to_bytes(self, compact: bool = True) -> bytes:
+        """The file format of :meth:`save`, in memory. Compacts the store first unless
+        ``compact`` is False (checkpoints keep the store as it is, so that a restored buffer
+        equals the running one in its allocations too)."""
+        if compact:
+            self.compact()
         arrays = self._arrays()
         directory = []
         payload = []
@@ -123,8 +126,22 @@ class _FileMixin:
         return buf
 
     def state_dict(self) -> dict[str, Any]:
-        """Checkpoint state: ``{"format", "version", "data": bytes}`` (torch.save-safe)."""
-        return {"format": _STATE_FORMAT, "version": FORMAT_VERSION, "data": self.to_bytes()}
+        """Checkpoint state, plain data: ``data`` is the file format with the store as it is
+        (not compacted: taking a checkpoint does not change the buffer); ``capacity`` the
+        allocated rows of every column and the hash index's slots, ``checks`` when the store
+        is next considered for compaction, so that a restored buffer also allocates (and
+        reports in ``nbytes``) exactly what this one would have."""
+        data = self.to_bytes(compact=False)
+        capacity = {
+            f"{i}.{name}": len(g.data)
+            for i, table in enumerate(self._storage())
+            for name, g in table.grows.items()
+            if g is not None
+        }
+        capacity["index"] = len(self._index.t_id)  # type: ignore[attr-defined]
+        checks = [int(self._check_rows), int(self._check_obs_rows)]  # type: ignore[attr-defined]
+        return {"format": _STATE_FORMAT, "version": FORMAT_VERSION, "data": data,
+                "capacity": capacity, "checks": checks}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore from :meth:`state_dict`; all or nothing. Spec and config must match."""
@@ -137,7 +154,32 @@ class _FileMixin:
             )
         new = _decode(type(self), bytes(state["data"]), "<state dict>")
         _check_same(new, self.spec, self.config, "<state dict>")
+        capacity = state.get("capacity", {})
+        if not isinstance(capacity, dict) or not all(
+            isinstance(v, int) and 0 <= v < 1 << 40 for v in capacity.values()
+        ):
+            raise BufferFormatError("state dict has a malformed capacity record")
+        for i, table in enumerate(new._storage()):
+            for name, g in table.grows.items():
+                if g is not None and f"{i}.{name}" in capacity:
+                    g.reserve(capacity[f"{i}.{name}"])
+        try:
+            new._index.reserve(capacity.get("index", 0))
+        except ValueError as exc:
+            raise BufferFormatError(f"state dict: {exc}") from exc
+        checks = state.get("checks")
+        if checks is not None:  # when the store is next considered for compaction
+            if not (isinstance(checks, list) and len(checks) == 2
+                    and all(isinstance(c, int) and c >= 0 for c in checks)):  # fmt: skip
+                raise BufferFormatError("state dict has a malformed compaction record")
+            new._check_rows, new._check_obs_rows = checks
         self.__dict__.update(new.__dict__)
+
+    def copy(self) -> TrajectoryBuffer:
+        """An independent buffer equal to this one (same entries, store and generator state)."""
+        new = type(self)(self.spec, self.config)  # type: ignore[call-arg]
+        new.load_state_dict(self.state_dict())
+        return new
 
 
 # ----------------------------------------------------------------------------------------------

@@ -8,7 +8,6 @@ against the stored key row, and a key whose hash another key holds goes to a sma
 from __future__ import annotations
 
 import math
-import sys
 
 import numpy as np
 
@@ -100,12 +99,20 @@ class _KeyIndex:
 
     @property
     def nbytes(self) -> int:
-        return (
-            self.t_hash.nbytes
-            + self.t_id.nbytes
-            + sys.getsizeof(self.overflow)
-            + 100 * len(self.overflow)
-        )
+        # the overflow dict by its length (not sys.getsizeof, which depends on its history)
+        return self.t_hash.nbytes + self.t_id.nbytes + 100 * len(self.overflow)
+
+    def reserve(self, capacity: int) -> None:
+        """Re-place the table into ``capacity`` slots (a power of two) if that is larger."""
+        if capacity > len(self.t_id):
+            if capacity & (capacity - 1) or capacity < 2 * self.used:
+                raise ValueError(f"index capacity {capacity}: not a power of two above 2x load")
+            live = self.t_id >= 0
+            old_h, old_id = self.t_hash[live], self.t_id[live]
+            self.t_hash = np.zeros(capacity, dtype=np.uint64)
+            self.t_id = np.full(capacity, -1, dtype=np.int64)
+            self.used = 0
+            self._place(old_h, old_id)
 
     def _probe(self, h: np.ndarray) -> np.ndarray:
         """Table id stored under each hash, -1 where the hash is absent."""

@@ -49,6 +49,13 @@ class _Grow:
         self.data = np.array(values, dtype=self.data.dtype, copy=True)
         self.size = len(self.data)
 
+    def reserve(self, capacity: int) -> None:
+        """Allocate room for ``capacity`` rows (never less than the rows held)."""
+        if capacity > len(self.data):
+            new = np.empty((capacity, *self.data.shape[1:]), dtype=self.data.dtype)
+            new[: self.size] = self.data[: self.size]
+            self.data = new
+
 
 def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     """Concatenation of arange(s, s + l) over (s, l) pairs, without a Python loop."""

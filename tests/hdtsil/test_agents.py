@@ -5,6 +5,7 @@ Everything runs on the real Apple-Gold vector env with a few envs and short roll
 
 from __future__ import annotations
 
+import copy
 import math
 import signal
 from collections import defaultdict
@@ -21,7 +22,6 @@ from hdtsil import FlatDTSIL, TrajectoryBuffer
 from hdtsil.agents.baselines import ALGO_SPECS, algo_spec
 from hdtsil.agents.flat import build_collector
 from hdtsil.buffer import BufferConfig, Episode
-from hdtsil.checkpoint import clone_state
 from hdtsil.collector import EpisodeRecorder
 from hdtsil.config import ALGOS, FLAT_ALGOS, ConfigError, apply_overrides, default_config, load_json
 from hdtsil.control import CellCounter
@@ -501,7 +501,7 @@ def test_act_and_evaluate():
     assert a1.shape == (2,) and h1.shape == (2, agent.policy.hidden_size)
     np.testing.assert_array_equal(a1, a2)
     assert torch.equal(h1, h2)
-    state_before = clone_state(agent.collector.state_dict())
+    state_before = copy.deepcopy(agent.collector.state_dict())
     res = agent.evaluate(num_episodes=6)
     assert res.returns.shape == (6,) and np.isfinite(res.returns).all()
     after = agent.collector.state_dict()

@@ -14,7 +14,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import hdtsil.buffer as buffer_mod
+import hdtsil.buffer.fileformat as fileformat_mod
 import hdtsil.buffer.index as index_mod
 import hdtsil.buffer.store as store_mod
 from hdtsil.buffer import (
@@ -222,7 +222,7 @@ def test_key_index_matches_a_dict(batches, degenerate):
     if degenerate:
         index_mod._row_hash = lambda keys: np.full(len(keys), 7, dtype=np.uint64)
     try:
-        index = buffer_mod._KeyIndex()
+        index = index_mod._KeyIndex()
         keys = np.zeros((0, 2), dtype=np.int64)
         want: dict[tuple[int, int], int] = {}
         for batch in batches:
@@ -245,7 +245,7 @@ def test_key_index_matches_a_dict(batches, degenerate):
 def test_key_index_grows():
     rng = np.random.default_rng(0)
     rows = np.unique(rng.integers(-1000, 1000, (6000, 3)), axis=0)
-    index = buffer_mod._KeyIndex()
+    index = index_mod._KeyIndex()
     for lo in range(0, len(rows), 700):
         part = rows[lo : lo + 700]
         ids, h, taken = index.find(part, rows[:lo])
@@ -798,15 +798,25 @@ def test_state_dict_round_trip_through_torch_save():
         other.load_state_dict({**buf.state_dict(), "version": 99})
 
 
-def test_pickle_round_trip():
-    """Trainer checkpoints pickle the object graph: a pickled buffer continues identically."""
-    import pickle
+def test_copy_and_checkpoint_state_round_trip():
+    """Checkpoints hold the buffer's state_dict (plain data): a buffer restored from it, or a
+    copy(), continues identically (sampling tables built before the copy)."""
+    from hdtsil.safestate import from_bytes, to_bytes
 
     buf = filled_buffer(True)
-    buf.sample(3, 0.2, np.zeros((3, 3)))  # build the sampling tables before pickling
-    other = pickle.loads(pickle.dumps(buf))
+    buf.sample(3, 0.2, np.zeros((3, 3)))
+    data = to_bytes(buf.state_dict())
+
+    def restored() -> TrajectoryBuffer:
+        out = TrajectoryBuffer(buf.spec, buf.config)
+        out.load_state_dict(from_bytes(data, "buffer"))
+        return out
+
+    other, twin = restored(), buf.copy()
     same_entries(buf, other)
+    same_entries(buf, twin)
     continue_equal(buf, other)
+    continue_equal(twin, restored())
 
 
 def test_empty_buffer_round_trip(tmp_path):
@@ -843,10 +853,10 @@ def test_corrupt_truncated_or_foreign_files_are_refused(tmp_path):
     struct.pack_into("<I", body, 8, FORMAT_VERSION + 1)
     refused(_rewrite(data, bytes(body)), f"version {FORMAT_VERSION + 1}")
     # a well-formed file whose content is inconsistent: an entry points past its episode
-    magic, version, _, hlen = buffer_mod._PREAMBLE.unpack_from(data, 0)
+    magic, version, _, hlen = fileformat_mod._PREAMBLE.unpack_from(data, 0)
     import json
 
-    start = buffer_mod._PREAMBLE.size
+    start = fileformat_mod._PREAMBLE.size
     header = json.loads(data[start : start + hlen])
     payload = bytearray(data[start + hlen : -32])
     item = next(a for a in header["arrays"] if a["name"] == "entry_step")

@@ -8,22 +8,19 @@ The tests check that the current code
 
 - loads each file, reports the same entries and gives the same demos for the same script
   (the random generator state travels in the file);
-- writes the loaded buffer back to the very same bytes;
+- writes the loaded buffer back to the very same bytes, and restores it from a checkpoint
+  state (its ``state_dict``) into a buffer that continues identically;
 - builds the same buffer (same bytes) from the same stream, so updates, compaction and the
-  file format are unchanged;
-- unpickles ``buffer_v1_<name>.pickle`` (the same buffers, pickled whole by that code with
-  their sampling tables built, as trainer checkpoints do) into the same buffer.
+  file format are unchanged.
 
 Regenerate (only when the format version changes, never to make a failing test pass):
-``python -m tests.hdtsil.test_buffer_compat --write`` (the pickles are not rewritten: they
-stand for checkpoints of the single-module version).
+``python -m tests.hdtsil.test_buffer_compat --write``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import pickle
 import sys
 from pathlib import Path
 
@@ -180,15 +177,16 @@ def test_same_stream_gives_the_same_file_and_samples(name, expected):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_buffer_pickled_by_the_old_code_continues_identically(name, expected):
-    path = DATA / f"buffer_v{VERSION}_{name}.pickle"
-    buf = pickle.loads(path.read_bytes())  # trusted test data
-    assert isinstance(buf, TrajectoryBuffer)
+def test_buffer_loaded_from_a_checkpoint_state_continues_identically(name, expected):
+    """A checkpoint holds the buffer's state_dict (the same bytes as its file): restored into
+    a fresh buffer through the checkpoint encoding, it continues as the original would."""
+    from hdtsil.safestate import from_bytes, to_bytes
+
+    loaded = TrajectoryBuffer.load(DATA / f"buffer_v{VERSION}_{name}.bin")
+    buf = TrajectoryBuffer(loaded.spec, loaded.config)
+    buf.load_state_dict(from_bytes(to_bytes(loaded.state_dict()), "state"))
     assert _canon(record_entries(buf)) == expected[name]["entries"]
-    assert buf.to_bytes() == (DATA / f"buffer_v{VERSION}_{name}.bin").read_bytes()
     assert _canon(run_script(name, buf)) == expected[name]["script"]
-    again = pickle.loads(pickle.dumps(buf))  # and pickles again in the current layout
-    assert _canon(record_entries(again)) == expected[name]["script"]["entries_after_update"]
 
 
 def _write() -> None:

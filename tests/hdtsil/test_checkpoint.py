@@ -10,9 +10,7 @@ from hdtsil.checkpoint import (
     CHECKPOINT_VERSION,
     Checkpoint,
     CheckpointError,
-    dumps_state,
     load_checkpoint,
-    loads_state,
     numpy_rng_state,
     save_checkpoint,
     set_numpy_rng_state,
@@ -62,7 +60,12 @@ def _ckpt() -> Checkpoint:
         optimizer=opt.state_dict(),
         torch_rng={"g": _gen(2).get_state()},
         numpy_rng={"r": numpy_rng_state(_advanced(4))},
-        state=dumps_state({"arr": np.arange(5), "rng": _advanced(8)}),
+        state={
+            "arr": np.arange(5),
+            "rng": numpy_rng_state(_advanced(8)),
+            "keys": np.zeros((2,), dtype=np.dtype((np.void, 16))),
+            "nested": [(1, None, b"x"), {3: 2.5}],
+        },
         extra={"acc": 0.5},
     )
 
@@ -89,10 +92,14 @@ def test_checkpoint_round_trip(tmp_path):
     rng = np.random.default_rng(0)
     set_numpy_rng_state(rng, back.numpy_rng["r"])
     np.testing.assert_array_equal(rng.random(5), _advanced(4).random(5))
-    state = loads_state(back.state)
+    state = back.state
     np.testing.assert_array_equal(state["arr"], np.arange(5))
-    assert state["rng"].bit_generator.state == _advanced(8).bit_generator.state
-    np.testing.assert_array_equal(state["rng"].random(5), _advanced(8).random(5))
+    assert state["arr"].dtype == np.arange(5).dtype and state["arr"].flags.writeable
+    assert state["keys"].dtype == np.dtype((np.void, 16)) and state["keys"].shape == (2,)
+    assert state["nested"] == [(1, None, b"x"), {3: 2.5}]
+    rng = np.random.default_rng(0)
+    set_numpy_rng_state(rng, state["rng"])
+    np.testing.assert_array_equal(rng.random(5), _advanced(8).random(5))
 
 
 def test_checkpoint_errors_name_the_file(tmp_path):
@@ -107,3 +114,27 @@ def test_checkpoint_errors_name_the_file(tmp_path):
     save_checkpoint(tmp_path / "v.pt", ckpt)
     with pytest.raises(CheckpointError, match="version"):
         load_checkpoint(tmp_path / "v.pt")
+
+
+def test_a_state_that_is_not_plain_data_is_refused_before_writing(tmp_path):
+    ckpt = _ckpt()
+    ckpt.state = {"collector": {"env": object()}}
+    with pytest.raises(CheckpointError, match=r"checkpoint\.state\.collector\.env: cannot store"):
+        save_checkpoint(tmp_path / "c.pt", ckpt)
+    assert not (tmp_path / "c.pt").exists() and list(tmp_path.iterdir()) == []
+
+
+def test_truncated_and_foreign_files_are_refused(tmp_path):
+    ckpt = _ckpt()
+    path = tmp_path / "c.pt"
+    save_checkpoint(path, ckpt)
+    data = path.read_bytes()
+    for cut in (len(data) // 3, len(data) - 10):
+        bad = tmp_path / f"cut{cut}.pt"
+        bad.write_bytes(data[:cut])
+        with pytest.raises(CheckpointError, match=f"cut{cut}.pt"):
+            load_checkpoint(bad)
+    plain = tmp_path / "plain.pt"  # a torch file of plain data that is not a checkpoint
+    torch.save({"weights": torch.zeros(2)}, plain)
+    with pytest.raises(CheckpointError, match="plain.pt: not an hdtsil checkpoint"):
+        load_checkpoint(plain)

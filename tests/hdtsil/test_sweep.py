@@ -74,7 +74,7 @@ def test_sweep_runs_resumes_and_survives_a_failed_run(tmp_path, ray_ok):
     for d in (ppo, dtra):
         assert read_metrics(d / "metrics.csv")["env_steps"][-1] == 64
         assert (d / "checkpoint.pt").is_file() and (d / "train.log").is_file()
-    assert "cannot" in (broken / "train.log").read_text()
+    assert "checkpoint.pt: not a readable state file" in (broken / "train.log").read_text()
     doc = json.loads((out / "summary.json").read_text())
     assert {g["group"] for g in doc["groups"]} == {
         "apple_gold_ppo", "apple_gold_dtra", "apple_gold_ppo_exp"

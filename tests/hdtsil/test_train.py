@@ -213,16 +213,36 @@ def test_cli_refuses_to_overwrite_or_resume_nothing(tmp_path, capsys):
     assert _run(["--out", str(run), "--resume", "--algo", "ppo"]) == 2
 
 
+class _Payload:
+    """Unpickling this would create ``path``: the file a crafted checkpoint must never make."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
 def _damage(kind: str, path: Path) -> None:
-    """Spoil a checkpoint file: bytes, the pickled state inside, or the task it names."""
+    """Spoil a checkpoint file: its bytes, its end, the state inside, code inside, its task."""
     if kind == "bytes":
         path.write_bytes(b"this is not a checkpoint")
         return
+    if kind == "truncated":
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+        return
     ckpt = load_checkpoint(path)
-    if kind == "state":
-        ckpt.state = ckpt.state[: len(ckpt.state) // 2]
-    elif kind == "foreign":  # pickled by a version of the code with a function since removed
-        ckpt.state = b"chdtsil.checkpoint\n_helper_removed_since\n."  # a pickled global
+    if kind == "state":  # the buffer's bytes cut short
+        ckpt.state["buffer"]["data"] = ckpt.state["buffer"]["data"][:1000]
+    elif kind == "foreign":  # the state of another component where the env's should be
+        ckpt.state["collector"]["env"] = {"kind": "SomeOtherEnv", "version": 1}
+    elif kind == "crafted":
+        payload = {name: getattr(ckpt, name) for name in ckpt.__dataclass_fields__}
+        payload["format"] = "hdtsil-checkpoint"
+        payload["extra"] = {"elapsed": _Payload(path.parent / "pwned")}
+        torch.save(payload, path)
+        return
     else:
         ckpt.config["task"] = "task_removed_since"
     save_checkpoint(path, ckpt)
@@ -231,9 +251,15 @@ def _damage(kind: str, path: Path) -> None:
 @pytest.mark.parametrize(
     ("kind", "message"),
     [
-        ("bytes", "cannot read checkpoint"),
-        ("state", "cannot restore its state (UnpicklingError"),
-        ("foreign", "cannot restore its state (AttributeError"),
+        ("bytes", "not a readable state file"),
+        ("truncated", "not a readable state file"),
+        ("state", "cannot restore its state (BufferFormatError"),
+        ("foreign", "a SomeOtherEnv state, expected AppleGoldVectorEnv"),
+        (
+            "crafted",
+            "refused: it holds objects other than plain values, arrays and tensors (nothing "
+            "in it was run): Unsupported global",
+        ),
         ("task", "unknown task 'task_removed_since'"),
     ],
 )
@@ -246,6 +272,7 @@ def test_cli_resume_from_a_bad_checkpoint_exits_2_naming_the_file(tmp_path, caps
     err = capsys.readouterr().err
     assert str(run / "checkpoint.pt") in err and message in err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (run / "pwned").exists()  # nothing in a crafted file ran
 
 
 def test_cli_agent_that_cannot_be_built_exits_2(tmp_path, capsys, monkeypatch):

@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import tasks.apple_gold as ag
+from hdtsil.safestate import from_bytes, to_bytes
 from maze_generator import APPLE, FLOOR, ROCK, WALL, Structure, builtin, from_lines
 from tasks.apple_gold import PALETTE, AppleGoldEnv, AppleGoldVectorEnv
 from tests.hypothesis_profiles import examples
@@ -540,7 +541,7 @@ def test_vector_reset_with_seed_list_and_render() -> None:
         vec.reset(seed=[1, 2])
 
 
-@pytest.mark.parametrize("copier", ["pickle", "deepcopy"])
+@pytest.mark.parametrize("copier", ["state", "pickle", "deepcopy"])
 @pytest.mark.parametrize(
     "kw",
     [
@@ -557,7 +558,11 @@ def test_vector_env_copied_mid_episode_continues_identically(copier: str, kw: di
     for a in actions[:4]:
         vec.step(a)
     assert (vec._t > 0).all()  # every env is mid-episode
-    twin = pickle.loads(pickle.dumps(vec)) if copier == "pickle" else copy.deepcopy(vec)
+    if copier == "state":  # a checkpoint's plain-data state, through the file encoding
+        twin = AppleGoldVectorEnv(4, SMALL, **kw)
+        twin.load_state_dict(from_bytes(to_bytes(vec.state_dict()), "env"))
+    else:
+        twin = pickle.loads(pickle.dumps(vec)) if copier == "pickle" else copy.deepcopy(vec)
     assert twin._state is not vec._state
     for a in actions[4:]:
         out, twin_out = vec.step(a), twin.step(a)

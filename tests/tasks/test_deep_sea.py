@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 import tasks
 from hdtsil.config import default_config
+from hdtsil.safestate import from_bytes, to_bytes
 from hdtsil.train import main
 from tasks.deep_sea import ENV_ID, DeepSeaEnv, DeepSeaVectorEnv, right_actions
 from tests.hypothesis_profiles import examples
@@ -341,7 +342,7 @@ def test_vector_reset_with_a_seed_list() -> None:
     np.testing.assert_array_equal(vec._fails[1], single._fail_u < 1 / 5)
 
 
-@pytest.mark.parametrize("copier", ["pickle", "deepcopy"])
+@pytest.mark.parametrize("copier", ["state", "pickle", "deepcopy"])
 @pytest.mark.parametrize("stochastic", [False, True])
 def test_vector_env_copied_mid_episode_continues_identically(copier: str, stochastic: bool):
     vec = DeepSeaVectorEnv(4, 6, stochastic=stochastic, episodes_ahead=2)
@@ -351,7 +352,11 @@ def test_vector_env_copied_mid_episode_continues_identically(copier: str, stocha
     for a in actions[:4]:
         vec.step(a)
     assert (vec._row > 0).all()  # every env is mid-episode
-    twin = pickle.loads(pickle.dumps(vec)) if copier == "pickle" else copy.deepcopy(vec)
+    if copier == "state":  # a checkpoint's plain-data state, through the file encoding
+        twin = DeepSeaVectorEnv(4, 6, stochastic=stochastic, episodes_ahead=2)
+        twin.load_state_dict(from_bytes(to_bytes(vec.state_dict()), "env"))
+    else:
+        twin = pickle.loads(pickle.dumps(vec)) if copier == "pickle" else copy.deepcopy(vec)
     assert twin._row is not vec._row
     for a in actions[4:]:  # past several episodes and refills of the pre-drawn uniforms
         out, twin_out = vec.step(a), twin.step(a)

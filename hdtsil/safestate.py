@@ -1,0 +1,232 @@
+"""Plain-data state: what checkpoints and agent files hold, and the only way they are read.
+
+Every component of a run (vector envs, the demonstration follower, running episodes, the
+buffer, SIL replay, random generators, metric windows) gives its state as a tree of plain
+values: ``dict`` (str or int keys), ``list``, ``tuple``, ``str``, ``bytes``, ``int``, ``float``,
+``bool``, ``None``, numpy arrays and torch tensors. Nothing else is accepted: :func:`encode`
+names the path of any other object (``state.collector.env: cannot store a Foo``), so a new
+component cannot slip an object graph into a file.
+
+On disk a tree is written with ``torch.save`` after numpy arrays (and ``bytes``) are turned
+into tagged records of a uint8 tensor of their raw bytes, dtype and shape (tensors are
+stored as records of their own, fast to write and read), and read back with
+``torch.load(weights_only=True)``: PyTorch's restricted unpickler, which rebuilds only
+containers, primitive values and tensors and refuses every other global, so a crafted file
+cannot run code when it is read (tests/hdtsil/test_safestate.py loads a file whose payload
+would create a directory on unpickling: it is refused and nothing appears). Arrays of object
+or structured dtype are refused in both directions.
+
+Components stamp their state with :func:`stamp` (a kind and a version) and check it with
+:func:`check_stamp`, so a state of another component or another version is refused with a
+message naming both.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import pickle
+import re
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hdtsil.fileio import atomic_write_bytes
+
+__all__ = [
+    "StateError",
+    "check_stamp",
+    "decode",
+    "encode",
+    "from_bytes",
+    "load_file",
+    "new_generator",
+    "restore_generator",
+    "save_file",
+    "stamp",
+    "to_bytes",
+]
+
+_ARRAY = "__ndarray__"
+_BYTES = "__bytes__"
+
+
+class StateError(ValueError):
+    """A state that cannot be stored or restored; the message names where and why."""
+
+
+def _check_dtype(dtype: np.dtype, where: str) -> None:
+    if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None:
+        raise StateError(f"{where}: arrays of dtype {dtype} cannot be stored")
+
+
+def _raw(data: bytes | np.ndarray) -> torch.Tensor:
+    """A uint8 tensor holding a copy of the raw bytes (stored as a tensor record of its own)."""
+    flat = np.frombuffer(data, dtype=np.uint8) if isinstance(data, bytes) else data
+    return torch.from_numpy(flat.copy())
+
+
+def encode(obj: Any, where: str = "state") -> Any:
+    """``obj`` with every numpy array and ``bytes`` replaced by a tagged record around a uint8
+    tensor of its raw bytes; refuses every other kind of object."""
+    if obj is None or isinstance(obj, bool | int | float | str | torch.Tensor):
+        return obj
+    if isinstance(obj, bytes):
+        return {_BYTES: _raw(obj)}
+    if isinstance(obj, np.ndarray):
+        _check_dtype(obj.dtype, where)
+        return {
+            _ARRAY: _raw(np.ascontiguousarray(obj).reshape(-1).view(np.uint8)),
+            "dtype": obj.dtype.str,
+            "shape": tuple(int(s) for s in obj.shape),
+        }
+    if isinstance(obj, np.generic):
+        if isinstance(obj, np.void | np.object_):
+            raise StateError(f"{where}: numpy scalars of dtype {obj.dtype} cannot be stored")
+        return obj.item()
+    if isinstance(obj, Mapping):
+        out: dict[Any, Any] = {}
+        for k, v in obj.items():
+            if isinstance(k, bool) or not isinstance(k, str | int):
+                raise StateError(f"{where}: key {k!r} is not a str or int")
+            if k in (_ARRAY, _BYTES):
+                raise StateError(f"{where}: key {k!r} is reserved")
+            out[k] = encode(v, f"{where}.{k}")
+        return out
+    if isinstance(obj, list | tuple):
+        items = [encode(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+        return items if isinstance(obj, list) else tuple(items)
+    raise StateError(
+        f"{where}: cannot store a {type(obj).__module__}.{type(obj).__qualname__} (states hold "
+        "plain values, arrays and tensors only; give the component a state_dict())"
+    )
+
+
+def _raw_bytes(t: Any, where: str) -> np.ndarray:
+    if not isinstance(t, torch.Tensor) or t.dtype != torch.uint8 or t.dim() != 1:
+        raise StateError(f"{where}: malformed record (raw bytes must be a 1-D uint8 tensor)")
+    return t.numpy()
+
+
+def decode(obj: Any, where: str = "state") -> Any:
+    """Inverse of :func:`encode`: tagged records back to ``bytes`` and writable numpy arrays."""
+    if isinstance(obj, dict):
+        if _BYTES in obj:
+            if set(obj) != {_BYTES}:
+                raise StateError(f"{where}: malformed bytes record (keys {sorted(obj)})")
+            return _raw_bytes(obj[_BYTES], where).tobytes()
+        if _ARRAY in obj:
+            if set(obj) != {_ARRAY, "dtype", "shape"}:
+                raise StateError(f"{where}: malformed array record (keys {sorted(obj)})")
+            raw, dtype, shape = _raw_bytes(obj[_ARRAY], where), obj["dtype"], obj["shape"]
+            if not isinstance(dtype, str):
+                raise StateError(f"{where}: malformed array record (dtype {dtype!r})")
+            if not isinstance(shape, tuple | list) or not all(
+                isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape
+            ):
+                raise StateError(f"{where}: malformed array shape {shape!r}")
+            try:
+                dt = np.dtype(dtype)
+            except TypeError as exc:
+                raise StateError(f"{where}: unknown dtype {dtype!r}") from exc
+            _check_dtype(dt, where)
+            count = int(np.prod(shape, dtype=np.int64))
+            if count * dt.itemsize != raw.size:
+                raise StateError(
+                    f"{where}: {raw.size} bytes do not hold a {dt} array of shape {tuple(shape)}"
+                )
+            return np.frombuffer(raw.tobytes(), dtype=dt).reshape(shape).copy()
+        return {k: decode(v, f"{where}.{k}") for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [decode(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+    if isinstance(obj, tuple):
+        return tuple(decode(v, f"{where}[{i}]") for i, v in enumerate(obj))
+    return obj
+
+
+def to_bytes(tree: Any, where: str = "state") -> bytes:
+    """A plain-data tree serialised (torch's zip format, readable by :func:`from_bytes`)."""
+    buf = io.BytesIO()
+    torch.save(encode(tree, where), buf)
+    return buf.getvalue()
+
+
+def from_bytes(data: bytes, source: str) -> Any:
+    """Read what :func:`to_bytes` wrote; anything but plain data is refused (``source`` names
+    the file in the message)."""
+    if not zipfile.is_zipfile(io.BytesIO(data)):
+        raise StateError(f"{source}: not a readable state file (not a zip archive)")
+    try:
+        tree = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(
+            r"(Unsupported (global|operand):( GLOBAL)?|unsupported GLOBAL) \S+", str(exc)
+        )
+        raise StateError(
+            f"{source}: refused: it holds objects other than plain values, arrays and tensors"
+            f" (nothing in it was run){': ' + found.group(0) if found else ''}"
+        ) from exc
+    except Exception as exc:  # a damaged zip or pickle stream raises many kinds
+        raise StateError(
+            f"{source}: not a readable state file ({type(exc).__name__}: {exc})"
+        ) from exc
+    return decode(tree, source)
+
+
+def save_file(path: str | os.PathLike[str], tree: Any) -> None:
+    """Write a plain-data tree to ``path`` atomically."""
+    atomic_write_bytes(path, to_bytes(tree, str(path)))
+
+
+def load_file(path: str | os.PathLike[str]) -> Any:
+    """Read a file written by :func:`save_file` (refusing anything else, see the module doc)."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise StateError(f"{p}: cannot read ({exc.strerror or exc})") from exc
+    return from_bytes(data, str(p))
+
+
+# ----------------------------------------------------------------------------- stamps
+
+
+def stamp(kind: str, version: int, **fields: Any) -> dict[str, Any]:
+    """A component's state: ``fields`` with its kind and layout version."""
+    return {"kind": kind, "version": int(version), **fields}
+
+
+def check_stamp(state: Any, kind: str, version: int, where: str = "state") -> dict[str, Any]:
+    """``state`` if it is a :func:`stamp` of ``kind`` at ``version``, else a StateError."""
+    if not isinstance(state, dict) or "kind" not in state:
+        raise StateError(f"{where}: not a {kind} state")
+    if state["kind"] != kind:
+        raise StateError(f"{where}: a {state['kind']} state, expected {kind}")
+    if state.get("version") != version:
+        raise StateError(
+            f"{where}: {kind} state version {state.get('version')}, this code reads {version}"
+        )
+    return state
+
+
+def restore_generator(rng: np.random.Generator, state: Any, where: str = "rng") -> None:
+    """Set a numpy Generator to ``state`` (``rng.bit_generator.state``), checked."""
+    name = type(rng.bit_generator).__name__
+    if not isinstance(state, dict) or state.get("bit_generator") != name:
+        got = state.get("bit_generator") if isinstance(state, dict) else type(state).__name__
+        raise StateError(f"{where}: a {got} generator state, expected {name}")
+    try:
+        rng.bit_generator.state = state
+    except (TypeError, ValueError, KeyError) as exc:
+        raise StateError(f"{where}: invalid generator state ({exc})") from exc
+
+
+def new_generator(state: Any, where: str = "rng") -> np.random.Generator:
+    """A fresh PCG64 Generator (numpy's default, gymnasium's too) set to ``state``."""
+    rng = np.random.Generator(np.random.PCG64())
+    restore_generator(rng, state, where)
+    return rng
