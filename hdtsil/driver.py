@@ -9,13 +9,20 @@ does everything around that, the same way for every agent:
 - the target: ``steps`` more environment steps (default: up to ``config.total_steps``); a
   target past ``config.total_steps`` raises it first (the exploitation schedule's horizon) and
   config.json records it;
-- a run directory: ``config.json`` (atomically), ``metrics.csv`` (core columns plus the
+- a run directory: temporary files left by a write that was killed are removed first;
+  ``config.json`` (atomically), ``metrics.csv`` (core columns plus the
   agent's; on resume the rows after the checkpoint are dropped and the header is checked), a
   checkpoint every ``checkpoint_every`` steps and when training stops;
 - a progress bar;
 - stop handling: Ctrl-C (SIGINT, main thread) lets the current iteration finish, writes the
   checkpoint and raises KeyboardInterrupt; a second Ctrl-C aborts at once without saving. Any
-  other exception writes nothing, so the last good checkpoint stays, and propagates.
+  other exception writes nothing, so the last good checkpoint stays, and propagates; a
+  non-finite loss (:class:`~hdtsil.finite.NonFiniteLossError`) is re-raised naming the loss,
+  the iteration and the checkpoint kept;
+- a checkpoint that cannot be written (disk full, directory no longer writable) raises
+  :class:`CheckpointWriteError` saying which checkpoint is on disk: the previous one, intact
+  (files are replaced atomically), or the new one when only the buffer file failed (it is
+  rewritten from the checkpoint on resume).
 
 Checkpoints are taken only at iteration boundaries, so a checkpoint is always a whole
 iteration's state.
@@ -36,11 +43,24 @@ from typing import Any, Protocol, runtime_checkable
 
 from hdtsil.config import RunConfig, save_json
 from hdtsil.fileio import atomic_write_text
+from hdtsil.finite import NonFiniteLossError
 from hdtsil.log import Metrics, MetricsLogger, Progress
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
 BUFFER_FILE = "buffer"
+
+
+class CheckpointWriteError(OSError):
+    """A checkpoint (or the buffer file after it) could not be written; the message says
+    why and which checkpoint is on disk."""
+
+    def __init__(self, message: str, checkpoint_written: bool) -> None:
+        super().__init__(message)
+        self.checkpoint_written = checkpoint_written
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 @runtime_checkable
@@ -100,6 +120,19 @@ class StopRequest:
             self._installed = False
 
 
+def remove_stale_temp_files(run_dir: Path) -> list[Path]:
+    """Remove the temporary files that a killed atomic write of a run file left behind (no
+    write of this run is in progress when training starts); returns them."""
+    stale = [
+        p
+        for name in (CONFIG_FILE, CHECKPOINT_FILE, BUFFER_FILE, "metrics.csv")
+        for p in run_dir.glob(f".{name}.*.tmp")
+    ]
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
 def train(
     agent: Agent,
     steps: int | None = None,
@@ -122,6 +155,7 @@ def train(
     logger = None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
+        remove_stale_temp_files(out)
         atomic_write_text(out / CONFIG_FILE, save_json(cfg))
         logger = MetricsLogger(
             out,
@@ -136,10 +170,37 @@ def train(
     rows: list[Metrics] = []
     last_ckpt = agent.env_steps
     stop = StopRequest()
+
+    def kept() -> str:
+        if out is None:
+            return "no run directory, nothing was written"
+        if not (out / CHECKPOINT_FILE).is_file():
+            return f"no checkpoint in {out} yet (--resume starts again from step 0)"
+        return f"the last checkpoint in {out} ({last_ckpt} steps) is kept; --resume continues it"
+
+    def save() -> None:
+        assert out is not None
+        try:
+            agent.save_run(out)
+        except CheckpointWriteError as exc:
+            state = (
+                f"the new checkpoint ({agent.env_steps} steps) was written, the buffer file "
+                "was not (it is rewritten from the checkpoint on --resume)"
+                if exc.checkpoint_written
+                else kept()
+            )
+            raise CheckpointWriteError(f"{exc}; {state}", exc.checkpoint_written) from exc
+
     try:
         with stop:
             while agent.env_steps < target and not stop.requested:
-                m = agent.iterate()
+                try:
+                    m = agent.iterate()
+                except NonFiniteLossError as exc:
+                    raise NonFiniteLossError(
+                        f"{exc} in iteration {agent.updates + 1} (after {agent.env_steps} "
+                        f"environment steps); the run stops: {kept()}"
+                    ) from exc
                 rows.append(m)
                 if agent.updates % cfg.log_every == 0:
                     if logger is not None:
@@ -148,12 +209,12 @@ def train(
                 if callback is not None:
                     callback(m)
                 if out is not None and agent.env_steps - last_ckpt >= cfg.checkpoint_every:
-                    agent.save_run(out)
+                    save()
                     last_ckpt = agent.env_steps
             # Only reached at an iteration boundary (target reached or Ctrl-C requested): an
             # exception skips this, and the last checkpoint on disk is kept.
             if out is not None and agent.env_steps != last_ckpt:
-                agent.save_run(out)
+                save()
     finally:
         bar.close()
         if logger is not None:
@@ -163,4 +224,12 @@ def train(
     return rows
 
 
-__all__ = ["BUFFER_FILE", "CHECKPOINT_FILE", "CONFIG_FILE", "Agent", "StopRequest", "train"]
+__all__ = [
+    "BUFFER_FILE",
+    "CHECKPOINT_FILE",
+    "CONFIG_FILE",
+    "Agent",
+    "CheckpointWriteError",
+    "StopRequest",
+    "train",
+]

@@ -163,7 +163,17 @@ class MetricsLogger:
                 f"(expected {','.join(self.columns)})"
             )
         col = self.columns.index("env_steps")
-        kept = [rows[0]] + [r for r in rows[1:] if int(float(r[col])) <= steps]
+
+        def logged_by_then(r: list[str]) -> bool:
+            # a row cut short by a kill mid-write is dropped with the rows after the checkpoint
+            if len(r) != len(self.columns):
+                return False
+            try:
+                return int(float(r[col])) <= steps
+            except ValueError:
+                return False
+
+        kept = [rows[0]] + [r for r in rows[1:] if logged_by_then(r)]
         buf = io.StringIO()
         csv.writer(buf).writerows(kept)
         atomic_write_text(self.path, buf.getvalue())

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from hdtsil.finite import check_finite
 from hdtsil.nets.policy import EvalOutput
 
 
@@ -342,9 +343,12 @@ def ppo_update(
     batch: RolloutBatch,
     config: PPOConfig,
     rng: np.random.Generator,
+    loss_name: str = "PPO loss",
 ) -> UpdateStats:
     """``config.epochs`` passes over ``batch``, each in ``config.minibatches`` minibatches of
-    whole environment sequences (drawn with ``rng``), one clipped-gradient step each."""
+    whole environment sequences (drawn with ``rng``), one clipped-gradient step each. A
+    non-finite loss or gradient norm raises :class:`~hdtsil.finite.NonFiniteLossError` naming
+    ``loss_name`` before any parameter changes in that step."""
     batch.check()
     n = batch.emb.shape[1]
     params = [p for group in optimizer.param_groups for p in group["params"]]
@@ -362,9 +366,11 @@ def ppo_update(
             terms = ppo_loss(
                 ev.log_prob, mb.log_probs, adv, ev.value, mb.values, mb.returns, ev.entropy, config
             )
+            check_finite(terms.total, f"{loss_name} (policy + value - entropy)")
             optimizer.zero_grad(set_to_none=True)
             terms.total.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+            check_finite(grad_norm, f"{loss_name}'s gradient norm")
             optimizer.step()
             sums += [
                 float(terms.policy.detach()),

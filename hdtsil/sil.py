@@ -35,6 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from hdtsil.finite import check_finite
 from hdtsil.nets.policy import TrajectoryPolicy
 from hdtsil.safestate import restore_generator
 
@@ -358,9 +359,11 @@ def sil_update(
             *(x.to(policy.device) if isinstance(x, torch.Tensor) else x for x in batch)
         )
         terms = sil_loss(policy, batch, config)
+        check_finite(terms.total, "SIL loss")
         optimizer.zero_grad(set_to_none=True)
         terms.total.backward()
-        nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+        norm = nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+        check_finite(norm, "SIL loss's gradient norm")
         optimizer.step()
         buffer.update_priorities(batch.indices, terms.clipped_advantage.cpu().numpy())
         sums += [

@@ -26,7 +26,10 @@ The run directory receives ``config.json``, ``metrics.csv`` (one row per iterati
 finishes the iteration, saves and exits with status 130), and ``tb/`` when tensorboard is
 installed. An unknown task, a bad value, a directory that cannot be written, a checkpoint that
 cannot be resumed (damaged, of an unknown task) or an agent that cannot be built is reported in
-one line (naming the file where there is one) and the exit status is 2.
+one line (naming the file where there is one) and the exit status is 2. A run that stops on a
+non-finite loss or on a checkpoint it cannot write (disk full) says which loss or file, and
+which checkpoint is on disk, in one line, with exit status 1; ``--resume`` continues from that
+checkpoint.
 """
 
 from __future__ import annotations
@@ -249,7 +252,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hdtsil import runtime
     from hdtsil.agents import agent_class
     from hdtsil.checkpoint import CheckpointError
-    from hdtsil.driver import CHECKPOINT_FILE
+    from hdtsil.driver import CHECKPOINT_FILE, CheckpointWriteError
+    from hdtsil.finite import NonFiniteLossError
 
     cls = agent_class(cfg.agent.algo)
     fresh = args.resume and not (out / CHECKPOINT_FILE).is_file()
@@ -286,6 +290,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"interrupted at {agent.env_steps} steps; last checkpoint in {out}", file=sys.stderr)
         return 130
+    except (NonFiniteLossError, CheckpointWriteError) as exc:
+        print(f"python -m hdtsil.train: error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

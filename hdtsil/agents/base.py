@@ -77,8 +77,20 @@ class AgentBase:
         """
         run_dir = Path(run_dir)
         ckpt = self.checkpoint()
-        save_checkpoint(run_dir / driver.CHECKPOINT_FILE, ckpt)
-        atomic_write_bytes(run_dir / driver.BUFFER_FILE, ckpt.state["buffer"]["data"])
+        for path, write in (
+            (run_dir / driver.CHECKPOINT_FILE, lambda p: save_checkpoint(p, ckpt)),
+            (
+                run_dir / driver.BUFFER_FILE,
+                lambda p: atomic_write_bytes(p, ckpt.state["buffer"]["data"]),
+            ),
+        ):
+            try:
+                write(path)
+            except OSError as exc:
+                raise driver.CheckpointWriteError(
+                    f"{path}: cannot write at {self.env_steps} steps ({exc.strerror or exc})",
+                    checkpoint_written=path.name != driver.CHECKPOINT_FILE,
+                ) from exc
 
     def sync_run(self, run_dir: str | os.PathLike[str]) -> None:
         """Make a run directory's buffer file agree with this agent (restored from its

@@ -59,6 +59,7 @@ from hdtsil.agents.loop import EpisodeWindow
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.checkpoint import Checkpoint
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
+from hdtsil.finite import check_finite
 from hdtsil.log import Metrics
 from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
 from hdtsil.ppo import RolloutBatch, gae, make_optimizer, ppo_update
@@ -97,6 +98,7 @@ class ZeroShotResult(NamedTuple):
 
 
 class _Level(NamedTuple):
+    name: str
     net: nn.Module
     opt: torch.optim.Optimizer
 
@@ -169,8 +171,8 @@ class HierarchicalDTSIL(AgentBase):
             self.height, self.width, h.horizon, n_actions, h.low_units, obs_shape,
             seed=seeds.policy_init + 1,
         ).to(self.device)  # fmt: skip
-        self.high = _Level(high, make_optimizer(high, a.ppo))
-        self.low = _Level(low, make_optimizer(low, a.ppo))
+        self.high = _Level("high-level", high, make_optimizer(high, a.ppo))
+        self.low = _Level("low-level", low, make_optimizer(low, a.ppo))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
         self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
         self.ppo_rng = np.random.default_rng(seeds.ppo)
@@ -305,7 +307,7 @@ class HierarchicalDTSIL(AgentBase):
     def _ppo(self, level: _Level, batch: RolloutBatch, num_envs: int) -> tuple[float, ...]:
         ppo = self.config.agent.ppo
         cfg = replace(ppo, num_envs=num_envs, minibatches=min(ppo.minibatches, num_envs))
-        s = ppo_update(level.net, level.opt, batch, cfg, self.ppo_rng)
+        s = ppo_update(level.net, level.opt, batch, cfg, self.ppo_rng, f"{level.name} PPO loss")
         return (s.policy_loss, s.value_loss, s.entropy, s.approx_kl, s.clip_fraction)
 
     def _ppo_low(self, r: LowRollout | None) -> tuple[float, ...]:
@@ -467,9 +469,11 @@ class HierarchicalDTSIL(AgentBase):
             for g in level.opt.param_groups:
                 g["lr"] = sl.lr
         try:
+            check_finite(loss, f"{level.name} SL loss")
             level.opt.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(level.net.parameters(), sl.max_grad_norm)
+            norm = nn.utils.clip_grad_norm_(level.net.parameters(), sl.max_grad_norm)
+            check_finite(norm, f"{level.name} SL loss's gradient norm")
             level.opt.step()
         finally:
             for g, lr in zip(level.opt.param_groups, saved, strict=True):

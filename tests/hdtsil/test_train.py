@@ -407,3 +407,116 @@ def test_resume_before_the_first_checkpoint_starts_again_from_step_0(tmp_path):
     assert steps == [64.0, 128.0]  # the stale rows are gone, the run starts from 0
     assert load_json((run / "config.json").read_text()).seed == 5
     assert (run / "checkpoint.pt").is_file()
+
+
+def _files(run: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(run.iterdir()) if p.is_file()}
+
+
+def test_a_non_finite_loss_stops_the_run_naming_it_and_resume_works(tmp_path, capsys, monkeypatch):
+    """A NaN loss in iteration 6 stops the run before any parameter takes it: exit 1, a
+    message naming the loss, the iteration and the checkpoint kept; the files are those of
+    the last checkpoint (at 256 steps), and --resume from them finishes the run."""
+    import hdtsil.driver as driver_mod
+    import hdtsil.ppo as ppo_mod
+
+    run = tmp_path / "run"
+    args = ["--out", str(run), "--steps", "512", "--no-progress", *SMALL]
+    args += ["--set", "checkpoint_every=256"]
+    real_loss, real_train = ppo_mod.ppo_loss, driver_mod.train
+    before: dict[str, bytes] = {}
+
+    def poisoned(*a, **kw):
+        terms = real_loss(*a, **kw)
+        return terms._replace(total=terms.total * float("nan")) if before else terms
+
+    def snapshot(m):  # after iteration 5: the files as the checkpoint at 256 steps left them
+        if m.env_steps == 320:
+            before.update(_files(run))
+
+    def train(agent, *a, **kw):
+        return real_train(agent, *a, **{**kw, "callback": snapshot})
+
+    monkeypatch.setattr(ppo_mod, "ppo_loss", poisoned)
+    monkeypatch.setattr(driver_mod, "train", train)
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "PPO loss (policy + value - entropy) is nan in iteration 6 (after 320 environment" in err
+    assert f"the last checkpoint in {run} (256 steps) is kept" in err
+    after = _files(run)
+    for name in ("checkpoint.pt", "buffer", "config.json"):
+        assert after[name] == before[name], name
+    assert load_checkpoint(run / "checkpoint.pt").counters["env_steps"] == 256
+    monkeypatch.setattr(ppo_mod, "ppo_loss", real_loss)
+    monkeypatch.setattr(driver_mod, "train", real_train)
+    assert main(["--out", str(run), "--resume", "--no-progress"]) == 0
+    rows = _strip_timing(run / "metrics.csv")
+    assert [int(r["env_steps"]) for r in rows] == list(range(64, 513, 64))
+
+
+def test_a_checkpoint_that_cannot_be_written_keeps_the_previous_one(tmp_path, capsys, monkeypatch):
+    """Disk full at the second checkpoint: the first stays intact and the run says so."""
+    import hdtsil.agents.base as base_mod
+
+    run = tmp_path / "run"
+    real, writes = base_mod.save_checkpoint, [0]
+
+    def full_disk(path, ckpt):
+        writes[0] += 1
+        if writes[0] == 2:
+            raise OSError(28, "No space left on device")
+        real(path, ckpt)
+
+    monkeypatch.setattr(base_mod, "save_checkpoint", full_disk)
+    args = ["--out", str(run), "--steps", "512", "--no-progress", *SMALL]
+    assert main([*args, "--set", "checkpoint_every=256"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert f"{run / 'checkpoint.pt'}: cannot write at 512 steps (No space left on device)" in err
+    assert f"the last checkpoint in {run} (256 steps) is kept" in err
+    assert load_checkpoint(run / "checkpoint.pt").counters["env_steps"] == 256
+    assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]
+    monkeypatch.setattr(base_mod, "save_checkpoint", real)
+    assert main(["--out", str(run), "--resume", "--no-progress"]) == 0
+    assert load_checkpoint(run / "checkpoint.pt").counters["env_steps"] == 512
+
+
+def test_a_failed_buffer_write_leaves_the_new_checkpoint_and_resume_resyncs(
+    tmp_path, capsys, monkeypatch
+):
+    import hdtsil.agents.base as base_mod
+
+    run = tmp_path / "run"
+    real = base_mod.atomic_write_bytes
+
+    def unwritable(path, data):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(base_mod, "atomic_write_bytes", unwritable)
+    assert main(["--out", str(run), "--steps", "128", "--no-progress", *SMALL]) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "buffer: cannot write at 128 steps (Permission denied)" in err
+    assert "the new checkpoint (128 steps) was written, the buffer file was not" in err
+    assert not (run / "buffer").exists()
+    monkeypatch.setattr(base_mod, "atomic_write_bytes", real)
+    agent = FlatDTSIL.resume(run)  # rewrites the buffer file from the checkpoint
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert (run / "buffer").read_bytes() == ckpt.state["buffer"]["data"]
+    assert agent.env_steps == 128
+
+
+def test_resume_drops_a_cut_metrics_row_and_stale_temp_files(tmp_path):
+    """What a kill -9 mid-write leaves: a temporary checkpoint file and a metrics row cut
+    short. The resumed run removes the one and drops the other with the rows logged after the
+    checkpoint, and ends with the rows of an uninterrupted run."""
+    full, run = tmp_path / "full", tmp_path / "run"
+    common = ["--steps", "256", "--no-progress", *SMALL, "--set", "checkpoint_every=128"]
+    assert main([*common, "--out", str(full)]) == 0
+    cfg = load_json((full / "config.json").read_text())
+    FlatDTSIL("apple_gold", cfg).train(128, run_dir=run)  # the same 256-step schedule, half
+    with (run / "metrics.csv").open("a") as f:
+        f.write("192,3,4,0.5")  # a row cut short (no newline)
+    (run / ".checkpoint.pt.abc123.tmp").write_bytes(b"half a checkpoint")
+    (run / ".buffer.def456.tmp").write_bytes(b"half a buffer")
+    assert main(["--out", str(run), "--resume", "--no-progress"]) == 0
+    assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]
+    assert _strip_timing(run / "metrics.csv") == _strip_timing(full / "metrics.csv")
