@@ -76,8 +76,12 @@ class StructureFormatError(ValueError):
 
 
 def loads(text: str, source: str = "<string>") -> Structure:
-    """Parse the text format; ``source`` names the text in error messages (e.g. a path)."""
+    """Parse the text format; ``source`` names the text in error messages (e.g. a path).
+
+    Every problem of the text is reported with a line number (a missing header or grid at
+    line 1 or at the last line, where it was looked for)."""
     header: dict[str, tuple[int, str]] = {}
+    last_number = max(len(text.splitlines()), 1)
     grid_rows: list[tuple[int, str]] = []
     grid_done = False
     for number, raw in enumerate(text.splitlines(), start=1):
@@ -110,10 +114,12 @@ def loads(text: str, source: str = "<string>") -> Structure:
                 source, number, f"header key {key!r} repeated (first on line {header[key][0]})"
             )
         header[key] = (number, value)
-    name = _header_name(source, header)
+    name = _header_name(source, header, grid_rows[0][0] if grid_rows else last_number)
     time_limit = _header_time_limit(source, header)
     if not grid_rows:
-        raise StructureFormatError(source, None, "no grid rows (a grid starts with '#')")
+        raise StructureFormatError(
+            source, last_number, "no grid rows up to the end of the file (a grid starts with '#')"
+        )
     for number, row in grid_rows:
         for col, ch in enumerate(row):
             if ch not in _GRID_CHARS:
@@ -129,7 +135,19 @@ def loads(text: str, source: str = "<string>") -> Structure:
 def load(path: str | os.PathLike[str]) -> Structure:
     """Load a structure file in the text format."""
     path = Path(path)
-    return loads(path.read_text(encoding="utf-8"), str(path))
+    return loads(_read_text(path), str(path))
+
+
+def _read_text(path: Path) -> str:
+    """The file as UTF-8 text; bytes that are not UTF-8 are a format error naming the line."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise StructureFormatError(
+            str(path), line, f"not UTF-8 text (byte {data[exc.start]:#04x})"
+        ) from None
 
 
 def load_csv(
@@ -144,7 +162,8 @@ def load_csv(
     numbers: list[int] = []
     rows: list[str] = []
     starts = golds = 0
-    for number, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+    text = _read_text(path)
+    for number, raw in enumerate(text.splitlines(), start=1):
         if not raw.strip():
             continue
         chars = []
@@ -166,7 +185,9 @@ def load_csv(
         numbers.append(number)
         rows.append("".join(chars))
     if not rows:
-        raise StructureFormatError(source, None, "no grid rows")
+        raise StructureFormatError(
+            source, max(len(text.splitlines()), 1), "no grid rows up to the end of the file"
+        )
     return _build(source, numbers, rows, name, time_limit)
 
 
@@ -197,9 +218,11 @@ def save(structure: Structure, path: str | os.PathLike[str]) -> None:
     atomic_write_bytes(path, dumps(structure).encode("utf-8"))
 
 
-def _header_name(source: str, header: dict[str, tuple[int, str]]) -> str:
+def _header_name(source: str, header: dict[str, tuple[int, str]], grid_line: int) -> str:
     if "name" not in header:
-        raise StructureFormatError(source, None, "missing header 'name: <structure name>'")
+        raise StructureFormatError(
+            source, grid_line, "missing header 'name: <structure name>' before the grid"
+        )
     number, value = header["name"]
     if not _NAME_RE.match(value):
         raise StructureFormatError(

@@ -163,10 +163,8 @@ class _FileMixin:
             for name, g in table.grows.items():
                 if g is not None and f"{i}.{name}" in capacity:
                     g.reserve(capacity[f"{i}.{name}"])
-        try:
-            new._index.reserve(capacity.get("index", 0))
-        except ValueError as exc:
-            raise BufferFormatError(f"state dict: {exc}") from exc
+        if "index" in capacity:  # the hash table at the running buffer's size
+            new._index = _KeyIndex.from_keys(new._entries["key"], capacity["index"])
         checks = state.get("checks")
         if checks is not None:  # when the store is next considered for compaction
             if not (isinstance(checks, list) and len(checks) == 2

@@ -90,10 +90,16 @@ class _KeyIndex:
         self.overflow: dict[bytes, int] = {}
 
     @classmethod
-    def from_keys(cls, keys: np.ndarray) -> _KeyIndex:
-        """An index of distinct key rows, row i mapped to entry id i (rebuilt on load)."""
+    def from_keys(cls, keys: np.ndarray, capacity: int = 0) -> _KeyIndex:
+        """An index of distinct key rows, row i mapped to entry id i (rebuilt on load), in a
+        table of ``capacity`` slots when that is a power of two holding them at load <= 1/2
+        (a checkpoint's, so the restored index has the running one's size), else the size
+        inserting them all at once gives."""
         index = cls()
         n = len(keys)
+        if capacity >= max(2 * n, 1) and not capacity & (capacity - 1):
+            index.t_hash = np.zeros(capacity, dtype=np.uint64)
+            index.t_id = np.full(capacity, -1, dtype=np.int64)
         index.insert(keys, _row_hash(keys), np.arange(n, dtype=np.int64), np.zeros(n, bool))
         return index
 
@@ -101,18 +107,6 @@ class _KeyIndex:
     def nbytes(self) -> int:
         # the overflow dict by its length (not sys.getsizeof, which depends on its history)
         return self.t_hash.nbytes + self.t_id.nbytes + 100 * len(self.overflow)
-
-    def reserve(self, capacity: int) -> None:
-        """Re-place the table into ``capacity`` slots (a power of two) if that is larger."""
-        if capacity > len(self.t_id):
-            if capacity & (capacity - 1) or capacity < 2 * self.used:
-                raise ValueError(f"index capacity {capacity}: not a power of two above 2x load")
-            live = self.t_id >= 0
-            old_h, old_id = self.t_hash[live], self.t_id[live]
-            self.t_hash = np.zeros(capacity, dtype=np.uint64)
-            self.t_id = np.full(capacity, -1, dtype=np.int64)
-            self.used = 0
-            self._place(old_h, old_id)
 
     def _probe(self, h: np.ndarray) -> np.ndarray:
         """Table id stored under each hash, -1 where the hash is absent."""

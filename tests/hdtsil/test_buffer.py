@@ -819,6 +819,35 @@ def test_copy_and_checkpoint_state_round_trip():
     continue_equal(twin, restored())
 
 
+def test_restored_buffer_allocates_what_the_running_one_did():
+    """Grown step by step past 1,100 cells (hash table, store columns doubling), a buffer
+    restored from its state holds the same capacities, so nbytes (the buffer_bytes metric)
+    agrees and keeps agreeing as both grow."""
+    from hdtsil.safestate import from_bytes, to_bytes
+
+    buf = TrajectoryBuffer(SPEC3, BufferConfig(), seed=3)
+    rng = np.random.default_rng(5)
+
+    def walk(n: int) -> Episode:
+        xy = rng.integers(0, 5, size=(n, 2)) + 0.5  # one of SPEC3's 5 x 5 location cells
+        emb = np.concatenate([xy, rng.integers(0, 100, size=(n, 1))], axis=1).astype(np.float32)
+        return Episode(emb, np.zeros(n - 1, int), np.zeros(n - 1))
+
+    for _ in range(60):
+        buf.add_episode(walk(40))
+    assert len(buf) > 1100
+    other = TrajectoryBuffer(SPEC3, BufferConfig())
+    other.load_state_dict(from_bytes(to_bytes(buf.state_dict()), "buffer"))
+    assert len(other._index.t_id) == len(buf._index.t_id)
+    assert other.nbytes == buf.nbytes
+    for _ in range(20):
+        e = walk(40)
+        buf.add_episode(e)
+        other.add_episode(e)
+        assert other.nbytes == buf.nbytes
+    same_entries(buf, other)
+
+
 def test_empty_buffer_round_trip(tmp_path):
     buf = TrajectoryBuffer(SPEC2, BufferConfig(random_initial=True))
     buf.save(tmp_path / "b")

@@ -171,7 +171,7 @@ def test_error_second_canonical_start() -> None:
 
 
 def test_error_missing_name() -> None:
-    expect_error(SMALL.replace("name: small\n", ""), None, "missing header 'name")
+    expect_error(SMALL.replace("name: small\n", ""), 4, "missing header 'name")  # grid's line
 
 
 def test_error_invalid_name() -> None:
@@ -200,7 +200,9 @@ def test_error_text_after_grid() -> None:
 
 
 def test_error_no_grid() -> None:
-    expect_error("name: empty\n", None, "no grid rows")
+    expect_error("name: empty\n", 1, "no grid rows")
+    expect_error("", 1, "missing header")
+    expect_error("name: x\n; a comment\n\n", 3, "no grid rows")
 
 
 def test_error_grid_too_small() -> None:
