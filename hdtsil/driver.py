@@ -45,6 +45,7 @@ from hdtsil.config import RunConfig, save_json
 from hdtsil.fileio import atomic_write_text
 from hdtsil.finite import NonFiniteLossError
 from hdtsil.log import Metrics, MetricsLogger, Progress
+from hdtsil.safestate import StateError
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -154,6 +155,12 @@ def train(
     out = Path(run_dir) if run_dir is not None else None
     logger = None
     if out is not None:
+        if agent.env_steps == 0 and callable(getattr(agent, "checkpoint", None)):
+            # fail now, not at the first checkpoint: every component must give plain state
+            try:
+                agent.checkpoint()
+            except StateError as exc:
+                raise StateError(f"{out}: this run cannot be checkpointed: {exc}") from exc
         out.mkdir(parents=True, exist_ok=True)
         remove_stale_temp_files(out)
         atomic_write_text(out / CONFIG_FILE, save_json(cfg))

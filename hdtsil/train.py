@@ -254,6 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hdtsil.checkpoint import CheckpointError
     from hdtsil.driver import CHECKPOINT_FILE, CheckpointWriteError
     from hdtsil.finite import NonFiniteLossError
+    from hdtsil.safestate import StateError
 
     cls = agent_class(cfg.agent.algo)
     fresh = args.resume and not (out / CHECKPOINT_FILE).is_file()
@@ -293,6 +294,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (NonFiniteLossError, CheckpointWriteError) as exc:
         print(f"python -m hdtsil.train: error: {exc}", file=sys.stderr)
         return 1
+    except StateError as exc:  # a component that cannot be checkpointed (found at the start)
+        _fail(parser, str(exc))
     return 0
 
 

@@ -18,6 +18,7 @@ import tasks
 from hdtsil import FlatDTSIL
 from hdtsil.config import apply_overrides, default_config
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.safestate import StateError
 
 
 class CorridorVectorEnv(VectorEnv):
@@ -88,3 +89,16 @@ def test_a_new_task_trains_every_method_without_a_change_in_hdtsil(algo):
     assert rows[-1].best_reward == 1.0 and math.isfinite(rows[-1].avg_reward)
     res = agent.evaluate(num_episodes=4)
     assert res.returns.shape == (4,) and (res.structure == -1).all()
+
+
+def test_a_run_directory_needs_an_env_that_gives_its_state(tmp_path):
+    """Checkpoints hold plain data: an env without state_dict() is refused when training into
+    a run directory starts, naming the env, before any step is taken."""
+    cfg = apply_overrides(
+        default_config(CORRIDOR.name, "dtsil", family=CORRIDOR.family),
+        ["ppo.num_envs=4", "ppo.num_steps=16", "tensorboard=false", "progress=false"],
+    )
+    agent = FlatDTSIL(CORRIDOR, cfg)
+    with pytest.raises(StateError, match="cannot be checkpointed: CorridorVectorEnv has no "):
+        agent.train(512, run_dir=tmp_path / "run")
+    assert agent.env_steps == 0
