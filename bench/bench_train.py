@@ -9,10 +9,15 @@ each phase is measured around the collector and the learner's parts (PPO, SL, SI
 - ``ppo``: the plain PPO baseline in the same loop (no demonstrations, no SL);
 - ``ppo_sil``, ``dtra``: with ``--all``.
 
+``--threads 1,2`` measures every configuration with each torch thread count, interleaved:
+``--rounds`` rounds, each running every (configuration, threads) pair once with a fresh agent,
+so that load drifting over the invocation falls on all pairs alike; each result row gives the
+steps/s of every round and their median.
+
 Results (JSON, with the command line, torch threads and machine load) go to
 ``bench/results/train.json`` unless ``--out`` says otherwise::
 
-    python bench/bench_train.py --threads 1
+    python bench/bench_train.py --threads 1,2 --rounds 3
 """
 
 from __future__ import annotations
@@ -107,7 +112,8 @@ def bench(name: str, iters: int, warmup: int, seed: int, threads: int) -> dict[s
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
+    p.add_argument("--threads", default="1", help="torch thread counts, comma-separated")
+    p.add_argument("--rounds", type=int, default=1, help="interleaved rounds")
     p.add_argument("--iters", type=int, default=6, help="timed iterations per config")
     p.add_argument("--warmup", type=int, default=2, help="untimed iterations first")
     p.add_argument("--seed", type=int, default=0)
@@ -116,13 +122,25 @@ def main() -> int:
     p.add_argument("--out", default="bench/results/train.json")
     args = p.parse_args()
     names = list(CONFIGS) if args.all else args.configs.split(",")
+    threads = [int(t) for t in args.threads.split(",")]
     load_before = os.getloadavg()
+    runs: dict[tuple[str, int], list[dict[str, object]]] = {}
+    for rnd in range(args.rounds):
+        for name in names:
+            for n in threads:
+                r = bench(name, args.iters, args.warmup, args.seed, n)
+                r["torch_threads"] = torch.get_num_threads()
+                r["round"] = rnd
+                print(json.dumps(r), flush=True)
+                runs.setdefault((name, n), []).append(r)
     results = []
-    for name in names:
-        r = bench(name, args.iters, args.warmup, args.seed, args.threads)
-        r["torch_threads"] = torch.get_num_threads()
-        print(json.dumps(r), flush=True)
-        results.append(r)
+    for rs in runs.values():
+        sps = [float(r["steps_per_s"]) for r in rs]  # type: ignore[arg-type]
+        row = dict(rs[-1])
+        row.pop("round")
+        row["rounds_steps_per_s"] = sps
+        row["steps_per_s"] = round(float(sorted(sps)[len(sps) // 2]), 1)  # the median round
+        results.append(row)
     write_record(
         args.out,
         "training throughput on Apple-Gold (env steps/s, learning included)",
