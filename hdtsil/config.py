@@ -404,9 +404,36 @@ def _deep_sea(algo: str) -> AgentConfig:
     )
 
 
+def _point_maze(algo: str) -> AgentConfig:
+    """MuJoCo key/door mazes (Appendix C.7, Table 1): lr 1e-4, m = Δt = 10, J = 0, top-10,
+    PPO+EXP λ = 1.
+
+    The paper's values: lr 1e-4 (``ppo.lr``), m = Δt = 10, no supervised updates (J = 0:
+    ``sl.updates_below = sl.updates_above = 0``), K = 10 (``buffer.top_k``) and the count
+    bonus λ = 1. The policy's action head is a diagonal Gaussian (the action space is a
+    ``Box``). This project's choices: the policy sees the 62-value observation through the MLP
+    encoder (position, velocity, keys held, the range sensor); truncation at the 1,000-step
+    limit is bootstrapped (``ppo.bootstrap_truncated``, the task is not time-limit terminal);
+    32 envs x 128 steps and the other PPO numbers as Apple-Gold's; the release's exploitation
+    schedule. Untuned.
+    """
+    uses_demo = algo in ("dtsil", "dtra")
+    base = _apple_gold(algo)
+    return replace(
+        base,
+        ppo=replace(base.ppo, lr=1e-4, bootstrap_truncated=True),
+        net=replace(base.net, encoder="mlp", use_demo=uses_demo),
+        sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
+        imitation=replace(base.imitation, part_len=10, lookahead=10),
+        buffer=replace(base.buffer, top_k=10),
+        exploration=replace(base.exploration, coef=1.0),
+    )
+
+
 TASK_FAMILY_DEFAULTS: dict[str, Callable[[str], AgentConfig]] = {
     "apple_gold": _apple_gold,
     "deep_sea": _deep_sea,
+    "point_maze": _point_maze,
 }
 """Agent defaults per task family, as functions of the algorithm."""
 

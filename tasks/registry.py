@@ -18,7 +18,9 @@ command line resolves names.
 Built in: ``apple_gold`` (the original structure, random start in the 3x3 block),
 ``apple_gold_fixed`` (original structure, fixed start S), and the procedural suites ``train12``
 and ``test6`` (structures from ``maze_generator.splits``, imported only when they are used),
-and Deep Sea ``deepsea10`` and ``deepsea30`` (``tasks.deep_sea``, family ``deep_sea``).
+and Deep Sea ``deepsea10`` and ``deepsea30`` (``tasks.deep_sea``, family ``deep_sea``), and the
+MuJoCo key/door mazes ``pointmaze1`` and ``pointmaze2`` (``tasks.point_maze``, family
+``point_maze``, the ``mujoco`` extra, imported when their envs are built).
 The suites' envs append a structure id to the embedding (``embed_maze_id``), so their
 embedding spec has 4 dimensions and a cell never spans two mazes. The ids are global across
 the suites (train12: 0-11, test6: 12-17), so a test maze is never taken for a training one, and
@@ -410,3 +412,51 @@ def _register_deep_sea(size: int) -> None:
 
 _register_deep_sea(10)
 _register_deep_sea(30)
+
+
+# -- MuJoCo key/door mazes -----------------------------------------------------------------------
+POINT_MAZE_SPEC = EmbeddingSpec(
+    dim=3,
+    location_dims=(0, 1),
+    low=(0.0, 0.0),
+    high=(22.0, 22.0),
+    delta=1.0 / 22.0,
+    net_scale=(1.0 / 22.0, 1.0 / 22.0, 1.0 / 12.0),
+)
+"""``(x, y, cumulative reward)`` of the point mazes: cells of 1 x 1 units of the 22 x 22 space,
+the reward exact; the network sees x / 22, y / 22 and the reward / 12."""
+
+_POINT_MAZE_OPTIMUM = {"pointmaze1": 9, "pointmaze2": 12}
+
+
+def _register_point_maze(name: str) -> None:
+    """Register a MuJoCo key/door maze (``tasks.point_maze``, the ``mujoco`` extra; imported
+    only when the task's envs are built)."""
+
+    def make_env(**kw: Any) -> gymnasium.Env:
+        from tasks.point_maze import PointMazeEnv
+
+        return PointMazeEnv(maze=name, **kw)
+
+    def make_vector_env(num_envs: int, **kw: Any) -> VectorEnv:
+        from tasks.point_maze import PointMazeVectorEnv
+
+        return PointMazeVectorEnv(num_envs, maze=name, **kw)
+
+    register(
+        TaskSpec(
+            name=name,
+            description=f"MuJoCo point mass, coloured keys and doors, a treasure (optimum "
+            f"{_POINT_MAZE_OPTIMUM[name]}; 1,000-step limit, bootstrapped)",
+            family="point_maze",
+            embedding_spec=POINT_MAZE_SPEC,
+            env_factory=make_env,
+            vector_env_factory=make_vector_env,
+            time_limit_terminal=False,
+            default_algo="dtsil",
+        )
+    )
+
+
+_register_point_maze("pointmaze1")
+_register_point_maze("pointmaze2")
