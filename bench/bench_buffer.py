@@ -202,6 +202,7 @@ def main() -> None:
         args.episodes_45, args.episodes_4500 = 500, 4
         args.copy_episodes_45, args.copy_episodes_4500, args.reference_episodes = 100, 1, 10
         args.growth_steps, args.copy_growth_steps = 9000, 4500
+    load_before = os.getloadavg()
     torch.set_num_threads(1)
     rows: list[Row] = []
 
@@ -249,7 +250,8 @@ def main() -> None:
     out = Path(args.out)
     result = {
         "command": command_line(),
-        "machine": machine_info(),
+        "machine": machine_info(load_average_before=[round(x, 2) for x in load_before]),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "args": vars(args),
         "notes": (
             "steps = environment steps (T per episode); 'pointer' is TrajectoryBuffer, 'copy' a "

@@ -369,6 +369,7 @@ def main() -> None:
         args.trials = args.trials or 4
         bench_profile(args)
         return
+    load_before = os.getloadavg()
     args.trials = args.trials or 5
     args.out = args.out or RESULTS
     torch.set_num_threads(1)
@@ -445,7 +446,8 @@ def main() -> None:
 
     payload = {
         "command": command_line(),
-        "machine": machine_info(),
+        "machine": machine_info(load_average_before=[round(x, 2) for x in load_before]),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "sizes": {"D": D, "m": M, "num_envs": N, "num_steps": T, "episode": EPISODE},
         "results": results,
     }

@@ -646,6 +646,7 @@ class AppleGoldVectorEnv(VectorEnv):
         self._pre_sticky = np.zeros(n * b * tmax if self.sticky_prob > 0 else 0)
         self._next_row = np.zeros(n, dtype=np.int64)
         self._end_row = (np.arange(n) + 1) * b
+        self._gold_cell = np.zeros((n, 2), dtype=np.int64)
         self._started = False
 
     # -- pickling --------------------------------------------------------------------------------
@@ -703,6 +704,7 @@ class AppleGoldVectorEnv(VectorEnv):
         load_vector_env_state(
             self, state, "AppleGoldVectorEnv", 1, self._layout(), self._STATE_ARRAYS
         )
+        self._gold_cell = self.gold_cells
 
     # -- state accessors -------------------------------------------------------------------------
     def _local(self, keys: np.ndarray) -> np.ndarray:
@@ -747,10 +749,11 @@ class AppleGoldVectorEnv(VectorEnv):
         else:
             self._image[:] = self._paint(None)
             obs = self._image.reshape(self.observation_space.shape).copy()
+        self._gold_cell = self.gold_cells  # changes only when an episode starts
         return obs, {
             "embedding": self._pre_embedding[rows],
             "maze_id": self._maze.copy(),
-            "gold_cell": self.gold_cells,
+            "gold_cell": self._gold_cell.copy(),
         }
 
     def step(
@@ -814,6 +817,7 @@ class AppleGoldVectorEnv(VectorEnv):
             episode_return = self._return * done
             episode_length = t * done
             rows = self._start_episodes(ended)
+            self._gold_cell[ended] = self._local(self._gold.take(ended))
             embedding[ended] = self._pre_embedding.take(rows, axis=0)
             if self._vector_obs:
                 obs[ended] = self._pre_obs.take(rows, axis=0)
@@ -828,7 +832,7 @@ class AppleGoldVectorEnv(VectorEnv):
             "final_embedding": final_embedding,
             "final_obs": final_obs,
             "maze_id": self._maze.copy(),
-            "gold_cell": self.gold_cells,
+            "gold_cell": self._gold_cell.copy(),
             "episode_return": episode_return,
             "episode_length": episode_length,
         }
