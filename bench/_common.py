@@ -133,13 +133,20 @@ class VectorEnvRunner:
     benchmarks interleave the trials of several runners so that load falls on all alike)."""
 
     def __init__(self, key: tuple, env: Any, num_actions: int, seed: int) -> None:
+        """``num_actions``: a discrete action space's size, or 0 for a ``Box`` (uniform draws
+        within its bounds)."""
         self.key = key
         self.env = env
         self.num_envs = int(env.num_envs)
         self.env.reset(seed=seed)
-        self.actions = np.random.default_rng(seed).integers(
-            0, num_actions, size=(256, self.num_envs)
-        )
+        rng = np.random.default_rng(seed)
+        if num_actions:
+            self.actions = rng.integers(0, num_actions, size=(256, self.num_envs))
+        else:
+            space = env.single_action_space
+            self.actions = rng.uniform(
+                space.low, space.high, size=(256, self.num_envs, *space.shape)
+            ).astype(space.dtype)
         self.steps = 0
         self.trial(0.0)  # warm-up
 
