@@ -9,6 +9,8 @@ with J = 10 SL updates against those with J = 1 (``sl_updates``). Results go to
 ``bench/results/train_run.json``::
 
     python bench/bench_run_throughput.py --algos dtsil,ppo --steps 10e6 --seed 0
+    python bench/bench_run_throughput.py --algos dtsil --threads 2 --runs runs/threads2 \
+        --out bench/results/train_run_threads2.json
     python bench/bench_run_throughput.py --tasks train12 --algos hdtsil --steps 1e6 \
         --out bench/results/hierarchy/throughput.json
 
@@ -68,6 +70,7 @@ def main() -> int:
     p.add_argument("--tasks", default="apple_gold", help="task of the runs (train12: hdtsil)")
     p.add_argument("--steps", default="10e6")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads of each run")
     p.add_argument("--runs", default="runs/throughput", help="parent of the run directories")
     p.add_argument("--summarise", nargs="+", metavar="DIR", help="only read these run dirs")
     p.add_argument("--out", default="bench/results/train_run.json")
@@ -81,11 +84,13 @@ def main() -> int:
             run = Path(args.runs) / f"{args.tasks}_{algo}_s{args.seed}"
             cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", args.tasks, "--algo", algo,
                    "--steps", args.steps, "--seed", str(args.seed), "--out", str(run),
-                   "--no-progress", "--log_every", "2", "--torch_threads", "1"]  # fmt: skip
+                   "--no-progress", "--log_every", "2",
+                   "--torch_threads", str(args.threads)]  # fmt: skip
             t0 = time.perf_counter()
             subprocess.run(cmd, check=True, cwd=ROOT)
             r = summarise(ROOT / run, time.perf_counter() - t0)
             r["algo"] = algo
+            r["torch_threads"] = args.threads
             print(r, flush=True)
             results.append(r)
     write_record(
