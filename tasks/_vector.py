@@ -99,3 +99,58 @@ def load_vector_env_state(
         getattr(env, name)[...] = value  # in place: views of these arrays stay bound
     env._rngs = rngs
     env._started = bool(state["started"])
+
+
+class NativeVectorState:
+    """``state_dict`` / ``load_state_dict`` of a native vector env, from what it declares: its
+    kind (``_STATE_KIND``), layout version, the arrays that change as it steps
+    (``_STATE_ARRAYS``) and the constructor arguments that fix them (``_layout()``); hooks
+    ``_before_state`` / ``_after_state`` sync anything kept outside those arrays."""
+
+    _STATE_KIND: str
+    _STATE_VERSION: int = 1
+    _STATE_ARRAYS: tuple[str, ...]
+
+    def _layout(self) -> dict[str, Any]:  # pragma: no cover - provided by the env
+        raise NotImplementedError
+
+    def _before_state(self) -> None:
+        pass
+
+    def _after_state(self) -> None:
+        pass
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that changes as the env steps, as plain data."""
+        self._before_state()
+        return vector_env_state(
+            self, self._STATE_KIND, self._STATE_VERSION, self._layout(), self._STATE_ARRAYS
+        )
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` into an env built with the same arguments."""
+        load_vector_env_state(
+            self, state, self._STATE_KIND, self._STATE_VERSION, self._layout(),
+            self._STATE_ARRAYS,
+        )  # fmt: skip
+        self._after_state()
+
+
+def step_info(
+    embedding: np.ndarray,
+    final_embedding: np.ndarray,
+    final_obs: np.ndarray,
+    episode_return: np.ndarray,
+    episode_length: np.ndarray,
+    **extra: np.ndarray,
+) -> dict[str, Any]:
+    """The info dict every native vector env's ``step`` returns (docs/interfaces.md, "Vector
+    environments"), plus the env's own keys."""
+    return {
+        "embedding": embedding,
+        "final_embedding": final_embedding,
+        "final_obs": final_obs,
+        **extra,
+        "episode_return": episode_return,
+        "episode_length": episode_length,
+    }

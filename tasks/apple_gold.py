@@ -71,7 +71,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from maze_generator.structure import APPLE, FLOOR, ROCK, WALL, Structure, builtin
-from tasks._vector import load_vector_env_state, reseed_sub_envs, vector_env_state
+from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
 
 __all__ = [
     "ACTION_DELTAS",
@@ -554,7 +554,7 @@ _K, _GOLD, _EATEN, _T, _TLIM, _PREV, _MAZE, _STICKY = range(8)
 _NUM_FIELDS = 8
 
 
-class AppleGoldVectorEnv(VectorEnv):
+class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
     """N Apple-Gold worlds stepped as numpy arrays, same-step autoreset.
 
     The dynamics, spaces and arguments are those of :class:`AppleGoldEnv` (one sub-env each);
@@ -673,7 +673,8 @@ class AppleGoldVectorEnv(VectorEnv):
         self.__dict__.update(state)
         self._bind_state_rows()
 
-    # -- checkpoints -----------------------------------------------------------------------------
+    # -- checkpoints (NativeVectorState: state_dict, load_state_dict) ---------------------------
+    _STATE_KIND = "AppleGoldVectorEnv"
     _STATE_ARRAYS = (
         "_state", "_return", "_pre_state", "_pre_embedding", "_pre_obs", "_pre_sticky",
         "_next_row", "_image",
@@ -694,16 +695,7 @@ class AppleGoldVectorEnv(VectorEnv):
             "maze_id_offset": self.maze_id_offset,
         }  # fmt: skip
 
-    def state_dict(self) -> dict[str, Any]:
-        """Everything that changes as the env steps, as plain data (running episodes, the
-        pre-drawn episodes, each sub-env's generator, the image)."""
-        return vector_env_state(self, "AppleGoldVectorEnv", 1, self._layout(), self._STATE_ARRAYS)
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` into an env built with the same arguments."""
-        load_vector_env_state(
-            self, state, "AppleGoldVectorEnv", 1, self._layout(), self._STATE_ARRAYS
-        )
+    def _after_state(self) -> None:
         self._gold_cell = self.gold_cells
 
     # -- state accessors -------------------------------------------------------------------------
@@ -827,15 +819,10 @@ class AppleGoldVectorEnv(VectorEnv):
         else:
             episode_return = np.zeros(n)
             episode_length = np.zeros(n, dtype=np.int64)
-        info = {
-            "embedding": embedding,
-            "final_embedding": final_embedding,
-            "final_obs": final_obs,
-            "maze_id": self._maze.copy(),
-            "gold_cell": self._gold_cell.copy(),
-            "episode_return": episode_return,
-            "episode_length": episode_length,
-        }
+        info = step_info(
+            embedding, final_embedding, final_obs, episode_return, episode_length,
+            maze_id=self._maze.copy(), gold_cell=self._gold_cell.copy(),
+        )  # fmt: skip
         return obs, reward, gold, truncated, info
 
     def render(self) -> tuple[np.ndarray, ...] | None:

@@ -66,7 +66,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from tasks._vector import load_vector_env_state, reseed_sub_envs, vector_env_state
+from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
 
 __all__ = [
     "ENV_ID",
@@ -189,7 +189,7 @@ class DeepSeaEnv(gymnasium.Env[np.ndarray, np.int64]):
         return {"embedding": np.array([self._row, self._col], dtype=np.float32)}
 
 
-class DeepSeaVectorEnv(VectorEnv):
+class DeepSeaVectorEnv(NativeVectorState, VectorEnv):
     """N Deep Sea worlds stepped as numpy arrays, same-step autoreset.
 
     The dynamics, spaces and arguments are those of :class:`DeepSeaEnv` (one sub-env each);
@@ -315,16 +315,11 @@ class DeepSeaVectorEnv(VectorEnv):
             episode_return = np.zeros(n)
             episode_length = np.zeros(n, dtype=np.int64)
             obs, embedding = final_obs.copy(), final_embedding.copy()
-        info = {
-            "embedding": embedding,
-            "final_embedding": final_embedding,
-            "final_obs": final_obs,
-            "episode_return": episode_return,
-            "episode_length": episode_length,
-        }
+        info = step_info(embedding, final_embedding, final_obs, episode_return, episode_length)
         return obs, reward, terminated, truncated, info
 
-    # -- checkpoints -----------------------------------------------------------------------------
+    # -- checkpoints (NativeVectorState: state_dict, load_state_dict) ---------------------------
+    _STATE_KIND = "DeepSeaVectorEnv"
     _STATE_ARRAYS = ("_row", "_col", "_return", "_pre_u", "_next", "_fails")
 
     def _layout(self) -> dict[str, Any]:
@@ -332,16 +327,6 @@ class DeepSeaVectorEnv(VectorEnv):
             "num_envs": self.num_envs, "size": self.size, "stochastic": self.stochastic,
             "mapping_seed": self.mapping_seed, "episodes_ahead": self._ahead,
         }  # fmt: skip
-
-    def state_dict(self) -> dict[str, Any]:
-        """Everything that changes as the env steps, as plain data."""
-        return vector_env_state(self, "DeepSeaVectorEnv", 1, self._layout(), self._STATE_ARRAYS)
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` into an env built with the same arguments."""
-        load_vector_env_state(
-            self, state, "DeepSeaVectorEnv", 1, self._layout(), self._STATE_ARRAYS
-        )
 
     # -- internals -------------------------------------------------------------------------------
     def _obs(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:

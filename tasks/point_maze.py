@@ -52,7 +52,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from tasks._vector import load_vector_env_state, reseed_sub_envs, vector_env_state
+from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
 
 __all__ = [
     "ENV_ID",
@@ -396,7 +396,7 @@ class PointMazeEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         return {"embedding": np.array([x, y, self._cum], dtype=np.float32)}
 
 
-class PointMazeVectorEnv(VectorEnv):
+class PointMazeVectorEnv(NativeVectorState, VectorEnv):
     """N key/door mazes, same-step autoreset; the rules applied to all N with numpy.
 
     Sub-env i, seeded with ``seed + i``, gives the transitions of :class:`PointMazeEnv` seeded
@@ -493,32 +493,20 @@ class PointMazeVectorEnv(VectorEnv):
             obs, embedding = self._obs(), self._embedding()
         else:
             obs, embedding = final_obs.copy(), final_embedding.copy()
-        info = {
-            "embedding": embedding,
-            "final_embedding": final_embedding,
-            "final_obs": final_obs,
-            "episode_return": episode_return,
-            "episode_length": episode_length,
-        }
+        info = step_info(embedding, final_embedding, final_obs, episode_return, episode_length)
         return obs, reward, terminated, truncated, info
 
-    # -- checkpoints -----------------------------------------------------------------------------
+    # -- checkpoints (NativeVectorState: state_dict, load_state_dict) ---------------------------
+    _STATE_KIND = "PointMazeVectorEnv"
     _STATE_ARRAYS = ("_keys_left", "_doors_closed", "_held", "_t", "_cum", "_phys_state")
 
     def _layout(self) -> dict[str, Any]:
         return {"num_envs": self.num_envs, "maze": self.maze, "mujoco": mujoco.__version__}
 
-    def state_dict(self) -> dict[str, Any]:
-        """The running episodes (MuJoCo's integration state of every env included), each
-        sub-env's generator, as plain data."""
-        self._phys_state[:] = self._phys.get_states()
-        return vector_env_state(self, "PointMazeVectorEnv", 1, self._layout(), self._STATE_ARRAYS)
+    def _before_state(self) -> None:
+        self._phys_state[:] = self._phys.get_states()  # MuJoCo's integration state, every env
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` into an env built with the same arguments."""
-        load_vector_env_state(
-            self, state, "PointMazeVectorEnv", 1, self._layout(), self._STATE_ARRAYS
-        )
+    def _after_state(self) -> None:
         self._phys.set_states(self._phys_state)
 
     # -- internals -------------------------------------------------------------------------------
