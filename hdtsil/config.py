@@ -50,6 +50,7 @@ from hdtsil.schedules import (
     ConstantSchedule,
     ExploitSchedule,
     LinearSchedule,
+    StepSchedule,
     schedule_from_dict,
 )
 from hdtsil.sil import SILConfig
@@ -430,7 +431,30 @@ def _point_maze(algo: str) -> AgentConfig:
     )
 
 
+def _atari(algo: str, sticky: bool = False) -> AgentConfig:
+    """Atari hard-exploration games (Appendix C.2, C.3, Table 1): the CNN encoder,
+    f(r) = 2 clip(r, 0, 1), m = Δt = 20, top-10, lr 2.5e-4, PPO+EXP λ = 1; with sticky actions
+    exploration only for the first 7/8 of training, then exploitation (``StepSchedule``).
+
+    This project's choices: 32 envs x 128 steps and the other PPO numbers as Apple-Gold's,
+    bootstrapped truncation at the 4,500-step limit, SL as Apple-Gold's. Untuned; no runs yet.
+    """
+    uses_demo = algo in ("dtsil", "dtra")
+    base = _apple_gold(algo)
+    schedule = StepSchedule(0.875) if sticky else OFFICIAL_RELEASE_SCHEDULE
+    return replace(
+        base,
+        ppo=replace(base.ppo, lr=2.5e-4, bootstrap_truncated=True),
+        net=replace(base.net, encoder="cnn", use_demo=uses_demo),
+        imitation=replace(base.imitation, part_len=20, lookahead=20, reward_fn="atari"),
+        buffer=replace(base.buffer, top_k=10, schedule=schedule),
+        exploration=replace(base.exploration, coef=1.0),
+    )
+
+
 TASK_FAMILY_DEFAULTS: dict[str, Callable[[str], AgentConfig]] = {
+    "atari": _atari,
+    "atari_sticky": lambda algo: _atari(algo, sticky=True),
     "apple_gold": _apple_gold,
     "deep_sea": _deep_sea,
     "point_maze": _point_maze,

@@ -67,12 +67,33 @@ class ConstantSchedule:
         return float(self.value)
 
 
+@dataclass(frozen=True)
+class StepSchedule:
+    """p = 0 (exploration only) before progress ``at``, then 1 (exploitation only): the
+    paper's schedule with sticky actions (Appendix C.3: exploration for the first 7/8 of
+    training)."""
+
+    at: float = 0.875
+    """Progress at which exploitation takes over (in [0, 1])."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.at <= 1.0:
+            raise ValueError(f"StepSchedule.at must be in [0, 1], got {self.at}")
+
+    def __call__(self, progress: float) -> float:
+        return 1.0 if _check_progress(progress) >= self.at else 0.0
+
+
 PAPER_SCHEDULE = LinearSchedule(end=1.0)
 """p = i / I, Alg. 2 of the paper."""
 OFFICIAL_RELEASE_SCHEDULE = LinearSchedule(end=0.875)
 """p = i / (0.875 I), the official Apple-Gold release."""
 
-_SCHEDULES: dict[str, type] = {"linear": LinearSchedule, "constant": ConstantSchedule}
+_SCHEDULES: dict[str, type] = {
+    "linear": LinearSchedule,
+    "constant": ConstantSchedule,
+    "step": StepSchedule,
+}
 
 
 def schedule_to_dict(schedule: ExploitSchedule) -> dict[str, object]:

@@ -18,9 +18,11 @@ command line resolves names.
 Built in: ``apple_gold`` (the original structure, random start in the 3x3 block),
 ``apple_gold_fixed`` (original structure, fixed start S), and the procedural suites ``train12``
 and ``test6`` (structures from ``maze_generator.splits``, imported only when they are used),
-and Deep Sea ``deepsea10`` and ``deepsea30`` (``tasks.deep_sea``, family ``deep_sea``), and the
+and Deep Sea ``deepsea10`` and ``deepsea30`` (``tasks.deep_sea``, family ``deep_sea``), the
 MuJoCo key/door mazes ``pointmaze1`` and ``pointmaze2`` (``tasks.point_maze``, family
-``point_maze``, the ``mujoco`` extra, imported when their envs are built).
+``point_maze``, the ``mujoco`` extra, imported when their envs are built), and the Atari games
+``montezuma``, ``pitfall``, ``venture`` and their ``-sticky`` variants (``tasks.atari``, the
+``atari`` extra).
 The suites' envs append a structure id to the embedding (``embed_maze_id``), so their
 embedding spec has 4 dimensions and a cell never spans two mazes. The ids are global across
 the suites (train12: 0-11, test6: 12-17), so a test maze is never taken for a training one, and
@@ -460,3 +462,52 @@ def _register_point_maze(name: str) -> None:
 
 _register_point_maze("pointmaze1")
 _register_point_maze("pointmaze2")
+
+
+# -- Atari hard-exploration games ----------------------------------------------------------------
+ATARI_SPEC = EmbeddingSpec(
+    dim=4,
+    location_dims=(1, 2),
+    low=(0.0, 0.0),
+    high=(84.0, 84.0),
+    delta=0.1,
+    net_dims=(1, 2, 3),
+    net_scale=(1.0 / 84.0, 1.0 / 84.0, 1.0 / 1000.0),
+)
+"""``(room, x, y, cumulative positive reward)`` of the Atari games: cells of 0.1 of the
+normalised 84 x 84 location (8.4 grid units, the paper's), room and reward exact; the network
+is not given the room number (neighbouring numbers are not neighbouring rooms)."""
+
+
+def _register_atari(name: str, game: str, sticky: bool) -> None:
+    """Register an Atari game (``tasks.atari``, the ``atari`` extra, imported when its envs are
+    built); ``-sticky`` variants use sticky actions instead of the no-op delay."""
+
+    def make_env(**kw: Any) -> gymnasium.Env:
+        from tasks.atari import AtariEnv
+
+        return AtariEnv(game=game, sticky=sticky, **kw)
+
+    def make_vector_env(num_envs: int, **kw: Any) -> VectorEnv:
+        from tasks.atari import AtariVectorEnv
+
+        return AtariVectorEnv(num_envs, game=game, sticky=sticky, **kw)
+
+    variant = "sticky actions p = 0.25" if sticky else "random 0-30 no-op start"
+    register(
+        TaskSpec(
+            name=name,
+            description=f"Atari {game} ({variant}; 4,500-step limit, bootstrapped)",
+            family="atari_sticky" if sticky else "atari",
+            embedding_spec=ATARI_SPEC,
+            env_factory=make_env,
+            vector_env_factory=make_vector_env,
+            time_limit_terminal=False,
+            default_algo="dtsil",
+        )
+    )
+
+
+for _game in ("montezuma", "pitfall", "venture"):
+    _register_atari(_game, _game, False)
+    _register_atari(f"{_game}-sticky", _game, True)

@@ -1,0 +1,335 @@
+"""Atari hard-exploration games (Appendix C.2, C.3): Montezuma's Revenge, Pitfall, Venture.
+
+Built on ``ale_py.ALEInterface`` (the ``atari`` extra; its wheel ships the ROMs, nothing is
+downloaded). One agent step:
+
+- the action (one of the full set of 18) is repeated for 4 frames; the observation is the
+  pixel-wise maximum of the last two frames' grayscale screens, resized to 84 x 84 (opencv,
+  area interpolation), and the last 4 such images are stacked: ``(4, 84, 84)`` uint8;
+- the reward is the sum over the 4 frames; the episode terminates at game over and is
+  truncated after 4,500 agent steps.
+
+Randomness (a task option): either a random initial delay of 0 to 30 no-op agent steps drawn
+per episode from the env's generator (``noop_max=30``, C.2), or sticky actions, ALE's own
+``repeat_action_probability=0.25`` (C.3).
+
+Embedding (``info["embedding"]``): ``(room, x, y, cumulative positive reward)`` read from the
+console's RAM, x and y on the 84 x 84 grid (the screen is 160 x 210 pixels; the RAM's own
+coordinate is mapped affinely onto the screen, per game, y pointing down as on the screen):
+
+- Montezuma's Revenge: room RAM[3] plus 24 x level (RAM[57]), x RAM[42], y RAM[43];
+- Pitfall: screen RAM[1], x RAM[97], y RAM[105];
+- Venture: room RAM[90], x RAM[85], y RAM[26].
+
+``tests/tasks/test_atari.py`` drives scripted actions and checks the embedding against the
+screen. Checkpoints carry each game through ALE's own state serialisation
+(``ALEState.serialize``, generator included), not pickled emulator objects.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Final
+
+import cv2
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+try:
+    import ale_py
+    from ale_py import ALEInterface, roms
+except ImportError as exc:  # pragma: no cover - the optional extra
+    raise ImportError("tasks.atari needs the `atari` extra: pip install -e '.[atari]'") from exc
+
+from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
+
+__all__ = ["GAMES", "TIME_LIMIT", "AtariEnv", "AtariVectorEnv"]
+
+ENV_ID: Final = "hdtsil/Atari-v0"
+FRAME_SKIP: Final = 4
+STACK: Final = 4
+SIZE: Final = 84
+TIME_LIMIT: Final = 4500
+NOOP_MAX: Final = 30
+STICKY: Final = 0.25
+
+
+@dataclass(frozen=True)
+class Game:
+    """A game's ROM and how its RAM gives the embedding."""
+
+    rom: str
+    room: Callable[[np.ndarray], int]
+    x: Callable[[np.ndarray], float]
+    y: Callable[[np.ndarray], float]
+
+
+def _screen(addr: int, slope: float, offset: float, pixels: int) -> Callable[[np.ndarray], float]:
+    """RAM[addr] as a screen coordinate (``slope * RAM + offset`` pixels, fitted on the
+    screens: tests/tasks/test_atari.py) scaled onto the 84-cell grid of that axis."""
+    return lambda ram: (slope * float(ram[addr]) + offset) * SIZE / pixels
+
+
+GAMES: Final[dict[str, Game]] = {
+    # Fitted against the agent's sprite on the screen (column = 0.97 x + 4.8, row = 326.8 -
+    # 1.038 y for Montezuma; column = x + 3.5, row = 1.056 y + 72.5 for Pitfall). Venture's
+    # sprite flickers: its directions are checked (RIGHT raises x, DOWN raises y), the scale
+    # is the RAM's own, one unit per pixel.
+    "montezuma": Game(
+        "montezuma_revenge",
+        room=lambda ram: int(ram[3]) + 24 * int(ram[57]),
+        x=_screen(42, 0.97, 4.8, 160),
+        y=_screen(43, -1.038, 326.8, 210),
+    ),
+    "pitfall": Game(
+        "pitfall",
+        room=lambda ram: int(ram[1]),
+        x=_screen(97, 1.0, 3.5, 160),
+        y=_screen(105, 1.056, 72.5, 210),
+    ),
+    "venture": Game(
+        "venture",
+        room=lambda ram: int(ram[90]),
+        x=_screen(85, 1.0, 0.0, 160),
+        y=_screen(26, 1.0, 0.0, 210),
+    ),
+}
+
+
+def _ale(game: Game, sticky: float, seed: int) -> ALEInterface:
+    ale = ALEInterface()
+    ale.setLoggerMode(ale_py.LoggerMode.Error)
+    ale.setInt("random_seed", int(seed) % (2**31))
+    ale.setFloat("repeat_action_probability", float(sticky))
+    ale.setInt("frame_skip", 1)
+    ale.setInt("max_num_frames_per_episode", 0)
+    ale.loadROM(roms.get_rom_path(game.rom))
+    return ale
+
+
+class _Game:
+    """One running game: the emulator, its frame stack, episode counters."""
+
+    def __init__(self, game: Game, sticky: float, noop_max: int, seed: int) -> None:
+        self.game = game
+        self.sticky, self.noop_max = float(sticky), int(noop_max)
+        self.ale = _ale(game, sticky, seed)
+        self.actions = self.ale.getLegalActionSet()  # the full set of 18
+        self.h, self.w = self.ale.getScreenDims()
+        self.frames = np.zeros((2, self.h, self.w), dtype=np.uint8)
+        self.stack = np.zeros((STACK, SIZE, SIZE), dtype=np.uint8)
+        self.t = 0
+        self.cum = 0.0
+
+    def _image(self) -> np.ndarray:
+        top = np.maximum(self.frames[0], self.frames[1])
+        return cv2.resize(top, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+
+    def _act(self, a: int) -> tuple[float, bool]:
+        reward = 0.0
+        for k in range(FRAME_SKIP):
+            reward += self.ale.act(self.actions[a])
+            if k >= FRAME_SKIP - 2:
+                self.ale.getScreenGrayscale(self.frames[k - (FRAME_SKIP - 2)])
+            if self.ale.game_over():
+                self.ale.getScreenGrayscale(self.frames[1])
+                break
+        return reward, self.ale.game_over()
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.ale.reset_game()
+        noops = int(rng.integers(0, self.noop_max + 1)) if self.noop_max else 0
+        self.ale.getScreenGrayscale(self.frames[0])
+        self.frames[1] = self.frames[0]
+        for _ in range(noops):
+            _, over = self._act(0)
+            if over:
+                self.ale.reset_game()
+        img = self._image()
+        self.stack[:] = img
+        self.t, self.cum = 0, 0.0
+
+    def step(self, a: int) -> tuple[float, bool, bool]:
+        reward, over = self._act(a)
+        self.stack[:-1] = self.stack[1:]
+        self.stack[-1] = self._image()
+        self.t += 1
+        self.cum += max(reward, 0.0)
+        return reward, over, (not over) and self.t >= TIME_LIMIT
+
+    def embedding(self) -> np.ndarray:
+        ram = self.ale.getRAM()
+        g = self.game
+        return np.array([g.room(ram), g.x(ram), g.y(ram), self.cum], dtype=np.float32)
+
+
+class AtariEnv(gymnasium.Env[np.ndarray, np.int64]):
+    """One game (this module's docstring). Actions ``Discrete(18)``; observations
+    ``Box(0, 255, (4, 84, 84), uint8)``; ``info["embedding"]`` (room, x, y, cumulative positive
+    reward). Version history: v0, initial version.
+
+    Args:
+        game: ``"montezuma"``, ``"pitfall"`` or ``"venture"``.
+        sticky: sticky actions with probability 0.25 (else a 0-30 no-op delay).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, game: str = "montezuma", sticky: bool = False) -> None:
+        if game not in GAMES:
+            raise ValueError(f"game must be one of {sorted(GAMES)}, got {game!r}")
+        self.game_name, self.sticky = game, bool(sticky)
+        self._seed = 0
+        self._g = _Game(GAMES[game], STICKY if sticky else 0.0, 0 if sticky else NOOP_MAX, 0)
+        self.action_space = spaces.Discrete(len(self._g.actions))
+        self.observation_space = spaces.Box(0, 255, (STACK, SIZE, SIZE), dtype=np.uint8)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is not None:  # the emulator's own generator (sticky actions) follows the seed
+            self._g.ale.setInt("random_seed", int(seed) % (2**31))
+            self._g.ale.loadROM(roms.get_rom_path(self._g.game.rom))
+        self._g.reset(self.np_random)
+        return self._g.stack.copy(), {"embedding": self._g.embedding()}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        reward, term, trunc = self._g.step(int(action))
+        return self._g.stack.copy(), reward, term, trunc, {"embedding": self._g.embedding()}
+
+    @property
+    def ale(self) -> ALEInterface:
+        return self._g.ale
+
+
+class AtariVectorEnv(NativeVectorState, VectorEnv):
+    """N games stepped in one process, same-step autoreset; sub-env i seeded ``seed + i``
+    gives the transitions of :class:`AtariEnv` seeded ``seed + i`` and reset after every
+    episode."""
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, game: str = "montezuma", sticky: bool = False) -> None:
+        if game not in GAMES:
+            raise ValueError(f"game must be one of {sorted(GAMES)}, got {game!r}")
+        self.num_envs = n = int(num_envs)
+        self.game_name, self.sticky = game, bool(sticky)
+        self._games = [
+            _Game(GAMES[game], STICKY if sticky else 0.0, 0 if sticky else NOOP_MAX, 0)
+            for _ in range(n)
+        ]
+        self.single_action_space = spaces.Discrete(len(self._games[0].actions))
+        self.action_space = batch_space(self.single_action_space, n)
+        self.single_observation_space = spaces.Box(0, 255, (STACK, SIZE, SIZE), dtype=np.uint8)
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self._rngs: list[np.random.Generator] | None = None
+        self._started = False
+        self._emulators = np.zeros((n, 0), dtype=np.uint8)
+        self._stacks = np.zeros((n, STACK, SIZE, SIZE), dtype=np.uint8)
+        self._frames = np.zeros((n, 2, *self._games[0].frames.shape[1:]), dtype=np.uint8)
+        self._counters = np.zeros((n, 2), dtype=np.float64)
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int | None] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        self._rngs, fresh = reseed_sub_envs(self._rngs, seed, self.num_envs)
+        if seed is not None:
+            for i in fresh:
+                g = self._games[i]
+                g.ale.setInt("random_seed", int(self._seed_of(seed, i)) % (2**31))
+                g.ale.loadROM(roms.get_rom_path(g.game.rom))
+        for i, g in enumerate(self._games):
+            g.reset(self._rngs[i])
+        self._started = True
+        return self._obs(), {"embedding": self._embedding()}
+
+    @staticmethod
+    def _seed_of(seed: int | Sequence[int | None], i: int) -> int:
+        if isinstance(seed, int | np.integer):
+            return int(seed) + i
+        s = list(seed)[i]
+        return 0 if s is None else int(s)
+
+    def step(
+        self, actions: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("AtariVectorEnv.step: call reset() first")
+        a = np.asarray(actions)
+        n = self.num_envs
+        if a.shape != (n,):
+            raise ValueError(f"AtariVectorEnv.step: actions must have shape ({n},), got {a.shape}")
+        reward = np.zeros(n)
+        term = np.zeros(n, dtype=bool)
+        trunc = np.zeros(n, dtype=bool)
+        for i, g in enumerate(self._games):
+            reward[i], term[i], trunc[i] = g.step(int(a[i]))
+        final_obs, final_embedding = self._obs(), self._embedding()
+        done = term | trunc
+        episode_return = np.zeros(n)
+        episode_length = np.zeros(n, dtype=np.int64)
+        for i in np.flatnonzero(done).tolist():
+            g = self._games[i]
+            episode_return[i], episode_length[i] = g.cum, g.t
+            assert self._rngs is not None
+            g.reset(self._rngs[i])
+        if done.any():
+            obs, embedding = self._obs(), self._embedding()
+        else:
+            obs, embedding = final_obs.copy(), final_embedding.copy()
+        info = step_info(embedding, final_embedding, final_obs, episode_return, episode_length)
+        return obs, reward, term, trunc, info
+
+    def _obs(self) -> np.ndarray:
+        return np.stack([g.stack for g in self._games])
+
+    def _embedding(self) -> np.ndarray:
+        return np.stack([g.embedding() for g in self._games])
+
+    # -- checkpoints (NativeVectorState) -----------------------------------------------------------
+    _STATE_KIND = "AtariVectorEnv"
+    _STATE_ARRAYS = ("_emulators", "_stacks", "_frames", "_counters")
+
+    def _layout(self) -> dict[str, Any]:
+        return {"num_envs": self.num_envs, "game": self.game_name, "sticky": self.sticky,
+                "ale_py": ale_py.__version__}  # fmt: skip
+
+    def _before_state(self) -> None:
+        # each emulator through ALE's own serialisation (its generator included)
+        blobs = [np.frombuffer(g.ale.cloneState(include_rng=True).serialize(), dtype=np.uint8)
+                 for g in self._games]  # fmt: skip
+        width = max(len(b) for b in blobs)
+        self._emulators = np.zeros((self.num_envs, width + 8), dtype=np.uint8)
+        for i, b in enumerate(blobs):
+            self._emulators[i, :8] = np.frombuffer(np.int64(len(b)).tobytes(), dtype=np.uint8)
+            self._emulators[i, 8 : 8 + len(b)] = b
+        for i, g in enumerate(self._games):
+            self._stacks[i], self._frames[i] = g.stack, g.frames
+            self._counters[i] = (g.t, g.cum)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._emulators = np.asarray(state["arrays"]["_emulators"], dtype=np.uint8)
+        super().load_state_dict(state)
+
+    def _after_state(self) -> None:
+        for i, g in enumerate(self._games):
+            size = int(np.frombuffer(self._emulators[i, :8].tobytes(), dtype=np.int64)[0])
+            g.ale.restoreState(ale_py.ALEState(self._emulators[i, 8 : 8 + size].tobytes()))
+            g.stack[:], g.frames[:] = self._stacks[i], self._frames[i]
+            g.t, g.cum = int(self._counters[i, 0]), float(self._counters[i, 1])
+
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="tasks.atari:AtariEnv",
+        vector_entry_point="tasks.atari:AtariVectorEnv",
+    )
