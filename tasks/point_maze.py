@@ -26,7 +26,7 @@ Observation (float32, 62 values): position / 22, velocity / 3 (clipped to +-2), 
 mass: per ray the
 distance to the first wall, closed door, key or treasure it meets (/ 6, 1 when nothing within
 6), and a one-hot of what it met (wall, blue door, green door, blue key, green key, treasure).
-Embedding: ``(x, y, cumulative reward)``; cells of 1 x 1 units, the reward exact.
+Embedding: ``(x, y, cumulative reward)`` (cells: ``tasks.registry.POINT_MAZE_SPEC``).
 
 ``pointmaze1``: a blue key near the start; the blue door above it leads to an empty room and
 wastes the key; the treasure lies behind the blue door below (optimum 1 + 2 + 6 = 9; the

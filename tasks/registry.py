@@ -422,11 +422,13 @@ POINT_MAZE_SPEC = EmbeddingSpec(
     location_dims=(0, 1),
     low=(0.0, 0.0),
     high=(22.0, 22.0),
-    delta=1.0 / 22.0,
+    delta=0.1,
     net_scale=(1.0 / 22.0, 1.0 / 22.0, 1.0 / 12.0),
 )
-"""``(x, y, cumulative reward)`` of the point mazes: cells of 1 x 1 units of the 22 x 22 space,
-the reward exact; the network sees x / 22, y / 22 and the reward / 12."""
+"""``(x, y, cumulative reward)`` of the point mazes: cells of 0.1 of the normalised location
+(2.2 x 2.2 units of the 22 x 22 space, the paper's δ; the first runs, in
+bench/results/point_maze/, used 1 x 1 units), the reward exact; the network sees x / 22,
+y / 22 and the reward / 12."""
 
 _POINT_MAZE_OPTIMUM = {"pointmaze1": 9, "pointmaze2": 12}
 
