@@ -22,7 +22,14 @@ import numpy as np
 
 from hdtsil.fileio import atomic_write_text
 
-__all__ = ["VectorEnvRunner", "command_line", "machine_info", "write_json", "write_record"]
+__all__ = [
+    "VectorEnvRunner",
+    "command_line",
+    "machine_info",
+    "native_against_sync",
+    "write_json",
+    "write_record",
+]
 
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root."""
@@ -162,3 +169,31 @@ class VectorEnvRunner:
             elapsed = time.perf_counter() - start
             if elapsed >= seconds:
                 return done * n / elapsed
+
+
+def native_against_sync(
+    make: Any, envs: list[int], num_actions: int, trials: int, seconds: float, seed: int
+) -> tuple[list[dict[str, Any]], dict[str, dict[str, float]]]:
+    """Interleaved trials of ``make("native", n)`` and ``make("sync", n)`` for every ``n`` in
+    ``envs``: per-config rows (every trial, best, median steps/s) and the native/sync
+    speed-ups (best and median) by ``envs<n>``."""
+    configs = [(impl, n) for n in envs for impl in ("native", "sync")]
+    runners = [VectorEnvRunner((impl, n), make(impl, n), num_actions, seed) for impl, n in configs]
+    times: dict[tuple[str, int], list[float]] = {r.key: [] for r in runners}
+    for _ in range(trials):
+        for r in runners:
+            times[r.key].append(r.trial(seconds))
+    rows = []
+    for (impl, n), values in times.items():
+        best, median = max(values), float(np.median(values))
+        rows.append({"impl": impl, "num_envs": n, "trial_steps_per_second": values,
+                     "best_steps_per_second": best, "median_steps_per_second": median})  # fmt: skip
+        print(f"{impl:6s} envs={n:4d}: best {best:10,.0f} median {median:10,.0f}")
+    speedups = {
+        f"envs{n}": {
+            "best": max(times[("native", n)]) / max(times[("sync", n)]),
+            "median": float(np.median(times[("native", n)]) / np.median(times[("sync", n)])),
+        }
+        for n in envs
+    }
+    return rows, speedups

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import gymnasium
 import mujoco
-import numpy as np
-from _common import VectorEnvRunner, write_record
+from _common import native_against_sync, write_record
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from tasks.point_maze import PointMazeEnv, PointMazeVectorEnv
@@ -46,33 +45,10 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     load_before = os.getloadavg()
-    configs = [(impl, n) for n in args.envs for impl in ("native", "sync")]
-    runners = [
-        VectorEnvRunner((impl, n), make(impl, args.maze, n), 0, args.seed) for impl, n in configs
-    ]
-    trials: dict[tuple[str, int], list[float]] = {r.key: [] for r in runners}
-    for _ in range(args.trials):
-        for r in runners:
-            trials[r.key].append(r.trial(args.seconds))
-    results, speedups = [], {}
-    for (impl, n), values in trials.items():
-        best, median = max(values), float(np.median(values))
-        results.append(
-            {
-                "impl": impl,
-                "num_envs": n,
-                "trial_steps_per_second": values,
-                "best_steps_per_second": best,
-                "median_steps_per_second": median,
-            }
-        )
-        print(f"{impl:6s} envs={n:4d}: best {best:10,.0f} median {median:10,.0f}")
-    for n in args.envs:
-        native, sync = trials[("native", n)], trials[("sync", n)]
-        speedups[f"envs{n}"] = {
-            "best": max(native) / max(sync),
-            "median": float(np.median(native) / np.median(sync)),
-        }
+    results, speedups = native_against_sync(
+        lambda impl, n: make(impl, args.maze, n), args.envs, 0, args.trials, args.seconds,
+        args.seed,
+    )  # fmt: skip
     write_record(
         args.out,
         "point_maze_env",
