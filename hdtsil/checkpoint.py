@@ -28,6 +28,7 @@ import torch
 
 from hdtsil.fileio import atomic_write_bytes
 from hdtsil.safestate import StateError, from_bytes, to_bytes
+from hdtsil.statecheck import restore_generator
 
 CHECKPOINT_VERSION = 2
 """Bumped whenever the layout of :class:`Checkpoint` changes incompatibly (2: plain data, no
@@ -50,8 +51,9 @@ def numpy_rng_state(rng: np.random.Generator) -> dict[str, Any]:
 
 
 def set_numpy_rng_state(rng: np.random.Generator, state: dict[str, Any]) -> None:
-    """Restore a state from :func:`numpy_rng_state` in place."""
-    rng.bit_generator.state = state
+    """Restore a state from :func:`numpy_rng_state` in place (checked:
+    :func:`hdtsil.statecheck.restore_generator`)."""
+    restore_generator(rng, state)
 
 
 def torch_rng_state(gen: torch.Generator) -> torch.Tensor:

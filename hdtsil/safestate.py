@@ -18,7 +18,8 @@ or structured dtype are refused in both directions.
 
 Components stamp their state with :func:`stamp` (a kind and a version) and check it with
 :func:`check_stamp`, so a state of another component or another version is refused with a
-message naming both.
+message naming both; those checks and the generator ones live in :mod:`hdtsil.statecheck`
+(numpy only, so ``tasks/`` uses them without importing torch) and are re-exported here.
 """
 
 from __future__ import annotations
@@ -36,6 +37,13 @@ import numpy as np
 import torch
 
 from hdtsil.fileio import atomic_write_bytes
+from hdtsil.statecheck import (
+    StateError,
+    check_stamp,
+    new_generator,
+    restore_generator,
+    stamp,
+)
 
 __all__ = [
     "StateError",
@@ -53,10 +61,6 @@ __all__ = [
 
 _ARRAY = "__ndarray__"
 _BYTES = "__bytes__"
-
-
-class StateError(ValueError):
-    """A state that cannot be stored or restored; the message names where and why."""
 
 
 def _check_dtype(dtype: np.dtype, where: str) -> None:
@@ -190,43 +194,3 @@ def load_file(path: str | os.PathLike[str]) -> Any:
     except OSError as exc:
         raise StateError(f"{p}: cannot read ({exc.strerror or exc})") from exc
     return from_bytes(data, str(p))
-
-
-# ----------------------------------------------------------------------------- stamps
-
-
-def stamp(kind: str, version: int, **fields: Any) -> dict[str, Any]:
-    """A component's state: ``fields`` with its kind and layout version."""
-    return {"kind": kind, "version": int(version), **fields}
-
-
-def check_stamp(state: Any, kind: str, version: int, where: str = "state") -> dict[str, Any]:
-    """``state`` if it is a :func:`stamp` of ``kind`` at ``version``, else a StateError."""
-    if not isinstance(state, dict) or "kind" not in state:
-        raise StateError(f"{where}: not a {kind} state")
-    if state["kind"] != kind:
-        raise StateError(f"{where}: a {state['kind']} state, expected {kind}")
-    if state.get("version") != version:
-        raise StateError(
-            f"{where}: {kind} state version {state.get('version')}, this code reads {version}"
-        )
-    return state
-
-
-def restore_generator(rng: np.random.Generator, state: Any, where: str = "rng") -> None:
-    """Set a numpy Generator to ``state`` (``rng.bit_generator.state``), checked."""
-    name = type(rng.bit_generator).__name__
-    if not isinstance(state, dict) or state.get("bit_generator") != name:
-        got = state.get("bit_generator") if isinstance(state, dict) else type(state).__name__
-        raise StateError(f"{where}: a {got} generator state, expected {name}")
-    try:
-        rng.bit_generator.state = state
-    except (TypeError, ValueError, KeyError) as exc:
-        raise StateError(f"{where}: invalid generator state ({exc})") from exc
-
-
-def new_generator(state: Any, where: str = "rng") -> np.random.Generator:
-    """A fresh PCG64 Generator (numpy's default, gymnasium's too) set to ``state``."""
-    rng = np.random.Generator(np.random.PCG64())
-    restore_generator(rng, state, where)
-    return rng

@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
+from hdtsil.statecheck import check_stamp, new_generator, stamp
+
 
 def reseed_sub_envs(
     rngs: list[np.random.Generator] | None,
@@ -44,14 +46,14 @@ def vector_env_state(
     constructor arguments that fix its layout (``config``), each sub-env generator's state and
     copies of the named array attributes."""
     rngs = env._rngs
-    return {
-        "kind": kind,
-        "version": int(version),
-        "config": dict(config),
-        "rngs": None if rngs is None else [r.bit_generator.state for r in rngs],
-        "arrays": {name: np.array(getattr(env, name), copy=True) for name in arrays},
-        "started": bool(env._started),
-    }
+    return stamp(
+        kind,
+        version,
+        config=dict(config),
+        rngs=None if rngs is None else [r.bit_generator.state for r in rngs],
+        arrays={name: np.array(getattr(env, name), copy=True) for name in arrays},
+        started=bool(env._started),
+    )
 
 
 def load_vector_env_state(
@@ -64,13 +66,7 @@ def load_vector_env_state(
 ) -> None:
     """Restore :func:`vector_env_state` into ``env``, built with the same ``config``; every
     check is made before anything is changed (a ValueError names the field)."""
-    if not isinstance(state, dict) or state.get("kind") != kind:
-        got = state.get("kind") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(f"env state: a {got} state, expected {kind}")
-    if state.get("version") != version:
-        raise ValueError(
-            f"env state: {kind} version {state.get('version')}, this code reads {version}"
-        )
+    check_stamp(state, kind, version, "env state")
     theirs = state.get("config")
     if theirs != config:
         raise ValueError(f"env state: built with {theirs}, this env with {config}")
@@ -88,13 +84,7 @@ def load_vector_env_state(
         n = env.num_envs
         if len(state["rngs"]) != n:
             raise ValueError(f"env state: {len(state['rngs'])} generator states for {n} envs")
-        rngs = []
-        for i, s in enumerate(state["rngs"]):
-            if not isinstance(s, dict) or s.get("bit_generator") != "PCG64":
-                raise ValueError(f"env state: generator {i} is not a PCG64 state")
-            rng = np.random.Generator(np.random.PCG64())
-            rng.bit_generator.state = s
-            rngs.append(rng)
+        rngs = [new_generator(g, f"env state: generator {i}") for i, g in enumerate(state["rngs"])]
     for name, value in new.items():
         getattr(env, name)[...] = value  # in place: views of these arrays stay bound
     env._rngs = rngs
