@@ -53,7 +53,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.safestate import StateError, check_stamp, stamp
+from hdtsil.statecheck import StateError, check_stamp, checked_arrays, stamp
 
 RewardFn = Callable[[np.ndarray], np.ndarray]
 """Maps environment rewards (N,) to the f(r) of Eq. 1, elementwise."""
@@ -277,15 +277,8 @@ class DemoFollower:
             "_keys": (d, n, cap), "_emb": (n, cap, d), "_length": (n,), "_u": (n,), "_p": (n,),
             "_part": (n, self.part_len + 1, d), "_mask": (n, self.part_len + 1),
         }  # fmt: skip
-        new = {}
-        for k in self._ARRAYS:
-            a = np.asarray(state[k.lstrip("_")])
-            if a.shape != shapes[k] or a.dtype != getattr(self, k).dtype:
-                raise StateError(
-                    f"follower.{k.lstrip('_')}: {a.dtype} {a.shape} in the state, expected "
-                    f"{getattr(self, k).dtype} {shapes[k]}"
-                )
-            new[k] = a.copy()
+        expected = {k.lstrip("_"): (shapes[k], getattr(self, k).dtype) for k in self._ARRAYS}
+        new = {f"_{k}": v for k, v in checked_arrays(state, expected, "follower").items()}
         if (new["_length"] >= cap).any() or (new["_u"] > new["_length"]).any():
             raise StateError("follower: demo lengths or positions outside the stored demos")
         for k, v in new.items():

@@ -10,7 +10,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["StateError", "check_stamp", "new_generator", "restore_generator", "stamp"]
+__all__ = [
+    "StateError",
+    "checked_arrays",
+    "check_stamp",
+    "new_generator",
+    "restore_generator",
+    "stamp",
+]
 
 
 class StateError(ValueError):
@@ -52,3 +59,25 @@ def new_generator(state: Any, where: str = "rng") -> np.random.Generator:
     rng = np.random.Generator(np.random.PCG64())
     restore_generator(rng, state, where)
     return rng
+
+
+def checked_arrays(
+    values: Any, expected: dict[str, tuple[tuple[int, ...], Any]], where: str = "state"
+) -> dict[str, np.ndarray]:
+    """Copies of ``values[name]`` for every ``name`` of ``expected``, each checked to have the
+    expected ``(shape, dtype)``; a StateError names the first that does not (nothing is
+    returned half-checked, so a caller can assign them all or none)."""
+    if not isinstance(values, dict):
+        raise StateError(f"{where}: not a dict of arrays")
+    out: dict[str, np.ndarray] = {}
+    for name, (shape, dtype) in expected.items():
+        if name not in values:
+            raise StateError(f"{where}.{name}: missing")
+        a = np.asarray(values[name])
+        if a.shape != tuple(shape) or a.dtype != np.dtype(dtype):
+            raise StateError(
+                f"{where}.{name}: {a.dtype} {a.shape} in the state, expected "
+                f"{np.dtype(dtype)} {tuple(shape)}"
+            )
+        out[name] = a.copy()
+    return out

@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from hdtsil.statecheck import checked_arrays
 from maze_generator.planner import step_distances
 from maze_generator.structure import Structure
 
@@ -194,14 +195,6 @@ class SubgoalMechanics:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` (same number of envs)."""
-        new = {}
-        for k in self._FIELDS:
-            mine, v = getattr(self, k), np.asarray(state[k])
-            if v.shape != mine.shape or v.dtype != mine.dtype:
-                raise ValueError(
-                    f"subgoals.{k}: {v.dtype} {v.shape} in the state, expected "
-                    f"{mine.dtype} {mine.shape}"
-                )
-            new[k] = v.copy()
-        for k, v in new.items():
+        expected = {k: (getattr(self, k).shape, getattr(self, k).dtype) for k in self._FIELDS}
+        for k, v in checked_arrays(state, expected, "subgoals").items():
             setattr(self, k, v)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from hdtsil.statecheck import check_stamp, new_generator, stamp
+from hdtsil.statecheck import check_stamp, checked_arrays, new_generator, stamp
 
 
 def reseed_sub_envs(
@@ -70,15 +70,10 @@ def load_vector_env_state(
     theirs = state.get("config")
     if theirs != config:
         raise ValueError(f"env state: built with {theirs}, this env with {config}")
-    new: dict[str, np.ndarray] = {}
-    for name in arrays:
-        mine, value = getattr(env, name), np.asarray(state["arrays"][name])
-        if value.shape != mine.shape or value.dtype != mine.dtype:
-            raise ValueError(
-                f"env state: {name} is {value.dtype} {value.shape}, expected "
-                f"{mine.dtype} {mine.shape}"
-            )
-        new[name] = value.copy()
+    mine = {name: getattr(env, name) for name in arrays}
+    new = checked_arrays(
+        state["arrays"], {k: (v.shape, v.dtype) for k, v in mine.items()}, "env state"
+    )
     rngs = None
     if state["rngs"] is not None:
         n = env.num_envs

@@ -209,3 +209,18 @@ def test_generators_restore_exactly_and_refuse_other_states():
         restore_generator(other, np.random.Generator(np.random.MT19937(1)).bit_generator.state)
     with pytest.raises(StateError, match="invalid generator state"):
         restore_generator(other, {"bit_generator": "PCG64", "state": "x"})
+
+
+def test_checked_arrays_copy_or_refuse_naming_the_field():
+    from hdtsil.statecheck import checked_arrays
+
+    good = {"a": np.arange(3, dtype=np.int64), "b": np.zeros((2, 2), np.float32)}
+    spec = {"a": ((3,), np.int64), "b": ((2, 2), np.float32)}
+    out = checked_arrays(good, spec, "comp")
+    assert out["a"] is not good["a"] and np.array_equal(out["a"], good["a"])
+    with pytest.raises(StateError, match=r"comp\.b: float64 \(2, 2\) in the state, expected"):
+        checked_arrays({**good, "b": np.zeros((2, 2))}, spec, "comp")
+    with pytest.raises(StateError, match=r"comp\.a: int64 \(4,\) in the state"):
+        checked_arrays({**good, "a": np.arange(4)}, spec, "comp")
+    with pytest.raises(StateError, match=r"comp\.b: missing"):
+        checked_arrays({"a": good["a"]}, spec, "comp")
