@@ -152,19 +152,18 @@ class _FileMixin:
                 f"state dict has format version {state.get('version')}, this build reads "
                 f"{FORMAT_VERSION}"
             )
-        new = _decode(type(self), bytes(state["data"]), "<state dict>")
-        _check_same(new, self.spec, self.config, "<state dict>")
         capacity = state.get("capacity", {})
         if not isinstance(capacity, dict) or not all(
             isinstance(v, int) and 0 <= v < 1 << 40 for v in capacity.values()
         ):
             raise BufferFormatError("state dict has a malformed capacity record")
+        # the hash table at the running buffer's size, built once
+        new = _decode(type(self), bytes(state["data"]), "<state dict>", capacity.get("index", 0))
+        _check_same(new, self.spec, self.config, "<state dict>")
         for i, table in enumerate(new._storage()):
             for name, g in table.grows.items():
                 if g is not None and f"{i}.{name}" in capacity:
                     g.reserve(capacity[f"{i}.{name}"])
-        if "index" in capacity:  # the hash table at the running buffer's size
-            new._index = _KeyIndex.from_keys(new._entries["key"], capacity["index"])
         checks = state.get("checks")
         if checks is not None:  # when the store is next considered for compaction
             if not (isinstance(checks, list) and len(checks) == 2
@@ -227,7 +226,9 @@ def _check_same(
 _ALLOWED_KINDS = set("biuf")
 
 
-def _decode(cls: type[TrajectoryBuffer], data: bytes, source: str) -> TrajectoryBuffer:
+def _decode(
+    cls: type[TrajectoryBuffer], data: bytes, source: str, index_capacity: int = 0
+) -> TrajectoryBuffer:
     def fail(msg: str) -> BufferFormatError:
         return BufferFormatError(f"{source}: {msg}")
 
@@ -268,7 +269,10 @@ def _decode(cls: type[TrajectoryBuffer], data: bytes, source: str) -> Trajectory
             )
         buf = cls(spec, config)
         buf._rng.bit_generator.state = header["rng"]
-        _restore(buf, arrays, bool(header["has_actions"]), bool(header["has_obs"]), fail)
+        _restore(
+            buf, arrays, bool(header["has_actions"]), bool(header["has_obs"]), fail,
+            index_capacity,
+        )  # fmt: skip
     except BufferFormatError:
         raise
     except (KeyError, TypeError, ValueError) as err:
@@ -277,9 +281,15 @@ def _decode(cls: type[TrajectoryBuffer], data: bytes, source: str) -> Trajectory
 
 
 def _restore(  # type: ignore[no-untyped-def]
-    buf: TrajectoryBuffer, a: dict[str, np.ndarray], has_act: bool, has_obs: bool, fail
+    buf: TrajectoryBuffer,
+    a: dict[str, np.ndarray],
+    has_act: bool,
+    has_obs: bool,
+    fail,
+    index_capacity: int = 0,
 ) -> None:
-    """Fill a fresh buffer from decoded arrays after checking they are consistent."""
+    """Fill a fresh buffer from decoded arrays after checking they are consistent (the key
+    index in a table of ``index_capacity`` slots when that holds it, see ``from_keys``)."""
     d = buf.spec.dim
     tables = buf._storage()
     entries, start_keys, episodes, rows_table, obs_table = tables
@@ -320,7 +330,7 @@ def _restore(  # type: ignore[no-untyped-def]
             raise fail("entry keys disagree with their start cells")
     if n and len(np.unique(_exact_group_ids(a["entry_key"]))) != n:
         raise fail("two entries share a cell key")
-    index = _KeyIndex.from_keys(a["entry_key"])
+    index = _KeyIndex.from_keys(a["entry_key"], index_capacity)
     starts = dict(zip(key_rows_to_bytes(a["start_keys"]), range(n_starts), strict=True))
     if len(starts) != n_starts:
         raise fail("two start cells share a key")

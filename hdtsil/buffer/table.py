@@ -37,10 +37,7 @@ class _Grow:
         n = len(values)
         need = self.size + n
         if need > len(self.data):
-            cap = max(need, 2 * len(self.data), 64)
-            new = np.empty((cap, *self.data.shape[1:]), dtype=self.data.dtype)
-            new[: self.size] = self.data[: self.size]
-            self.data = new
+            self.reserve(max(need, 2 * len(self.data), 64))
         self.data[self.size : need] = values
         self.size = need
 
