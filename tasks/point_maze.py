@@ -250,6 +250,29 @@ def _boxes(lay: Layout) -> tuple[np.ndarray, np.ndarray]:
     return boxes, np.concatenate([k for _, _, k in parts])
 
 
+def observations(
+    lay: Layout,
+    qpos: np.ndarray,
+    qvel: np.ndarray,
+    held: np.ndarray,
+    doors_closed: np.ndarray,
+    keys_left: np.ndarray,
+    boxes: np.ndarray,
+    kinds: np.ndarray,
+) -> np.ndarray:
+    """(N, 62) float32 observations of N agents (the layout in this module's docstring):
+    position / 22, velocity / 3 clipped to +-2, keys held, the range sensor seeing the walls,
+    the closed doors, the keys left and the treasure."""
+    n = qpos.shape[0]
+    present = np.concatenate(
+        [np.ones((n, len(lay.walls)), bool), doors_closed, keys_left, np.ones((n, 1), bool)],
+        axis=1,
+    )
+    head = np.concatenate([qpos / lay.size, np.clip(qvel / VMAX, -2, 2), held], axis=1)
+    rays = ray_readings(qpos, boxes, kinds, present)
+    return np.concatenate([head, rays], axis=1).astype(np.float32)
+
+
 def _observation_space() -> spaces.Box:
     low = np.zeros(OBS_DIM, dtype=np.float32)
     high = np.ones(OBS_DIM, dtype=np.float32)
@@ -376,20 +399,13 @@ class PointMazeEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         truncated = not terminated and self._t >= TIME_LIMIT
         return self._obs(), reward, terminated, truncated, self._info()
 
-    def _present(self) -> np.ndarray:
-        walls = np.ones(len(self.layout.walls), dtype=bool)
-        return np.concatenate([walls, self._doors_closed, self._keys_left, [True]]).astype(bool)[
-            None
-        ]
-
     def _obs(self) -> np.ndarray:
         d = self._phys.data[0]
-        head = np.array(
-            [*(d.qpos[:2] / self.layout.size), *np.clip(d.qvel[:2] / VMAX, -2, 2), *self._held],
-            np.float32,
-        )
-        rays = ray_readings(d.qpos[None, :2].copy(), self._boxes, self._kinds, self._present())
-        return np.concatenate([head, rays[0]]).astype(np.float32)
+        return observations(
+            self.layout, d.qpos[None, :2].copy(), d.qvel[None, :2].copy(),
+            np.array([self._held]), np.array([self._doors_closed]),
+            np.array([self._keys_left]), self._boxes, self._kinds,
+        )[0]  # fmt: skip
 
     def _info(self) -> dict[str, Any]:
         x, y = self.position
@@ -482,15 +498,16 @@ class PointMazeVectorEnv(NativeVectorState, VectorEnv):
         self._t += 1
         self._cum += reward
         truncated = ~terminated & (self._t >= TIME_LIMIT)
-        final_obs = self._obs()
-        final_embedding = self._embedding()
+        final_obs = self._obs(pos)  # the positions read once after the physics step
+        final_embedding = self._embedding(pos)
         done = terminated | truncated
         ended = np.flatnonzero(done)
         episode_return = np.where(done, self._cum, 0.0)
         episode_length = np.where(done, self._t, 0)
         if ended.size:
             self._start_episodes(ended)
-            obs, embedding = self._obs(), self._embedding()
+            start = self._positions()
+            obs, embedding = self._obs(start), self._embedding(start)
         else:
             obs, embedding = final_obs.copy(), final_embedding.copy()
         info = step_info(embedding, final_embedding, final_obs, episode_return, episode_length)
@@ -525,27 +542,17 @@ class PointMazeVectorEnv(NativeVectorState, VectorEnv):
         self._t[envs] = 0
         self._cum[envs] = 0.0
 
-    def _obs(self) -> np.ndarray:
-        n = self.num_envs
-        qpos = self._positions()
+    def _obs(self, qpos: np.ndarray | None = None) -> np.ndarray:
+        qpos = self._positions() if qpos is None else qpos
         qvel = np.array([d.qvel[:2] for d in self._phys.data])
-        present = np.concatenate(
-            [
-                np.ones((n, self._nw), bool),
-                self._doors_closed,
-                self._keys_left,
-                np.ones((n, 1), bool),
-            ],
-            axis=1,
-        )
-        head = np.concatenate(
-            [qpos / self.layout.size, np.clip(qvel / VMAX, -2, 2), self._held], axis=1
-        )
-        rays = ray_readings(qpos, self._boxes, self._kinds, present)
-        return np.concatenate([head, rays], axis=1).astype(np.float32)
+        return observations(
+            self.layout, qpos, qvel, self._held, self._doors_closed, self._keys_left,
+            self._boxes, self._kinds,
+        )  # fmt: skip
 
-    def _embedding(self) -> np.ndarray:
-        return np.concatenate([self._positions(), self._cum[:, None]], axis=1).astype(np.float32)
+    def _embedding(self, qpos: np.ndarray | None = None) -> np.ndarray:
+        qpos = self._positions() if qpos is None else qpos
+        return np.concatenate([qpos, self._cum[:, None]], axis=1).astype(np.float32)
 
 
 if ENV_ID not in gymnasium.registry:
