@@ -90,7 +90,8 @@ class NativeVectorState:
     """``state_dict`` / ``load_state_dict`` of a native vector env, from what it declares: its
     kind (``_STATE_KIND``), layout version, the arrays that change as it steps
     (``_STATE_ARRAYS``) and the constructor arguments that fix them (``_layout()``); hooks
-    ``_before_state`` / ``_after_state`` sync anything kept outside those arrays."""
+    ``_before_state`` / ``_after_state`` sync anything kept outside those arrays, and may add
+    further plain fields (e.g. an emulator's serialised state)."""
 
     _STATE_KIND: str
     _STATE_VERSION: int = 1
@@ -99,18 +100,22 @@ class NativeVectorState:
     def _layout(self) -> dict[str, Any]:  # pragma: no cover - provided by the env
         raise NotImplementedError
 
-    def _before_state(self) -> None:
-        pass
+    def _before_state(self) -> dict[str, Any]:
+        """Sync what lives outside ``_STATE_ARRAYS`` into them; returns any further plain
+        fields of the state (stored under ``"extra"``)."""
+        return {}
 
-    def _after_state(self) -> None:
-        pass
+    def _after_state(self, extra: dict[str, Any]) -> None:
+        """Rebuild what lives outside ``_STATE_ARRAYS`` from them and from ``extra``."""
 
     def state_dict(self) -> dict[str, Any]:
         """Everything that changes as the env steps, as plain data."""
-        self._before_state()
-        return vector_env_state(
+        extra = self._before_state()
+        state = vector_env_state(
             self, self._STATE_KIND, self._STATE_VERSION, self._layout(), self._STATE_ARRAYS
         )
+        state["extra"] = extra
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` into an env built with the same arguments."""
@@ -118,7 +123,7 @@ class NativeVectorState:
             self, state, self._STATE_KIND, self._STATE_VERSION, self._layout(),
             self._STATE_ARRAYS,
         )  # fmt: skip
-        self._after_state()
+        self._after_state(state.get("extra", {}))
 
 
 def step_info(

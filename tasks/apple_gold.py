@@ -695,7 +695,7 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
             "maze_id_offset": self.maze_id_offset,
         }  # fmt: skip
 
-    def _after_state(self) -> None:
+    def _after_state(self, extra: dict[str, Any]) -> None:
         self._gold_cell = self.gold_cells
 
     # -- state accessors -------------------------------------------------------------------------

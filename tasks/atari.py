@@ -229,7 +229,6 @@ class AtariVectorEnv(NativeVectorState, VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, n)
         self._rngs: list[np.random.Generator] | None = None
         self._started = False
-        self._emulators = np.zeros((n, 0), dtype=np.uint8)
         self._stacks = np.zeros((n, STACK, SIZE, SIZE), dtype=np.uint8)
         self._frames = np.zeros((n, 2, *self._games[0].frames.shape[1:]), dtype=np.uint8)
         self._counters = np.zeros((n, 2), dtype=np.float64)
@@ -296,35 +295,29 @@ class AtariVectorEnv(NativeVectorState, VectorEnv):
 
     # -- checkpoints (NativeVectorState) -----------------------------------------------------------
     _STATE_KIND = "AtariVectorEnv"
-    _STATE_ARRAYS = ("_emulators", "_stacks", "_frames", "_counters")
+    _STATE_ARRAYS = ("_stacks", "_frames", "_counters")
 
     def _layout(self) -> dict[str, Any]:
         return {"num_envs": self.num_envs, "game": self.game_name, "sticky": self.sticky,
                 "ale_py": ale_py.__version__}  # fmt: skip
 
-    def _before_state(self) -> None:
-        # each emulator through ALE's own serialisation (its generator included)
-        blobs = [np.frombuffer(g.ale.cloneState(include_rng=True).serialize(), dtype=np.uint8)
-                 for g in self._games]  # fmt: skip
-        width = max(len(b) for b in blobs)
-        self._emulators = np.zeros((self.num_envs, width + 8), dtype=np.uint8)
-        for i, b in enumerate(blobs):
-            self._emulators[i, :8] = np.frombuffer(np.int64(len(b)).tobytes(), dtype=np.uint8)
-            self._emulators[i, 8 : 8 + len(b)] = b
+    def _before_state(self) -> dict[str, Any]:
         for i, g in enumerate(self._games):
             self._stacks[i], self._frames[i] = g.stack, g.frames
             self._counters[i] = (g.t, g.cum)
+        # each emulator through ALE's own serialisation (its generator included)
+        return {"emulators": [g.ale.cloneState(include_rng=True).serialize() for g in self._games]}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._emulators = np.asarray(state["arrays"]["_emulators"], dtype=np.uint8)
-        super().load_state_dict(state)
-
-    def _after_state(self) -> None:
-        for i, g in enumerate(self._games):
-            size = int(np.frombuffer(self._emulators[i, :8].tobytes(), dtype=np.int64)[0])
-            g.ale.restoreState(ale_py.ALEState(self._emulators[i, 8 : 8 + size].tobytes()))
-            g.stack[:], g.frames[:] = self._stacks[i], self._frames[i]
-            g.t, g.cum = int(self._counters[i, 0]), float(self._counters[i, 1])
+    def _after_state(self, extra: dict[str, Any]) -> None:
+        blobs = extra.get("emulators")
+        if not isinstance(blobs, list) or len(blobs) != self.num_envs:
+            raise ValueError(f"env state: expected {self.num_envs} serialised emulators")
+        for g, blob, stack, frames, (t, cum) in zip(
+            self._games, blobs, self._stacks, self._frames, self._counters, strict=True
+        ):
+            g.ale.restoreState(ale_py.ALEState(blob))
+            g.stack[:], g.frames[:] = stack, frames
+            g.t, g.cum = int(t), float(cum)
 
 
 if ENV_ID not in gymnasium.registry:

@@ -520,10 +520,11 @@ class PointMazeVectorEnv(NativeVectorState, VectorEnv):
     def _layout(self) -> dict[str, Any]:
         return {"num_envs": self.num_envs, "maze": self.maze, "mujoco": mujoco.__version__}
 
-    def _before_state(self) -> None:
+    def _before_state(self) -> dict[str, Any]:
         self._phys_state[:] = self._phys.get_states()  # MuJoCo's integration state, every env
+        return {}
 
-    def _after_state(self) -> None:
+    def _after_state(self, extra: dict[str, Any]) -> None:
         self._phys.set_states(self._phys_state)
 
     # -- internals -------------------------------------------------------------------------------
