@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from hdtsil.finite import check_finite
+from hdtsil.finite import guarded_step
 from hdtsil.nets.policy import EvalOutput
 
 
@@ -366,12 +366,10 @@ def ppo_update(
             terms = ppo_loss(
                 ev.log_prob, mb.log_probs, adv, ev.value, mb.values, mb.returns, ev.entropy, config
             )
-            check_finite(terms.total, f"{loss_name} (policy + value - entropy)")
-            optimizer.zero_grad(set_to_none=True)
-            terms.total.backward()
-            grad_norm = nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-            check_finite(grad_norm, f"{loss_name}'s gradient norm")
-            optimizer.step()
+            grad_norm = guarded_step(
+                optimizer, terms.total, params, config.max_grad_norm,
+                f"{loss_name} (policy + value - entropy)",
+            )  # fmt: skip
             sums += [
                 float(terms.policy.detach()),
                 float(terms.value.detach()),

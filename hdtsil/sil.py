@@ -33,9 +33,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from hdtsil.finite import check_finite
+from hdtsil.finite import guarded_step
 from hdtsil.nets.policy import TrajectoryPolicy
 from hdtsil.safestate import restore_generator
 
@@ -359,12 +359,7 @@ def sil_update(
             *(x.to(policy.device) if isinstance(x, torch.Tensor) else x for x in batch)
         )
         terms = sil_loss(policy, batch, config)
-        check_finite(terms.total, "SIL loss")
-        optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
-        norm = nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-        check_finite(norm, "SIL loss's gradient norm")
-        optimizer.step()
+        guarded_step(optimizer, terms.total, params, config.max_grad_norm, "SIL loss")
         buffer.update_priorities(batch.indices, terms.clipped_advantage.cpu().numpy())
         sums += [
             float(terms.policy.detach()),

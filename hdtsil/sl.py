@@ -30,9 +30,9 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from hdtsil.finite import check_finite
+from hdtsil.finite import guarded_step
 from hdtsil.nets.heads import CategoricalDist
 from hdtsil.nets.policy import TrajectoryPolicy
 
@@ -261,12 +261,10 @@ def sl_update(
             order = rng.permutation(config.num_segments)
             for idx in np.array_split(order, config.num_minibatches):
                 terms = sl_loss(policy, _select(batch, idx), config.continuous_tolerance)
-                check_finite(terms.loss, "SL loss (imitation cross-entropy)")
-                optimizer.zero_grad(set_to_none=True)
-                terms.loss.backward()
-                norm = nn.utils.clip_grad_norm_(params, config.max_grad_norm)
-                check_finite(norm, "SL loss's gradient norm")
-                optimizer.step()
+                guarded_step(
+                    optimizer, terms.loss, params, config.max_grad_norm,
+                    "SL loss (imitation cross-entropy)",
+                )  # fmt: skip
                 losses.append(float(terms.loss.detach()))
                 accs.append(float(terms.accuracy))
     finally:

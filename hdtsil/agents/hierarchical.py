@@ -59,7 +59,7 @@ from hdtsil.agents.loop import EpisodeWindow
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.checkpoint import Checkpoint
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
-from hdtsil.finite import check_finite
+from hdtsil.finite import guarded_step
 from hdtsil.log import Metrics
 from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
 from hdtsil.ppo import RolloutBatch, gae, make_optimizer, ppo_update
@@ -469,12 +469,10 @@ class HierarchicalDTSIL(AgentBase):
             for g in level.opt.param_groups:
                 g["lr"] = sl.lr
         try:
-            check_finite(loss, f"{level.name} SL loss")
-            level.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            norm = nn.utils.clip_grad_norm_(level.net.parameters(), sl.max_grad_norm)
-            check_finite(norm, f"{level.name} SL loss's gradient norm")
-            level.opt.step()
+            guarded_step(
+                level.opt, loss, level.net.parameters(), sl.max_grad_norm,
+                f"{level.name} SL loss",
+            )  # fmt: skip
         finally:
             for g, lr in zip(level.opt.param_groups, saved, strict=True):
                 g["lr"] = lr
