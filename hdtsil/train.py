@@ -262,9 +262,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{out}: no checkpoint yet, starting again from step 0 with its config.json")
     try:
         if args.resume and not fresh:
-            agent = cls.load(out)  # the checkpoint's task; built with its torch_threads
+            agent = cls.resume(out)  # the checkpoint's task, its torch_threads; buffer file synced
             agent.config = cfg
-            agent.sync_run(out)  # the buffer file agrees with the checkpoint again
             runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it
         else:
             agent = cls(registry.get(cfg.task), cfg)

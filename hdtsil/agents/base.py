@@ -92,11 +92,12 @@ class AgentBase:
                     checkpoint_written=path.name != driver.CHECKPOINT_FILE,
                 ) from exc
 
-    def sync_run(self, run_dir: str | os.PathLike[str]) -> None:
+    def sync_run(self, run_dir: str | os.PathLike[str], data: bytes | None = None) -> None:
         """Make a run directory's buffer file agree with this agent (restored from its
-        checkpoint): rewritten unless it already holds the same bytes."""
+        checkpoint): rewritten unless it already holds the same bytes. ``data``: the buffer
+        bytes when the caller has them (the checkpoint's), else the buffer is serialised."""
         path = Path(run_dir) / driver.BUFFER_FILE
-        data = self.buffer.state_dict()["data"]
+        data = self.buffer.state_dict()["data"] if data is None else data
         if not path.is_file() or path.read_bytes() != data:
             atomic_write_bytes(path, data)
 
@@ -104,6 +105,11 @@ class AgentBase:
     def load(cls: type[A], path: str | os.PathLike[str], task: Any = None) -> A:
         """Rebuild an agent from a checkpoint file (or a run directory holding one); ``task``
         is the task object (default: the checkpoint's task name, looked up)."""
+        return cls._load(path, task)[0]
+
+    @classmethod
+    def _load(cls: type[A], path: str | os.PathLike[str], task: Any = None) -> tuple[A, Any]:
+        """:meth:`load`, also returning the checkpoint it read."""
         path = Path(path)
         if path.is_dir():
             path = path / driver.CHECKPOINT_FILE
@@ -122,13 +128,14 @@ class AgentBase:
                 f"{path}: cannot restore its state ({type(exc).__name__}: {exc}); was it "
                 "written by an incompatible version of hdtsil?"
             ) from exc
-        return agent
+        return agent, ckpt
 
     @classmethod
     def resume(cls: type[A], run_dir: str | os.PathLike[str], total_steps: int | None = None) -> A:
-        """The agent of a run directory, ready to continue (optionally to a new total)."""
-        agent = cls.load(Path(run_dir) / driver.CHECKPOINT_FILE)
+        """The agent of a run directory, ready to continue (optionally to a new total); the
+        directory's buffer file is made to agree with the checkpoint (:meth:`sync_run`)."""
+        agent, ckpt = cls._load(Path(run_dir) / driver.CHECKPOINT_FILE)
         if total_steps is not None and total_steps != agent.config.total_steps:
             agent.config = replace(agent.config, total_steps=int(total_steps))
-        agent.sync_run(run_dir)
+        agent.sync_run(run_dir, ckpt.state["buffer"]["data"])
         return agent
