@@ -132,6 +132,9 @@ class TaskSpec:
     """The method ``python -m hdtsil.train --tasks NAME`` trains when ``--algo`` is not given."""
     structure_ids: tuple[int, ...] = ()
     """Global id of each structure (``structures`` order), the same across suites."""
+    fps: int = 10
+    """Agent steps per second of simulated time, stated in exports (LeRobot datasets): the
+    MuJoCo mazes step 0.1 s, Atari 4 frames of 60 Hz (15); grid worlds have no clock (10)."""
 
     def option(self, name: str) -> TaskOption:
         """The declared option ``name``; :class:`TaskOptionError` lists the declared ones."""
@@ -458,6 +461,7 @@ def _register_point_maze(name: str) -> None:
             vector_env_factory=make_vector_env,
             time_limit_terminal=False,
             default_algo="dtsil",
+            fps=10,  # 10 MuJoCo steps of 0.01 s per agent step
         )
     )
 
@@ -506,6 +510,7 @@ def _register_atari(name: str, game: str, sticky: bool) -> None:
             vector_env_factory=make_vector_env,
             time_limit_terminal=False,
             default_algo="dtsil",
+            fps=15,  # 4 emulator frames of 60 Hz per agent step
         )
     )
 

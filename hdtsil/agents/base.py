@@ -31,6 +31,13 @@ def eval_envs(num_episodes: int, max_envs: int) -> tuple[int, int]:
     return envs, num_episodes // envs
 
 
+def _without_seed(cfg: RunConfig) -> RunConfig:
+    buf = cfg.agent.buffer
+    if buf.seed_dataset is None:
+        return cfg
+    return replace(cfg, agent=replace(cfg.agent, buffer=replace(buf, seed_dataset=None)))
+
+
 class AgentBase:
     """progress, train, save / save_run / load / resume, on top of the agent's iterate(),
     checkpoint() and _restore()."""
@@ -44,6 +51,19 @@ class AgentBase:
         """Fraction of ``config.total_steps`` done (drives the exploitation schedule), <= 1."""
         total = self.config.total_steps
         return min(self.env_steps / total, 1.0) if total > 0 else 1.0
+
+    def seed_buffer(self, dataset: str | os.PathLike[str]) -> int:
+        """Add the episodes of a LeRobot dataset to the buffer as seed demonstrations
+        (:func:`hdtsil.lerobot.seed_buffer`, the LeRobot environment); returns their number.
+        Agents call it when built at step 0 with ``buffer.seed_dataset`` set."""
+        from hdtsil.lerobot import seed_buffer
+
+        return seed_buffer(self.buffer, dataset, self.task)
+
+    def _seed_from_config(self) -> None:
+        path = self.config.agent.buffer.seed_dataset
+        if path is not None:
+            self.seed_buffer(path)
 
     def train(
         self,
@@ -118,7 +138,9 @@ class AgentBase:
             cfg = from_dict(RunConfig, ckpt.config)
         except ConfigError as exc:
             raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
-        agent = cls(cfg.task if task is None else task, cfg)  # type: ignore[call-arg]
+        # The checkpoint holds the buffer: a seed dataset is not read again.
+        agent = cls(cfg.task if task is None else task, _without_seed(cfg))  # type: ignore[call-arg]
+        agent.config = cfg
         try:
             agent._restore(ckpt)
         except CheckpointError:

@@ -295,6 +295,7 @@ class FlatDTSIL(AgentBase):
         obs_shape = None if a.net.encoder == "none" else tuple(obs_space.shape)
 
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
+        self._seed_from_config()
         follower = self._make_follower(a.num_envs) if self.algo.uses_demo else None
         self.policy: TrajectoryPolicy | None = None
         self.optimizer: torch.optim.Optimizer | None = None

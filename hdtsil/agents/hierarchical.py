@@ -174,6 +174,7 @@ class HierarchicalDTSIL(AgentBase):
         self.high = _Level("high-level", high, make_optimizer(high, a.ppo))
         self.low = _Level("low-level", low, make_optimizer(low, a.ppo))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
+        self._seed_from_config()
         self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
         self.ppo_rng = np.random.default_rng(seeds.ppo)
         self.sl_rng = np.random.default_rng(seeds.sl)

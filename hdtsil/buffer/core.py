@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
@@ -125,10 +126,21 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
             is_zero=True,
         )
 
-    def entries(self) -> Iterator[BufferEntry]:
-        """Every entry in creation order, with its trajectory (for tests, logs and export)."""
+    def entries(self, order: str = "created") -> Iterator[BufferEntry]:
+        """Every entry with its trajectory (for tests, logs and export), in ``order``:
+        ``"created"`` (when its cell was first reached) or ``"stored"`` (when its present
+        trajectory was stored: the store keeps episodes in arrival order). Offered again to an
+        empty buffer in stored order, the trajectories rebuild the same entries, ties included
+        (Alg. 3 keeps the first of equal trajectories)."""
         d = self.spec.dim
-        for i in range(len(self)):
+        if order == "created":
+            indices: Any = range(len(self))
+        elif order == "stored":
+            n = len(self)
+            indices = np.lexsort((self._entries["step"][:n], self._entries["ep"][:n])).tolist()
+        else:
+            raise ValueError(f"order must be 'created' or 'stored', got {order!r}")
+        for i in indices:
             key = tuple(int(v) for v in self._entries["key"][i])
             count = int(self._entries["count"][i])
             if self.config.random_initial:

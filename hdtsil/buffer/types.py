@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -144,6 +144,11 @@ class BufferConfig:
     mazes): sampling and ``top`` draw only among the entries of the group of the given start
     embeddings, each group with its own top-K and visit counts. Empty: one group. Not
     together with ``random_initial`` (which groups by the whole start cell)."""
+    seed_dataset: str | None = field(default=None, compare=False)
+    """A LeRobot dataset directory whose episodes seed a new run's buffer (:mod:`hdtsil.lerobot`,
+    the LeRobot environment): read once when the agent is built at step 0, never on resume.
+    An instruction to the agent, not a setting of the buffer: not compared; kept in files (as
+    where the run's first trajectories came from) only when set."""
 
     def __post_init__(self) -> None:
         dims = self.group_dims
@@ -169,6 +174,13 @@ class BufferConfig:
                 f"BufferConfig.obs_max_visits must be None or an int >= 1, "
                 f"got {self.obs_max_visits!r}"
             )
+        if self.seed_dataset is not None and not (
+            isinstance(self.seed_dataset, str) and self.seed_dataset
+        ):
+            raise ValueError(
+                f"BufferConfig.seed_dataset must be None or a directory path, "
+                f"got {self.seed_dataset!r}"
+            )
         if not (math.isfinite(self.reward_resolution) and self.reward_resolution > 0):
             raise ValueError(
                 f"BufferConfig.reward_resolution must be positive, got {self.reward_resolution}"
@@ -178,6 +190,8 @@ class BufferConfig:
         """JSON-ready form (schedule through :func:`schedule_to_dict`)."""
         out: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self)}
         out["schedule"] = schedule_to_dict(self.schedule)
+        if self.seed_dataset is None:
+            del out["seed_dataset"]
         if not self.group_dims:  # files of ungrouped buffers stay as they were before it
             del out["group_dims"]
         else:

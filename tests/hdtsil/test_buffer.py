@@ -930,3 +930,30 @@ def test_a_crash_mid_write_leaves_the_previous_file(tmp_path, monkeypatch):
 def ep3_long() -> Episode:
     xy = [(i % 5, (i // 5) % 5, i // 25) for i in range(60)]
     return Episode(np.asarray(xy, np.float32), np.zeros(59, np.int64), np.ones(59, np.float32))
+
+
+@settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(stream=episode_streams(), cfg=configs)
+def test_stored_order_rebuilds_the_same_entries(stream, cfg):
+    """Offered to an empty buffer in ``entries("stored")`` order, the stored trajectories
+    rebuild the same cells with the same trajectories, ties included (what a LeRobot export
+    and re-import relies on)."""
+    eps, _ = stream
+    buf = TrajectoryBuffer(SPEC3, cfg, seed=0)
+    buf.add_episodes(eps)
+    order = list(buf.entries("stored"))
+    assert sorted(map(tuple, (e.key for e in order))) == sorted(e.key for e in buf.entries())
+    again = TrajectoryBuffer(SPEC3, cfg, seed=0)
+    again.add_episodes([Episode(e.demo.embeddings, e.demo.actions, e.demo.rewards) for e in order])
+    a, b = entry_map(buf), entry_map(again)
+    assert a.keys() == b.keys()
+    for k, e in a.items():
+        np.testing.assert_array_equal(b[k].demo.embeddings, e.demo.embeddings)
+        np.testing.assert_array_equal(b[k].demo.actions, e.demo.actions)
+        np.testing.assert_array_equal(b[k].demo.rewards, e.demo.rewards)
+
+
+def test_entries_order_is_checked():
+    buf = TrajectoryBuffer(SPEC2, BufferConfig(), seed=0)
+    with pytest.raises(ValueError, match="order must be 'created' or 'stored'"):
+        list(buf.entries("newest"))
