@@ -2,12 +2,13 @@
 
     .venv-lerobot/bin/python bench/bench_lerobot.py RUN_DIR [RUN_DIR ...] --out RESULT.json
 
-For each run directory: export every stored trajectory (``hdtsil.lerobot.export_run``), load
-the dataset back with ``LeRobotDataset`` and compare episode count, frame counts per episode,
-actions, states and rewards with the buffer's; seed an empty buffer from the dataset and
-compare its entries with the run's (cells, trajectories); where the export has images, train
-an ACT policy a few steps on it. Times each step. The result file records the command, the
-commit and whether the tree was clean.
+For each run directory: export every stored trajectory (``hdtsil.lerobot.export_run``, with
+the embedding also as environment state), load the dataset back with ``LeRobotDataset`` and
+compare episode count, frame counts per episode, actions, states and rewards with the
+buffer's; seed an empty buffer from the dataset and compare its entries with the run's (cells,
+trajectories); train an ACT policy a few steps on it (on its images, or on the environment
+state where it has none). Times each step. The result file records the command, the commit
+and whether the tree was clean.
 """
 
 from __future__ import annotations
@@ -55,7 +56,10 @@ def _act_steps(ds, steps: int) -> list[float]:
     from lerobot.policies.act.modeling_act import ACTPolicy
 
     feats = dataset_to_policy_features(ds.meta.features)
-    inputs = {k: f for k, f in feats.items() if k in ("observation.state", "observation.image")}
+    wanted = ("observation.state", "observation.image")
+    if "observation.image" not in feats:
+        wanted = ("observation.state", "observation.environment_state")
+    inputs = {k: f for k, f in feats.items() if k in wanted}
     outputs = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
     cfg = ACTConfig(
         input_features=inputs,
@@ -91,7 +95,7 @@ def check_run(run: Path, work: Path, act_steps: int) -> dict:
     entries = select_entries(buffer)
     out = work / run.name
     t0 = time.perf_counter()
-    summary = export_run(run, out)
+    summary = export_run(run, out, env_state=True)
     t_export = time.perf_counter() - t0
     t0 = time.perf_counter()
     ds = LeRobotDataset(f"local/{out.name}", root=out)
@@ -147,10 +151,12 @@ def check_run(run: Path, work: Path, act_steps: int) -> dict:
         "load_s": round(t_load, 2),
         "read_and_seed_s": round(t_seed, 2),
     }
-    if summary.images and act_steps:
+    if act_steps:
         t0 = time.perf_counter()
         losses = _act_steps(ds, act_steps)
         result["act"] = {
+            "inputs": "observation.state + "
+            + ("observation.image" if summary.images else "observation.environment_state"),
             "steps": len(losses),
             "first_loss": losses[0],
             "last_loss": losses[-1],

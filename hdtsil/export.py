@@ -3,7 +3,7 @@
 ::
 
     python -m hdtsil.export lerobot RUN_DIR --out DIR [--top K | --all] [--repo-id local/NAME]
-                                     [--fps N]
+                                     [--fps N] [--env-state]
 
 Writes the run's buffer trajectories (all of them by default, or the K best by total reward)
 through LeRobot's own API (:mod:`hdtsil.lerobot` documents the features); ``DIR`` must not
@@ -33,6 +33,12 @@ def _parser() -> argparse.ArgumentParser:
     which.add_argument("--all", action="store_true", help="every stored trajectory (default)")
     lr.add_argument("--repo-id", default=None, help="dataset id (default local/<out name>)")
     lr.add_argument("--fps", type=int, default=None, help="frames per second (default: the task's)")
+    lr.add_argument(
+        "--env-state",
+        action="store_true",
+        help="the embedding also as observation.environment_state (for ACT / diffusion "
+        "policies on exports without images)",
+    )
     return p
 
 
@@ -43,7 +49,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         summary = export_run(args.run_dir, args.out, top=args.top, repo_id=args.repo_id,
-                             fps=args.fps)  # fmt: skip
+                             fps=args.fps, env_state=args.env_state)  # fmt: skip
     except (LeRobotError, BufferFormatError, OSError) as exc:
         print(f"python -m hdtsil.export: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

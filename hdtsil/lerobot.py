@@ -7,21 +7,19 @@ and read through LeRobot's own API (``LeRobotDataset.create`` / ``add_frame`` /
 hub: ``HF_HUB_OFFLINE`` is set before LeRobot is imported.
 
 One LeRobot episode per stored trajectory e_0 .. e_T, a_0 .. a_{T-1}, r_0 .. r_{T-1}: T
-frames, frame t holding
+frames, frame t holding:
 
-==========================  ===========================================================
-``observation.state``       e_t, the embedding (float32, D)
-``next.observation.state``  e_{t+1} (float32, D): the last frame carries the end state
-``action``                  a_t: int64 (1,) for a discrete task, float32 (A,) for a
-                            continuous one
-``next.reward``             r_t (float32, 1)
-``next.done``               true on the trajectory's last step (the end of the
-                            demonstration, which may be a prefix of the episode run)
-``observation.image``       the observation o_t as an RGB image, where the buffer kept
-                            observations for every exported trajectory
-``task``                    the task's description, or ``"<task>: maze structure <id>"``
-                            for suites of mazes (the structure id is part of the cell)
-==========================  ===========================================================
+- ``observation.state``: e_t, the embedding (float32, D);
+- ``next.observation.state``: e_{t+1} (the last frame carries the end state);
+- ``action``: a_t, int64 (1,) on a discrete task, float32 (A,) on a continuous one;
+- ``next.reward``: r_t (float32, 1);
+- ``next.done``: true on the trajectory's last step (the end of the demonstration, which may
+  be a prefix of the episode the agent ran);
+- ``observation.image``: o_t as an RGB image, where the buffer kept observations of every
+  exported trajectory;
+- ``observation.environment_state``: e_t again, with ``env_state`` (``--env-state``);
+- ``task``: the task's description, or ``"<task>: maze structure <id>"`` on suites of mazes
+  (the structure id is part of the cell).
 
 ``meta/hdtsil.json`` beside LeRobot's own metadata records the task, the embedding spec, the
 action space, the source run and, per episode, its cell, visit count and total reward.
@@ -67,6 +65,7 @@ VERSION = 1
 META_FILE = "meta/hdtsil.json"
 STATE = "observation.state"
 NEXT_STATE = "next.observation.state"
+ENV_STATE = "observation.environment_state"
 IMAGE = "observation.image"
 ACTION = "action"
 REWARD = "next.reward"
@@ -190,7 +189,9 @@ def _action_info(task: Any) -> dict[str, Any]:
     raise LeRobotError(f"task {task.name!r}: action space {space} is neither Discrete nor Box")
 
 
-def _features(dim: int, action: dict[str, Any], image_shape: tuple[int, ...] | None) -> dict:
+def _features(
+    dim: int, action: dict[str, Any], image_shape: tuple[int, ...] | None, env_state: bool
+) -> dict:
     names = [f"e{i}" for i in range(dim)]
     feats: dict[str, dict[str, Any]] = {
         STATE: {"dtype": "float32", "shape": (dim,), "names": names},
@@ -207,6 +208,8 @@ def _features(dim: int, action: dict[str, Any], image_shape: tuple[int, ...] | N
             "shape": (a_dim,),
             "names": [f"a{i}" for i in range(a_dim)],
         }
+    if env_state:
+        feats[ENV_STATE] = {"dtype": "float32", "shape": (dim,), "names": names}
     if image_shape is not None:
         feats[IMAGE] = {
             "dtype": "image",
@@ -248,11 +251,14 @@ def export_buffer(
     top: int | None = None,
     repo_id: str | None = None,
     fps: int | None = None,
+    env_state: bool = False,
     source: dict[str, Any] | None = None,
 ) -> ExportSummary:
     """Write the buffer's trajectories (all, or the ``top`` best) to a new LeRobot dataset at
     ``out``. Written into a temporary sibling directory and renamed at the end: ``out`` is
-    either the whole dataset or absent. ``out`` must not exist."""
+    either the whole dataset or absent. ``out`` must not exist. ``env_state``: the embedding
+    also as ``observation.environment_state`` (what LeRobot's ACT and diffusion policies
+    accept in place of an image)."""
     from hdtsil.agents.flat import resolve_task
 
     task = resolve_task(task)
@@ -277,7 +283,9 @@ def export_buffer(
     if fps < 1:
         raise LeRobotError(f"fps must be >= 1, got {fps}")
     repo_id = repo_id or f"local/{out.name}"
-    feats = _features(buffer.spec.dim, action, images[0].shape[1:] if has_images else None)
+    feats = _features(
+        buffer.spec.dim, action, images[0].shape[1:] if has_images else None, env_state
+    )
     group_dims = buffer.config.group_dims
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     if tmp.exists():
@@ -301,6 +309,7 @@ def export_buffer(
                     frame: dict[str, Any] = {
                         STATE: emb[t],
                         NEXT_STATE: emb[t + 1],
+                        **({ENV_STATE: emb[t]} if env_state else {}),
                         REWARD: rews[t : t + 1],
                         DONE: np.array([t == d.length - 1]),
                         "task": text,
@@ -334,6 +343,7 @@ def export_buffer(
             "action": action,
             "fps": fps,
             "images": has_images,
+            "env_state": env_state,
             "image_note": image_note,
             "selection": "all" if top is None else f"top {top}",
             "source": source or {},
@@ -360,6 +370,7 @@ def export_run(
     top: int | None = None,
     repo_id: str | None = None,
     fps: int | None = None,
+    env_state: bool = False,
 ) -> ExportSummary:
     """:func:`export_buffer` of a run directory's buffer file, for the task of its config."""
     from hdtsil import driver
@@ -378,7 +389,10 @@ def export_run(
     buffer = TrajectoryBuffer.load(buf_path)
     source = {"run": str(run.resolve()), "algo": cfg.agent.algo, "seed": cfg.seed,
               "total_steps": cfg.total_steps}  # fmt: skip
-    return export_buffer(buffer, cfg.task, out, top=top, repo_id=repo_id, fps=fps, source=source)
+    return export_buffer(
+        buffer, cfg.task, out, top=top, repo_id=repo_id, fps=fps, env_state=env_state,
+        source=source,
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- import

@@ -202,16 +202,16 @@ def test_images_are_the_buffers_observations_and_tasks_name_the_structure(image_
         assert ds[int(s)]["task"] == f"train12: maze structure {sid}"
 
 
-def test_an_act_policy_trains_on_the_export(image_export):
+def _act_trains(out: Path, inputs_wanted: tuple[str, ...]) -> list[float]:
     from lerobot.configs.types import FeatureType
     from lerobot.datasets.utils import dataset_to_policy_features
     from lerobot.policies.act.configuration_act import ACTConfig
     from lerobot.policies.act.modeling_act import ACTPolicy
 
-    out, _ = image_export
-    ds = LeRobotDataset("local/ds", root=out)
+    ds = LeRobotDataset(f"local/{out.name}", root=out)
     feats = dataset_to_policy_features(ds.meta.features)
-    inputs = {k: f for k, f in feats.items() if k in ("observation.state", "observation.image")}
+    inputs = {k: f for k, f in feats.items() if k in inputs_wanted}
+    assert set(inputs) == set(inputs_wanted)
     outputs = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
     cfg = ACTConfig(
         input_features=inputs,
@@ -243,6 +243,24 @@ def test_an_act_policy_trains_on_the_export(image_export):
         losses.append(float(loss.detach()))
         if step == 3:
             break
+    return losses
+
+
+def test_an_act_policy_trains_on_the_image_export(image_export):
+    losses = _act_trains(image_export[0], ("observation.state", "observation.image"))
+    assert len(losses) == 4 and all(np.isfinite(losses))
+
+
+def test_an_act_policy_trains_on_an_apple_gold_export_with_env_state(apple_run, tmp_path):
+    out = tmp_path / "envstate"
+    export_run(apple_run, out, env_state=True)
+    ds = LeRobotDataset("local/envstate", root=out)
+    np.testing.assert_array_equal(
+        np.asarray(ds.hf_dataset.with_format(None).data.column("observation.environment_state")
+                   .to_pylist()),
+        np.asarray(ds.hf_dataset.with_format(None).data.column("observation.state").to_pylist()),
+    )  # fmt: skip
+    losses = _act_trains(out, ("observation.state", "observation.environment_state"))
     assert len(losses) == 4 and all(np.isfinite(losses))
 
 
