@@ -105,7 +105,7 @@ def plot_run_trajectories(
     task = registry.get(cfg.task)
     buffer = TrajectoryBuffer.load(buf_path)
     demos = select_trajectories([e.demo for e in buffer.entries()], limit)
-    spec = task.embedding_spec
+    spec = buffer.spec  # the run's cells (a run may set its own cell size)
     if len(spec.location_dims) < 2:
         raise ValueError(f"task {cfg.task!r} has fewer than two location dimensions to draw")
     dims = (spec.location_dims[0], spec.location_dims[1])

@@ -262,10 +262,12 @@ def export_buffer(
     from hdtsil.agents.flat import resolve_task
 
     task = resolve_task(task)
-    if buffer.spec != task.embedding_spec:
+    ref = task.embedding_spec  # a run may set its own cell size: dimensions must agree
+    if (buffer.spec.dim, buffer.spec.location_dims) != (ref.dim, ref.location_dims):
         raise LeRobotError(
-            f"the buffer's embedding spec {buffer.spec} is not task {task.name!r}'s "
-            f"{task.embedding_spec}"
+            f"the buffer's embeddings ({buffer.spec.dim} dimensions, locations "
+            f"{buffer.spec.location_dims}) are not task {task.name!r}'s ({ref.dim}, "
+            f"{ref.location_dims})"
         )
     out = Path(out)
     if out.exists():

@@ -31,6 +31,7 @@ the policy networks are not given the id (``EmbeddingSpec.net_dims``).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -91,6 +92,9 @@ class TaskOption:
     """Smallest allowed value of a number."""
     high: float | None = None
     """Largest allowed value of a number."""
+    applies_to: str = "env"
+    """``"env"``: a keyword of the env factories; ``"cell"``: the cell side δ of the
+    embedding's location dimensions (:meth:`TaskSpec.embedding_for`; 0 keeps the task's)."""
 
     def convert(self, raw: Any, task: str) -> Any:
         """``raw`` (a string from the command line, or JSON data) as a checked value."""
@@ -154,6 +158,23 @@ class TaskSpec:
         out = {o.name: o.default for o in self.options}
         out.update(self.check_options(options))
         return out
+
+    def env_options(self, options: Mapping[str, Any] | None) -> dict[str, Any]:
+        """The checked options that go to the env factories (not the cell-size option)."""
+        checked = self.check_options(options)
+        return {k: v for k, v in checked.items() if self.option(k).applies_to == "env"}
+
+    def embedding_for(self, options: Mapping[str, Any] | None = None) -> EmbeddingSpec:
+        """The embedding spec a run with these options uses: the task's, with the cell side
+        δ of the location dimensions from a ``"cell"`` option when it is set above 0."""
+        spec = self.embedding_spec
+        for opt in self.options:
+            if opt.applies_to != "cell":
+                continue
+            value = self.resolved_options(options)[opt.name]
+            if value:
+                spec = dataclasses.replace(spec, delta=float(value))
+        return spec
 
     def make_env(self, **kw: Any) -> gymnasium.Env:
         """One environment of the task; ``kw`` goes to the env (e.g. ``obs_type="rgb"``)."""
@@ -246,6 +267,16 @@ APPLE_GOLD_OPTIONS = (
         "sticky_prob", float, 0.0, "repeat the previous action with this probability", (), 0, 1
     ),
     TaskOption("start_anywhere", bool, False, "start on any floor cell outside the gold region"),
+    TaskOption(
+        "cell_size",
+        float,
+        0.0,
+        "cell side delta on the normalised location (0: one grid square; the paper's 0.1)",
+        (),
+        0,
+        1,
+        applies_to="cell",
+    ),
 )
 """Options of every Apple-Gold task (tasks/apple_gold.py documents their semantics)."""
 

@@ -288,7 +288,7 @@ class FlatDTSIL(AgentBase):
         runtime.configure(cfg.torch_threads, cfg.tune_allocator)
         self.device = torch.device(cfg.device)
         self.seeds = seeds = component_seeds(cfg.seed)
-        spec = self.task.embedding_spec
+        spec = self.task.embedding_for(cfg.task_options)
         self.spec = spec
         env = self._make_env(self.task, a.num_envs)
         obs_space = env.single_observation_space
@@ -365,7 +365,7 @@ class FlatDTSIL(AgentBase):
 
     def _make_env(self, task: Any, num_envs: int) -> Any:
         """A vector env of ``task`` with the run's task options."""
-        return task.make_vector_env(num_envs, **task.check_options(self.config.task_options))
+        return task.make_vector_env(num_envs, **task.env_options(self.config.task_options))
 
     def _make_follower(self, num_envs: int) -> DemoFollower:
         im = self.config.agent.imitation

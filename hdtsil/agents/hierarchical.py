@@ -145,7 +145,7 @@ class HierarchicalDTSIL(AgentBase):
                 f"HierarchicalDTSIL needs a task of maze structures with ids (train12), "
                 f"task {self.task.name!r} has none"
             )
-        spec = self.task.embedding_spec
+        spec = self.task.embedding_for(cfg.task_options)
         self.spec = spec
         if not a.buffer.group_dims or max(a.buffer.group_dims) >= spec.dim:
             raise ConfigError(
@@ -198,7 +198,7 @@ class HierarchicalDTSIL(AgentBase):
     # ------------------------------------------------------------------ wiring
 
     def _options(self, task: Any) -> dict[str, Any]:
-        opts = dict(task.check_options(self.config.task_options))
+        opts = dict(task.env_options(self.config.task_options))
         if opts.setdefault("obs_type", "rgb") != "rgb":
             raise ConfigError(
                 "HierarchicalDTSIL observes the map image: task.obs_type must be 'rgb', got "

@@ -354,3 +354,33 @@ def test_greedy_evaluation_takes_the_most_probable_action():
 
     col, col2 = greedy_collector(4), greedy_collector(99)
     np.testing.assert_array_equal(col.collect().rollout.actions, col2.collect().rollout.actions)
+
+
+def test_cell_size_option_sets_the_runs_cells_and_never_reaches_the_env(tmp_path):
+    """``--set task.cell_size=0.1`` (Appendix E.2): the agent's spec, its buffer and its
+    imitation reward use cells of 0.1 of the normalised location; the env factories never see
+    the option; 0 keeps one grid square."""
+    task = tasks.registry.get("apple_gold")
+    assert task.embedding_for({}) == task.embedding_spec
+    assert task.embedding_for({"cell_size": "0"}) == task.embedding_spec
+    assert task.embedding_for({"cell_size": "0.12"}).delta == (0.12, 0.12)
+    assert task.env_options({"cell_size": "0.1", "sticky_prob": "0.2"}) == {"sticky_prob": 0.2}
+    with pytest.raises(tasks.registry.TaskOptionError, match="cell_size must be <= 1"):
+        task.check_options({"cell_size": "2"})
+    cfg = apply_overrides(
+        default_config("apple_gold", "dtsil"),
+        ["ppo.num_envs=4", "ppo.num_steps=16", "task.cell_size=0.1", "progress=false",
+         "tensorboard=false"],
+    )  # fmt: skip
+    agent = FlatDTSIL("apple_gold", cfg)
+    assert agent.spec.delta == (0.1, 0.1) and agent.buffer.spec.delta == (0.1, 0.1)
+    agent.train(256, run_dir=tmp_path / "run")
+    entries = list(agent.buffer.entries())
+    ends = np.stack([e.demo.embeddings[-1] for e in entries])
+    assert [e.key for e in entries] == [tuple(k) for k in agent.spec.cell_keys(ends).tolist()]
+    seen = np.concatenate([e.demo.embeddings for e in entries])
+    squares = {tuple(k) for k in task.embedding_spec.cell_keys(seen).tolist()}
+    cells = {tuple(k) for k in agent.spec.cell_keys(seen).tolist()}
+    assert len(cells) < len(squares)  # coarser cells: several squares share one
+    resumed = FlatDTSIL.resume(tmp_path / "run")
+    assert resumed.spec == agent.spec
