@@ -136,6 +136,9 @@ class TaskSpec:
     """The method ``python -m hdtsil.train --tasks NAME`` trains when ``--algo`` is not given."""
     structure_ids: tuple[int, ...] = ()
     """Global id of each structure (``structures`` order), the same across suites."""
+    room_dim: int | None = None
+    """Embedding dimension holding the room (Atari): the flat agent then logs
+    ``rooms_visited`` and ``cells_per_room`` from its buffer's cells."""
     fps: int = 10
     """Agent steps per second of simulated time, stated in exports (LeRobot datasets): the
     MuJoCo mazes step 0.1 s, Atari 4 frames of 60 Hz (15); grid worlds have no clock (10)."""
@@ -541,6 +544,7 @@ def _register_atari(name: str, game: str, sticky: bool) -> None:
             vector_env_factory=make_vector_env,
             time_limit_terminal=False,
             default_algo="dtsil",
+            room_dim=0,
             fps=15,  # 4 emulator frames of 60 Hz per agent step
         )
     )

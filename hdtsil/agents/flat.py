@@ -266,7 +266,8 @@ class FlatDTSIL(AgentBase):
     """
 
     extra_columns: tuple[str, ...] = ()
-    """Metric columns beyond the core ones (none: the core columns are DTSIL's)."""
+    """Metric columns beyond the core ones: ``rooms_visited`` and ``cells_per_room`` on tasks
+    with a room dimension (Atari), else none (the core columns are DTSIL's)."""
 
     def __init__(
         self,
@@ -296,6 +297,9 @@ class FlatDTSIL(AgentBase):
 
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
         self._seed_from_config()
+        self.room_dim: int | None = getattr(self.task, "room_dim", None)
+        if self.room_dim is not None:
+            self.extra_columns = ("rooms_visited", "cells_per_room")
         follower = self._make_follower(a.num_envs) if self.algo.uses_demo else None
         self.policy: TrajectoryPolicy | None = None
         self.optimizer: torch.optim.Optimizer | None = None
@@ -424,7 +428,19 @@ class FlatDTSIL(AgentBase):
             clip_frac=s.clip_frac,
             sil_loss=s.sil_loss,
             buffer_bytes=int(self.buffer.nbytes),
+            extra=self._room_metrics(),
         )
+
+    def _room_metrics(self) -> dict[str, float]:
+        """Rooms among the buffer's cells and cells per room (tasks with a room dimension)."""
+        if self.room_dim is None:
+            return {}
+        keys = self.buffer.end_keys()
+        rooms = len(np.unique(keys[:, self.room_dim])) if len(keys) else 0
+        return {
+            "rooms_visited": float(rooms),
+            "cells_per_room": len(keys) / rooms if rooms else math.nan,
+        }
 
     # ------------------------------------------------------------------ acting
 

@@ -148,6 +148,13 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
             else:
                 yield BufferEntry(key, None, count, self._demo(i, False))
 
+    def end_keys(self) -> np.ndarray:
+        """(n, D) int64 cell keys of every entry's end state, in creation order (a copy): the
+        cells the buffer holds, for statistics such as rooms visited."""
+        keys = self._entries["key"][: len(self)]
+        d = self.spec.dim
+        return np.array(keys[:, d:] if self.config.random_initial else keys, dtype=np.int64)
+
     def lookup(self, end: np.ndarray, start: np.ndarray | None = None) -> BufferEntry | None:
         """The entry of the cell of embedding ``end`` (and of ``start`` in random-initial mode)."""
         k = self.spec.cell_keys(np.asarray(end).reshape(1, -1))

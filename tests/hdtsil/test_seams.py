@@ -384,3 +384,28 @@ def test_cell_size_option_sets_the_runs_cells_and_never_reaches_the_env(tmp_path
     assert len(cells) < len(squares)  # coarser cells: several squares share one
     resumed = FlatDTSIL.resume(tmp_path / "run")
     assert resumed.spec == agent.spec
+
+
+def test_room_columns_count_the_rooms_of_the_buffers_cells(tmp_path):
+    """A task with a room dimension (Atari's room; here Apple-Gold's reward dimension stands
+    in for it) gets ``rooms_visited`` (distinct rooms among the buffer's end cells) and
+    ``cells_per_room`` columns."""
+    task = replace(tasks.registry.get("apple_gold"), room_dim=2)
+    cfg = apply_overrides(
+        default_config("apple_gold", "dtsil"),
+        ["ppo.num_envs=8", "ppo.num_steps=64", "progress=false", "tensorboard=false"],
+    )
+    agent = FlatDTSIL(task, cfg)
+    assert agent.extra_columns == ("rooms_visited", "cells_per_room")
+    rows = agent.train(2048, run_dir=tmp_path / "run")
+    ends = np.stack([e.demo.embeddings[-1] for e in agent.buffer.entries()])
+    rooms = len({round(float(v), 4) for v in ends[:, 2]})
+    assert rooms >= 2  # apples were eaten: several reward levels
+    assert rows[-1].get("rooms_visited") == rooms
+    assert rows[-1].get("cells_per_room") == pytest.approx(len(agent.buffer) / rooms)
+    np.testing.assert_array_equal(
+        agent.buffer.end_keys(), np.array([e.key for e in agent.buffer.entries()])
+    )
+    header = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[-2:] == ["rooms_visited", "cells_per_room"]
+    assert FlatDTSIL("apple_gold", cfg).extra_columns == ()

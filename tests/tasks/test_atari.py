@@ -176,3 +176,5 @@ def test_tasks_defaults_and_a_smoke_run_through_the_cli(tmp_path):
             "--set", "net.cnn_units=32"]  # fmt: skip
     assert main(args) == 0
     assert main(["--out", str(out), "--resume", "--steps", "96", "--no-progress"]) == 0
+    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[-2:] == ["rooms_visited", "cells_per_room"]
