@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hdtsil.buffer import TrajectoryBuffer  # noqa: E402
-from hdtsil.lerobot import _lerobot_dataset, export_run, read_episodes, select_entries  # noqa: E402
+from hdtsil.lerobot import _lerobot_dataset, export_run, seed_buffer, select_entries  # noqa: E402
 
 
 def _git() -> dict:
@@ -113,9 +113,8 @@ def check_run(run: Path, work: Path, act_steps: int) -> dict:
         np.array_equal(r.reshape(-1), e.demo.rewards) for r, e in zip(rews, entries, strict=True)
     )
     t0 = time.perf_counter()
-    episodes = read_episodes(out, json.loads((run / "config.json").read_text())["task"])
     seeded = TrajectoryBuffer(buffer.spec, buffer.config, seed=0)
-    seeded.add_episodes(episodes)
+    seed_buffer(seeded, out, json.loads((run / "config.json").read_text())["task"])
     t_seed = time.perf_counter() - t0
 
     def cells(buf):

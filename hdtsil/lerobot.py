@@ -25,8 +25,11 @@ frames, frame t holding:
 action space, the source run and, per episode, its cell, visit count and total reward.
 
 Seeding (``--set buffer.seed_dataset=DIR``): each episode becomes an :class:`Episode` handed
-to the buffer's ordinary update (Alg. 3), so a seeded buffer is what the buffer would hold
-had the agent run those trajectories. ``observation.state`` must be the task's embedding
+to the buffer's ordinary update (Alg. 3, and in random-initial mode Alg. 5's grafts), so a
+seeded buffer is what the buffer would hold had the agent run those trajectories. An hdtsil
+export is offered without grafting again (its trajectories include the source buffer's grafts)
+and in the order its trajectories were stored: it rebuilds the exported buffer's cells and
+trajectories exactly. ``observation.state`` must be the task's embedding
 (same width; for a dataset not written here, its states are taken as embeddings). Without
 ``next.observation.state`` the end state is unknown: the episode's last frame then gives the
 last state and its action and reward are dropped. Seeded trajectories carry no observations.
@@ -55,6 +58,7 @@ __all__ = [
     "ExportSummary",
     "export_buffer",
     "export_run",
+    "is_buffer_export",
     "read_episodes",
     "seed_buffer",
     "select_entries",
@@ -484,11 +488,31 @@ def _check_actions(acts: np.ndarray, action: dict[str, Any], where: str) -> np.n
     return a
 
 
-def seed_buffer(buffer: TrajectoryBuffer, path: str | os.PathLike[str], task: Any) -> int:
-    """Add the dataset's episodes to ``buffer`` (its ordinary update, Alg. 3); returns their
-    number. Nothing is added when any episode is refused."""
+def is_buffer_export(path: str | os.PathLike[str]) -> bool:
+    """Whether the dataset at ``path`` is a buffer export of hdtsil (``meta/hdtsil.json``)."""
+    meta = Path(path) / META_FILE
+    if not meta.is_file():
+        return False
+    try:
+        return json.loads(meta.read_text(encoding="utf-8")).get("format") == FORMAT
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        return False
+
+
+def seed_buffer(
+    buffer: TrajectoryBuffer,
+    path: str | os.PathLike[str],
+    task: Any,
+    graft: bool | None = None,
+) -> int:
+    """Add the dataset's episodes to ``buffer`` (its ordinary update: Alg. 3, and Alg. 5's
+    grafts in random-initial mode); returns their number. Nothing is added when any episode is
+    refused. ``graft`` (default: not for an hdtsil buffer export, whose trajectories already
+    include their grafts, so that re-seeding rebuilds the exported buffer; yes otherwise)."""
     episodes = read_episodes(path, task)
-    buffer.add_episodes(episodes)
+    if graft is None:
+        graft = not is_buffer_export(path)
+    buffer.add_episodes(episodes, graft=graft)
     return len(episodes)
 
 

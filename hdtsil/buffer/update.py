@@ -70,12 +70,14 @@ class _UpdateMixin:
         """Offer every prefix of a finished episode to the buffer (Alg. 3; Alg. 5 if enabled)."""
         self.add_episodes((episode,))
 
-    def add_episodes(self, episodes: Iterable[Episode]) -> None:
+    def add_episodes(self, episodes: Iterable[Episode], graft: bool = True) -> None:
         """Add finished episodes in order; same result as calling add_episode on each.
 
         Ordinary updates of consecutive episodes are done in one vectorised pass; in
         random-initial mode an episode with positive total reward is handled on its own
-        (its grafts depend on the buffer as the episodes before it left it).
+        (its grafts depend on the buffer as the episodes before it left it). ``graft=False``
+        offers the prefixes only (Alg. 3, no Alg. 5): for trajectories that already include
+        their grafts, such as a buffer's own stored trajectories offered again.
         """
         eps = list(episodes)
         for i, ep in enumerate(eps):
@@ -89,7 +91,7 @@ class _UpdateMixin:
         if not eps:
             return
         self._tables = None
-        if not self.config.random_initial:
+        if not (self.config.random_initial and graft):
             self._offer(self._prepare(eps))
         else:
             res = self.config.reward_resolution

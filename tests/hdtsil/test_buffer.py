@@ -935,19 +935,23 @@ def ep3_long() -> Episode:
 @settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(stream=episode_streams(), cfg=configs)
 def test_stored_order_rebuilds_the_same_entries(stream, cfg):
-    """Offered to an empty buffer in ``entries("stored")`` order, the stored trajectories
-    rebuild the same cells with the same trajectories, ties included (what a LeRobot export
-    and re-import relies on)."""
+    """Offered to an empty buffer in ``entries("stored")`` order (without grafting again: they
+    include their grafts), the stored trajectories rebuild the same cells with the same
+    trajectories, ties included (what a LeRobot export and re-import relies on)."""
     eps, _ = stream
     buf = TrajectoryBuffer(SPEC3, cfg, seed=0)
     buf.add_episodes(eps)
     order = list(buf.entries("stored"))
     assert sorted(map(tuple, (e.key for e in order))) == sorted(e.key for e in buf.entries())
     again = TrajectoryBuffer(SPEC3, cfg, seed=0)
-    again.add_episodes([Episode(e.demo.embeddings, e.demo.actions, e.demo.rewards) for e in order])
+    again.add_episodes(
+        [Episode(e.demo.embeddings, e.demo.actions, e.demo.rewards) for e in order], graft=False
+    )
     a, b = entry_map(buf), entry_map(again)
     assert a.keys() == b.keys()
     for k, e in a.items():
+        assert b[k].demo.total_reward == e.demo.total_reward, k
+        assert b[k].demo.length == e.demo.length, k
         np.testing.assert_array_equal(b[k].demo.embeddings, e.demo.embeddings)
         np.testing.assert_array_equal(b[k].demo.actions, e.demo.actions)
         np.testing.assert_array_equal(b[k].demo.rewards, e.demo.rewards)

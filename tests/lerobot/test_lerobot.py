@@ -30,7 +30,9 @@ from hdtsil.lerobot import (  # noqa: E402
     LeRobotError,
     export_buffer,
     export_run,
+    is_buffer_export,
     read_episodes,
+    seed_buffer,
     select_entries,
 )
 
@@ -103,7 +105,7 @@ def test_round_trip_seeds_a_buffer_with_the_same_trajectories(apple_run, tmp_pat
     orig = TrajectoryBuffer.load(apple_run / "buffer")
     export_run(apple_run, tmp_path / "ds")
     seeded = TrajectoryBuffer(orig.spec, orig.config, seed=0)
-    seeded.add_episodes(read_episodes(tmp_path / "ds", "apple_gold"))
+    assert seed_buffer(seeded, tmp_path / "ds", "apple_gold") == len(select_entries(orig))
 
     def cells(buf):
         return {(e.key, e.start_key): e.demo for e in buf.entries()}
@@ -323,6 +325,7 @@ def test_bad_datasets_are_refused_naming_the_field(apple_run, tmp_path):
     # without next.observation.state the last frame is the end state: its action is dropped
     (ep,) = read_episodes(bad, "apple_gold")
     assert ep.length == 2
+    assert is_buffer_export(out) and not is_buffer_export(bad)  # a foreign dataset is grafted
     w = LeRobotDataset.create("local/bad2", fps=10, features=feats, root=tmp_path / "bad2",
                               use_videos=False)  # fmt: skip
     for t in range(3):
