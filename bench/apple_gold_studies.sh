@@ -16,7 +16,8 @@
 # horizon of the exploitation schedule; 10M is bench/results/apple_gold); at STUDY_STEPS,
 # seed 0: dt (Appendix E.1, Delta t in {2,4,6,8,10} with m = 10), delta (E.2, cell side
 # {0.08,0.1,0.12,0.14} of the normalised location and 0 = one grid square), sticky (F, DTSIL
-# and DTRA with sticky actions p in {0,0.1,0.2,0.3}).
+# and DTRA with sticky actions p in {0,0.1,0.2,0.3} on apple_gold_fixed: the paper's study is
+# of the deterministic maze, where DTRA's replay succeeds at p = 0).
 # Environment: STEPS (default 1e7), STUDY_STEPS (default 3e6), EXP_COEF (default 10).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,7 +37,7 @@ study_args() {
         horizon_5m) echo "--steps 5e6 --algos dtsil --seeds 0-2" ;;
         dt) echo "--steps $STUDY_STEPS --algos dtsil --seeds 0 --set imitation.lookahead=2,4,6,8,10" ;;
         delta) echo "--steps $STUDY_STEPS --algos dtsil --seeds 0 --set task.cell_size=0,0.08,0.1,0.12,0.14" ;;
-        sticky) echo "--steps $STUDY_STEPS --algos dtsil,dtra --seeds 0 --set task.sticky_prob=0,0.1,0.2,0.3" ;;
+        sticky) echo "--steps $STUDY_STEPS --tasks apple_gold_fixed --algos dtsil,dtra --seeds 0 --set task.sticky_prob=0,0.1,0.2,0.3" ;;
         *) echo "unknown study $1" >&2; return 2 ;;
     esac
 }
