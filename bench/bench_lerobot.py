@@ -27,7 +27,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hdtsil.buffer import TrajectoryBuffer  # noqa: E402
-from hdtsil.lerobot import _lerobot_dataset, export_run, seed_buffer, select_entries  # noqa: E402
+from hdtsil.lerobot import (  # noqa: E402
+    _lerobot_dataset,
+    export_run,
+    seed_buffer,
+    select_entries,
+    train_act,
+)
 
 
 def _git() -> dict:
@@ -46,47 +52,6 @@ def _columns(ds, key: str) -> list[np.ndarray]:
     ep = np.asarray(table.column("episode_index").to_pylist())
     col = np.asarray(table.column(key).to_pylist())
     return [col[ep == i] for i in range(ds.num_episodes)]
-
-
-def _act_steps(ds, steps: int) -> list[float]:
-    import torch
-    from lerobot.configs.types import FeatureType
-    from lerobot.datasets.utils import dataset_to_policy_features
-    from lerobot.policies.act.configuration_act import ACTConfig
-    from lerobot.policies.act.modeling_act import ACTPolicy
-
-    feats = dataset_to_policy_features(ds.meta.features)
-    wanted = ("observation.state", "observation.image")
-    if "observation.image" not in feats:
-        wanted = ("observation.state", "observation.environment_state")
-    inputs = {k: f for k, f in feats.items() if k in wanted}
-    outputs = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
-    cfg = ACTConfig(
-        input_features=inputs,
-        output_features=outputs,
-        chunk_size=1,
-        n_action_steps=1,
-        pretrained_backbone_weights=None,
-        use_vae=False,
-        device="cpu",
-    )
-    policy = ACTPolicy(cfg)
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
-    loader = torch.utils.data.DataLoader(ds, batch_size=16, shuffle=True, drop_last=True)
-    losses: list[float] = []
-    for batch in (b for _ in range(1000) for b in loader):
-        batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
-        a = batch["action"].float()
-        batch["action"] = a.reshape(a.shape[0], 1, -1)
-        batch["action_is_pad"] = torch.zeros(a.shape[0], 1, dtype=torch.bool)
-        loss, _ = policy.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        if len(losses) == steps:
-            break
-    return losses
 
 
 def check_run(run: Path, work: Path, act_steps: int) -> dict:
@@ -152,7 +117,7 @@ def check_run(run: Path, work: Path, act_steps: int) -> dict:
     }
     if act_steps:
         t0 = time.perf_counter()
-        losses = _act_steps(ds, act_steps)
+        losses = train_act(out, act_steps)
         result["act"] = {
             "inputs": "observation.state + "
             + ("observation.image" if summary.images else "observation.environment_state"),

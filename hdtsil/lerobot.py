@@ -62,6 +62,7 @@ __all__ = [
     "read_episodes",
     "seed_buffer",
     "select_entries",
+    "train_act",
 ]
 
 FORMAT = "hdtsil-lerobot"
@@ -514,6 +515,66 @@ def seed_buffer(
         graft = not is_buffer_export(path)
     buffer.add_episodes(episodes, graft=graft)
     return len(episodes)
+
+
+def train_act(
+    path: str | os.PathLike[str],
+    steps: int,
+    batch_size: int = 16,
+    lr: float = 1e-4,
+    **act_options: Any,
+) -> list[float]:
+    """``steps`` updates of a LeRobot ACT policy on the dataset at ``path``, from scratch on
+    the CPU (no pretrained backbone: nothing is downloaded); returns the losses. Inputs: the
+    state with the images where the dataset has them, else with the environment state
+    (``--env-state``); one action per step (chunk of 1; a discrete action as its index).
+    ``act_options`` go to ``ACTConfig`` (e.g. ``dim_model``). A check that an export trains,
+    not a tuned recipe: LeRobot's own training script is the tool for real training."""
+    import torch
+
+    LeRobotDataset = _lerobot_dataset()
+    from lerobot.configs.types import FeatureType
+    from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    root = Path(path)
+    with _quiet():
+        ds = LeRobotDataset(f"local/{root.name}", root=root)
+    feats = dataset_to_policy_features(ds.meta.features)
+    second = IMAGE if IMAGE in feats else ENV_STATE
+    if second not in feats:
+        raise LeRobotError(
+            f"{root}: ACT needs an image or an environment state; export with --env-state"
+        )
+    options = {"chunk_size": 1, "n_action_steps": 1, "use_vae": False, **act_options}
+    cfg = ACTConfig(
+        input_features={k: feats[k] for k in (STATE, second)},
+        output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
+        pretrained_backbone_weights=None,
+        device="cpu",
+        **options,
+    )
+    policy = ACTPolicy(cfg)
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, drop_last=True)
+    if len(loader) == 0:
+        raise LeRobotError(f"{root}: fewer frames ({ds.num_frames}) than one batch ({batch_size})")
+    losses: list[float] = []
+    while len(losses) < steps:
+        for batch in loader:
+            batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
+            a = batch[ACTION].float()
+            batch[ACTION] = a.reshape(a.shape[0], 1, -1)
+            batch["action_is_pad"] = torch.zeros(a.shape[0], 1, dtype=torch.bool)
+            loss, _ = policy.forward(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if len(losses) == steps:
+                break
+    return losses
 
 
 def _summary_line(s: ExportSummary) -> str:

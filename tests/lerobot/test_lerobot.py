@@ -20,7 +20,6 @@ pytest.importorskip(
     "`.venv-lerobot/bin/python -m pytest tests/lerobot`",
 )
 
-import torch  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL  # noqa: E402
@@ -34,9 +33,12 @@ from hdtsil.lerobot import (  # noqa: E402
     read_episodes,
     seed_buffer,
     select_entries,
+    train_act,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
+TINY_ACT = {"dim_model": 64, "n_heads": 2, "dim_feedforward": 64, "n_encoder_layers": 1,
+            "n_decoder_layers": 1}  # fmt: skip
 
 
 def _flat_run(tmp_path: Path, task: str, family: str, steps: int, *extra: str) -> Path:
@@ -204,52 +206,8 @@ def test_images_are_the_buffers_observations_and_tasks_name_the_structure(image_
         assert ds[int(s)]["task"] == f"train12: maze structure {sid}"
 
 
-def _act_trains(out: Path, inputs_wanted: tuple[str, ...]) -> list[float]:
-    from lerobot.configs.types import FeatureType
-    from lerobot.datasets.utils import dataset_to_policy_features
-    from lerobot.policies.act.configuration_act import ACTConfig
-    from lerobot.policies.act.modeling_act import ACTPolicy
-
-    ds = LeRobotDataset(f"local/{out.name}", root=out)
-    feats = dataset_to_policy_features(ds.meta.features)
-    inputs = {k: f for k, f in feats.items() if k in inputs_wanted}
-    assert set(inputs) == set(inputs_wanted)
-    outputs = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
-    cfg = ACTConfig(
-        input_features=inputs,
-        output_features=outputs,
-        chunk_size=1,
-        n_action_steps=1,
-        pretrained_backbone_weights=None,  # nothing is downloaded
-        dim_model=64,
-        n_heads=2,
-        dim_feedforward=64,
-        n_encoder_layers=1,
-        n_decoder_layers=1,
-        use_vae=False,
-        device="cpu",
-    )
-    policy = ACTPolicy(cfg)
-    loader = torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True, drop_last=True)
-    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
-    losses: list[float] = []
-    batches = (b for _ in range(100) for b in loader)
-    for step, batch in enumerate(batches):
-        batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
-        batch["action"] = batch["action"].float().reshape(-1, 1, 1)
-        batch["action_is_pad"] = torch.zeros(batch["action"].shape[:2], dtype=torch.bool)
-        loss, _ = policy.forward(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        if step == 3:
-            break
-    return losses
-
-
 def test_an_act_policy_trains_on_the_image_export(image_export):
-    losses = _act_trains(image_export[0], ("observation.state", "observation.image"))
+    losses = train_act(image_export[0], 4, batch_size=4, **TINY_ACT)
     assert len(losses) == 4 and all(np.isfinite(losses))
 
 
@@ -262,7 +220,7 @@ def test_an_act_policy_trains_on_an_apple_gold_export_with_env_state(apple_run, 
                    .to_pylist()),
         np.asarray(ds.hf_dataset.with_format(None).data.column("observation.state").to_pylist()),
     )  # fmt: skip
-    losses = _act_trains(out, ("observation.state", "observation.environment_state"))
+    losses = train_act(out, 4, batch_size=4, **TINY_ACT)
     assert len(losses) == 4 and all(np.isfinite(losses))
 
 
@@ -296,6 +254,28 @@ def test_seed_dataset_fills_a_new_runs_buffer_and_is_not_read_on_resume(apple_ru
     assert resumed.config.agent.buffer.seed_dataset == str(ds)
 
 
+def _state_action_dataset(root: Path, actions: list[int]) -> Path:
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": None},
+        "action": {"dtype": "int64", "shape": (1,), "names": None},
+        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+    }
+    w = LeRobotDataset.create(f"local/{root.name}", fps=10, features=feats, root=root,
+                              use_videos=False)  # fmt: skip
+    for a in actions:
+        w.add_frame(
+            {
+                "observation.state": np.zeros(3, np.float32),
+                "action": np.array([a]),
+                "next.reward": np.zeros(1, np.float32),
+                "task": "t",
+            }
+        )
+    w.save_episode()
+    w.finalize()
+    return root
+
+
 def test_bad_datasets_are_refused_naming_the_field(apple_run, tmp_path):
     out = tmp_path / "ds"
     export_run(apple_run, out)
@@ -303,41 +283,14 @@ def test_bad_datasets_are_refused_naming_the_field(apple_run, tmp_path):
         read_episodes(out, "train12")  # 4-dimensional embeddings
     with pytest.raises(LeRobotError, match="not a LeRobot dataset"):
         read_episodes(tmp_path, "apple_gold")
-    # an action outside the task's space, written through LeRobot itself
-    feats = {
-        "observation.state": {"dtype": "float32", "shape": (3,), "names": None},
-        "action": {"dtype": "int64", "shape": (1,), "names": None},
-        "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
-    }
-    bad = tmp_path / "bad"
-    w = LeRobotDataset.create("local/bad", fps=10, features=feats, root=bad, use_videos=False)
-    for t in range(3):
-        w.add_frame(
-            {
-                "observation.state": np.zeros(3, np.float32),
-                "action": np.array([7 if t == 2 else 1]),
-                "next.reward": np.zeros(1, np.float32),
-                "task": "t",
-            }
-        )
-    w.save_episode()
-    w.finalize()
-    # without next.observation.state the last frame is the end state: its action is dropped
+    # written through LeRobot itself, without next.observation.state: the last frame is the
+    # end state, its action (here out of range) dropped
+    bad = _state_action_dataset(tmp_path / "bad", [1, 1, 7])
     (ep,) = read_episodes(bad, "apple_gold")
     assert ep.length == 2
     assert is_buffer_export(out) and not is_buffer_export(bad)  # a foreign dataset is grafted
-    w = LeRobotDataset.create("local/bad2", fps=10, features=feats, root=tmp_path / "bad2",
-                              use_videos=False)  # fmt: skip
-    for t in range(3):
-        w.add_frame(
-            {
-                "observation.state": np.zeros(3, np.float32),
-                "action": np.array([7 if t == 1 else 1]),
-                "next.reward": np.zeros(1, np.float32),
-                "task": "t",
-            }
-        )
-    w.save_episode()
-    w.finalize()
+    _state_action_dataset(tmp_path / "bad2", [1, 7, 1])  # an action outside the task's space
     with pytest.raises(LeRobotError, match=r"episode 0, frame 1: action 7.0 is not an integer"):
         read_episodes(tmp_path / "bad2", "apple_gold")
+    with pytest.raises(LeRobotError, match="ACT needs an image or an environment state"):
+        train_act(out, 1)
