@@ -11,7 +11,7 @@
 # Studies: exp_coef (PPO+EXP bonus coefficient {5,10,20,50}, seed 0), sil_m (PPO+SIL updates
 # per PPO update {0.5,1,2}, seed 0; M=4 is the default and its three seeds are in
 # bench/results/apple_gold), dtra (DTRA seeds 0-2), exp_seeds (PPO+EXP at EXP_COEF, seeds 1, 2;
-# seed 0 is in exp_coef),
+# seed 0 is in exp_coef), exp5_seeds (the same at coefficient 5),
 # all at STEPS; horizon_2m, horizon_3m, horizon_5m (DTSIL seeds 0-2 with that total_steps, the
 # horizon of the exploitation schedule; 10M is bench/results/apple_gold); at STUDY_STEPS,
 # seed 0: dt (Appendix E.1, Delta t in {2,4,6,8,10} with m = 10), delta (E.2, cell side
@@ -32,6 +32,7 @@ study_args() {
         sil_m) echo "--algos ppo_sil --seeds 0 --set sil.num_updates=0.5,1,2" ;;
         dtra) echo "--algos dtra --seeds 0-2" ;;
         exp_seeds) echo "--algos ppo_exp --seeds 1,2 --set exploration.coef=$EXP_COEF" ;;
+        exp5_seeds) echo "--algos ppo_exp --seeds 1,2 --set exploration.coef=5" ;;
         horizon_2m) echo "--steps 2e6 --algos dtsil --seeds 0-2" ;;
         horizon_3m) echo "--steps 3e6 --algos dtsil --seeds 0-2" ;;
         horizon_5m) echo "--steps 5e6 --algos dtsil --seeds 0-2" ;;
