@@ -304,7 +304,8 @@ def component_seeds(seed: int) -> Seeds:
 def _apple_gold(algo: str) -> AgentConfig:
     """Table 1 / official Apple-Gold release values (``run_ppo_diverse.py``, ``ppo_diverse.py``).
 
-    Beyond the PPO numbers: m = Δt = 10, K = 1, J = 10 while SL accuracy < 0.75 (else 1), SL
+    Beyond the PPO numbers: PPO+EXP λ = 10, m = Δt = 10, K = 1, J = 10 while SL accuracy < 0.75
+    (else 1), SL
     with the PPO learning rate (the release passes ``lr`` to its SL step) in 4 minibatches of
     8 segments, SL only once the buffer holds more than 32 trajectories, p reaching 1 at 87.5 %
     of training, and the buffer's prefixes starting at t = 1.
@@ -345,6 +346,9 @@ def _apple_gold(algo: str) -> AgentConfig:
         buffer=replace(
             BufferConfig(), top_k=1, schedule=OFFICIAL_RELEASE_SCHEDULE, include_start=False
         ),
+        # PPO+EXP: the paper's λ (its pick from {5, 10, 20, 50}); this project's search of the
+        # same values is bench/results/studies/exp_coef (10 ties 20 for the best final average)
+        exploration=ExplorationConfig(coef=10.0),
     )
 
 

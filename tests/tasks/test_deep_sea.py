@@ -396,7 +396,7 @@ def test_deep_sea_defaults() -> None:
         assert a.net.use_demo == (algo in ("dtsil", "dtra"))
     # Apple-Gold's defaults are untouched.
     ag = default_config("apple_gold", "ppo_exp").agent
-    assert (ag.ppo.num_steps, ag.net.encoder, ag.exploration.coef) == (128, "none", 0.1)
+    assert (ag.ppo.num_steps, ag.net.encoder, ag.exploration.coef) == (128, "none", 10.0)
 
 
 # -- a smoke training run through the command line ----------------------------------------------
