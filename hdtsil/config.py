@@ -494,6 +494,20 @@ def default_config(
     return RunConfig(task=task, agent=agent)
 
 
+def default_config_for(task: Any, algo: str | None = None) -> RunConfig:
+    """:func:`default_config` of a task object (a :class:`tasks.TaskSpec`): its family, its
+    time-limit declaration, its default method when ``algo`` is None, and its default training
+    horizon (``default_steps``) when it declares one."""
+    cfg = default_config(
+        task.name,
+        algo or task.default_algo,
+        family=task.family,
+        time_limit_terminal=getattr(task, "time_limit_terminal", None),
+    )
+    steps = getattr(task, "default_steps", None)
+    return replace(cfg, total_steps=int(steps)) if steps else cfg
+
+
 # ----------------------------------------------------------------------------- overrides
 
 

@@ -216,13 +216,12 @@ def _spec_from_args(args: argparse.Namespace) -> SweepSpec:
 
 def _check_overrides(runs: Sequence[RunSpec]) -> None:
     """Every run's config resolves (a bad --set fails before anything starts)."""
-    from hdtsil.config import ConfigError, apply_overrides, default_config
+    from hdtsil.config import ConfigError, apply_overrides, default_config_for
     from tasks.registry import get
 
     for r in runs:
         t = get(r.task)
-        base = default_config(r.task, r.algo, family=t.family,
-                              time_limit_terminal=t.time_limit_terminal)  # fmt: skip
+        base = default_config_for(t, r.algo)
         try:
             cfg = apply_overrides(base, list(r.overrides))
             t.check_options(cfg.task_options)

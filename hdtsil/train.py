@@ -48,7 +48,7 @@ from hdtsil.config import (
     ConfigError,
     RunConfig,
     apply_overrides,
-    default_config,
+    default_config_for,
     leaf_fields,
     load_json,
     to_dict,
@@ -198,12 +198,7 @@ def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
             if args.algo is not None:
                 base = apply_overrides(base, [("algo", args.algo)])
         else:
-            base = default_config(
-                task,
-                args.algo or spec.default_algo,
-                family=spec.family,
-                time_limit_terminal=spec.time_limit_terminal,
-            )
+            base = default_config_for(spec, args.algo)
         cfg = apply_overrides(base, overrides)
         spec = registry.get(cfg.task)
         out = Path(args.out or f"runs/{cfg.task}_{cfg.agent.algo}_s{cfg.seed}")

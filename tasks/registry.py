@@ -136,6 +136,9 @@ class TaskSpec:
     """The method ``python -m hdtsil.train --tasks NAME`` trains when ``--algo`` is not given."""
     structure_ids: tuple[int, ...] = ()
     """Global id of each structure (``structures`` order), the same across suites."""
+    default_steps: int | None = None
+    """Training horizon of a run that does not set ``total_steps`` (None: the run config's
+    default, 10M); also the exploitation schedule's horizon."""
     room_dim: int | None = None
     """Embedding dimension holding the room (Atari): the flat agent then logs
     ``rooms_visited`` and ``cells_per_room`` from its buffer's cells."""

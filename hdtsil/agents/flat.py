@@ -54,7 +54,7 @@ from hdtsil.config import (
     ConfigError,
     RunConfig,
     component_seeds,
-    default_config,
+    default_config_for,
     to_dict,
 )
 from hdtsil.control import (
@@ -221,12 +221,7 @@ def _resolve_config(
 ) -> RunConfig:
     name = task.name
     if config is None:
-        cfg = default_config(
-            name,
-            algo or task.default_algo,
-            family=task.family,
-            time_limit_terminal=getattr(task, "time_limit_terminal", None),
-        )
+        cfg = default_config_for(task, algo)
     elif isinstance(config, AgentConfig):
         cfg = RunConfig(task=name, agent=config)
     elif isinstance(config, RunConfig):
@@ -257,7 +252,7 @@ class FlatDTSIL(AgentBase):
     Args:
         task: the task, a :class:`tasks.TaskSpec` (or a registered name, resolved once).
         config: a :class:`RunConfig` or :class:`AgentConfig`; default: the Table-1 defaults of
-            the task's family (:func:`hdtsil.config.default_config`) for ``algo``.
+            the task's family (:func:`hdtsil.config.default_config_for`) for ``algo``.
         algo: method when ``config`` is not given (dtsil, ppo, ppo_exp, ppo_sil, dtra).
         seed: overrides ``config.seed``.
         total_steps: overrides ``config.total_steps``, the length of the run and the horizon

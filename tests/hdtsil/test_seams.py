@@ -409,3 +409,15 @@ def test_room_columns_count_the_rooms_of_the_buffers_cells(tmp_path):
     header = (tmp_path / "run" / "metrics.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["rooms_visited", "cells_per_room"]
     assert FlatDTSIL("apple_gold", cfg).extra_columns == ()
+
+
+def test_a_task_may_declare_its_default_horizon():
+    from hdtsil.config import default_config_for
+
+    task = tasks.registry.get("deepsea10")
+    assert default_config_for(task).total_steps == RunConfig().total_steps
+    short = replace(task, default_steps=123_456)
+    cfg = default_config_for(short, "ppo")
+    assert cfg.total_steps == 123_456 and cfg.agent.algo == "ppo"
+    assert FlatDTSIL(short).config.total_steps == 123_456
+    assert FlatDTSIL(short, total_steps=1000).config.total_steps == 1000
