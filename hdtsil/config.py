@@ -305,10 +305,9 @@ def _apple_gold(algo: str) -> AgentConfig:
     """Table 1 / official Apple-Gold release values (``run_ppo_diverse.py``, ``ppo_diverse.py``).
 
     Beyond the PPO numbers: PPO+EXP λ = 10, m = Δt = 10, K = 1, J = 10 while SL accuracy < 0.75
-    (else 1), SL
-    with the PPO learning rate (the release passes ``lr`` to its SL step) in 4 minibatches of
-    8 segments, SL only once the buffer holds more than 32 trajectories, p reaching 1 at 87.5 %
-    of training, and the buffer's prefixes starting at t = 1.
+    (else 1), SL with the PPO learning rate (the release passes ``lr`` to its SL step) in 4
+    minibatches of 8 segments, SL only once the buffer holds more than 32 trajectories, p
+    reaching 1 at 87.5 % of training, and the buffer's prefixes starting at t = 1.
     """
     if algo == "hdtsil":
         return _apple_gold_hierarchical()

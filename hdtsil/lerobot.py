@@ -44,13 +44,14 @@ import os
 import shutil
 import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from hdtsil.buffer import BufferEntry, Episode, TrajectoryBuffer
+from hdtsil.buffer.fileformat import _spec_to_dict
 
 __all__ = [
     "FORMAT",
@@ -167,7 +168,7 @@ def _rgb(obs: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def _task_string(task: Any, spec_dim: int, group_dims: Sequence[int], e0: np.ndarray) -> str:
+def _task_string(task: Any, group_dims: Sequence[int], e0: np.ndarray) -> str:
     if group_dims and getattr(task, "structure_ids", ()):
         sid = ",".join(str(int(round(float(e0[d])))) for d in group_dims)
         return f"{task.name}: maze structure {sid}"
@@ -309,7 +310,7 @@ def export_buffer(
                 emb = np.asarray(d.embeddings, np.float32)
                 acts = np.asarray(d.actions)
                 rews = np.asarray(d.rewards, np.float32)
-                text = _task_string(task, buffer.spec.dim, group_dims, emb[0])
+                text = _task_string(task, group_dims, emb[0])
                 if text not in tasks_used:
                     tasks_used.append(text)
                 for t in range(d.length):
@@ -346,7 +347,7 @@ def export_buffer(
             "version": VERSION,
             "task": task.name,
             "family": task.family,
-            "embedding_spec": _spec_dict(buffer.spec),
+            "embedding_spec": _spec_to_dict(buffer.spec),  # as the buffer file states it
             "action": action,
             "fps": fps,
             "images": has_images,
@@ -363,11 +364,6 @@ def export_buffer(
         raise
     return ExportSummary(str(out), len(entries), frames, has_images, image_note, fps,
                          tuple(tasks_used))  # fmt: skip
-
-
-def _spec_dict(spec: Any) -> dict[str, Any]:
-    d = asdict(spec)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
 def export_run(
@@ -406,7 +402,8 @@ def export_run(
 
 
 def _column(table: Any, name: str) -> np.ndarray:
-    return np.asarray(table.column(name).to_pylist() if hasattr(table, "column") else table[name])
+    """One column of an arrow table as a numpy array."""
+    return np.asarray(table.column(name).to_pylist())
 
 
 def read_episodes(path: str | os.PathLike[str], task: Any) -> list[Episode]:

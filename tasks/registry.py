@@ -174,12 +174,10 @@ class TaskSpec:
         """The embedding spec a run with these options uses: the task's, with the cell side
         δ of the location dimensions from a ``"cell"`` option when it is set above 0."""
         spec = self.embedding_spec
+        values = self.resolved_options(options)
         for opt in self.options:
-            if opt.applies_to != "cell":
-                continue
-            value = self.resolved_options(options)[opt.name]
-            if value:
-                spec = dataclasses.replace(spec, delta=float(value))
+            if opt.applies_to == "cell" and values[opt.name]:
+                spec = dataclasses.replace(spec, delta=float(values[opt.name]))
         return spec
 
     def make_env(self, **kw: Any) -> gymnasium.Env:
