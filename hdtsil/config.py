@@ -225,6 +225,16 @@ class RunConfig:
     """Also write TensorBoard scalars when tensorboard is installed."""
     progress: bool = True
     """Show a progress bar."""
+    collectors: int = 0
+    """Collector workers stepping the envs (the flat agent; :mod:`hdtsil.remote`): 0 collects
+    in the learner's process; K >= 1 splits ``agent.num_envs`` over K workers, each with its
+    own copy of the policy and a replica of the buffer, feeding this one learner."""
+    collector_backend: str = "ray"
+    """Where the workers run: ``ray`` (Ray actors, one CPU each; the ``dist`` extra) or
+    ``inline`` (the same workers called in turn in this process, for tests and debugging:
+    the same run as with Ray)."""
+    ray_address: str | None = None
+    """Ray cluster to join (``auto``, ``ray://host:10001``); None starts a local Ray."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """The agent."""
 
@@ -248,6 +258,22 @@ class RunConfig:
             self.task_options,
         )
         _require(_valid_device(self.device), c, "device", "must be a torch device", self.device)
+        _require(self.collectors >= 0, c, "collectors", "must be >= 0", self.collectors)
+        _require(
+            self.collector_backend in ("ray", "inline"),
+            c,
+            "collector_backend",
+            "must be 'ray' or 'inline'",
+            self.collector_backend,
+        )
+        if self.collectors:
+            _require(
+                self.agent.num_envs % self.collectors == 0,
+                c,
+                "collectors",
+                f"must divide agent.num_envs ({self.agent.num_envs})",
+                self.collectors,
+            )
 
     @property
     def total_updates(self) -> int:

@@ -384,10 +384,29 @@ class CountBonusReward:
         self.spec = spec
         self.coef = float(coef)
         self.counter = CellCounter(spec.dim)
+        self.fresh: CellCounter | None = None
+        """Visits since the last :meth:`take_fresh` (only once :meth:`track_fresh` was called:
+        a remote collector reports them to the learner, which sums every collector's)."""
 
     def __call__(self, step: StepOutcome) -> np.ndarray:
-        visits = self.counter.visit(self.spec.cell_keys(step.final_emb))
+        keys = self.spec.cell_keys(step.final_emb)
+        visits = self.counter.visit(keys)
+        if self.fresh is not None:
+            self.fresh.visit(keys)
         return step.env_reward + self.coef / np.sqrt(visits)
+
+    def track_fresh(self) -> None:
+        """Also count the visits made since the last :meth:`take_fresh` on their own."""
+        if self.fresh is None:
+            self.fresh = CellCounter(self.spec.dim)
+
+    def take_fresh(self) -> dict[str, Any]:
+        """The visits since the last call (a :meth:`CellCounter.state_dict`), then forget them."""
+        if self.fresh is None:
+            raise RuntimeError("CountBonusReward.take_fresh: call track_fresh() first")
+        out = self.fresh.state_dict()
+        self.fresh = CellCounter(self.spec.dim)
+        return out
 
     def state_dict(self) -> dict[str, Any]:
         return self.counter.state_dict()
@@ -443,6 +462,20 @@ class CellCounter:
         """Restore :meth:`state_dict`."""
         self._keys = state["keys"].copy()
         self._counts = state["counts"].copy()
+
+    def add(self, state: dict[str, Any]) -> None:
+        """Add the counts of another counter's :meth:`state_dict` to these."""
+        keys = np.asarray(state["keys"])
+        counts = np.asarray(state["counts"], dtype=np.int64)
+        if keys.size == 0:
+            return
+        if keys.dtype != self._dtype:
+            raise ValueError(f"CellCounter.add: keys of {keys.dtype}, expected {self._dtype}")
+        merged = np.concatenate([self._keys, keys])
+        uniq, inverse = np.unique(merged, return_inverse=True)
+        total = np.zeros(uniq.size, dtype=np.int64)
+        np.add.at(total, inverse, np.concatenate([self._counts, counts]))
+        self._keys, self._counts = uniq, total
 
     def count(self, keys: np.ndarray) -> np.ndarray:
         """Current counts of the rows of ``keys`` (0 for unseen), without visiting."""

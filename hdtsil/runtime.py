@@ -19,6 +19,8 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import os
+from typing import Any
 
 import torch
 
@@ -46,3 +48,20 @@ def configure(torch_threads: int, allocator: bool) -> None:
     torch.set_num_threads(torch_threads)
     if allocator:
         tune_allocator()
+
+
+def init_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
+    """Start (``address`` None: a local Ray on ``num_cpus`` CPUs) or join a Ray cluster, once
+    per process; returns the ``ray`` module. Local workers run at the ordinary niceness 0:
+    Ray's default of 15 makes them yield to everything else on the machine (a collector actor
+    measured 25 times slower than the same code in the driver beside two busy processes)."""
+    import ray
+
+    if ray.is_initialized():
+        return ray
+    if address is None:
+        os.environ.setdefault("RAY_worker_niceness", "0")
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=address, log_to_driver=False)
+    return ray

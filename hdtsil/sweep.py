@@ -33,7 +33,6 @@ import argparse
 import csv
 import itertools
 import json
-import os
 import re
 import subprocess
 import sys
@@ -357,15 +356,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     todo = [r for r in runs if states[r.name] != "finished"]
     failed: list[str] = []
     if todo:
-        import ray
+        from hdtsil.runtime import init_ray
 
-        if args.address is None:
-            # Ray starts its workers at niceness 15 unless told otherwise; the runs are the
-            # work of the sweep and should not yield to everything else on the machine.
-            os.environ.setdefault("RAY_worker_niceness", "0")
-            ray.init(num_cpus=args.num_cpus, include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=args.address, log_to_driver=False)
+        ray = init_ray(args.address, args.num_cpus)
         try:
             remote = ray.remote(num_cpus=args.cpus_per_run, max_retries=0)(_train_task)
             pending = {}

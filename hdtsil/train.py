@@ -73,6 +73,8 @@ _RESUMABLE = {
     "torch_threads",
     "tune_allocator",
     "device",
+    "collector_backend",
+    "ray_address",
 }
 
 

@@ -71,6 +71,7 @@ from hdtsil.imitation import DemoFollower, atari_reward, identity
 from hdtsil.log import Metrics
 from hdtsil.nets import TrajectoryPolicy
 from hdtsil.ppo import make_optimizer
+from hdtsil.remote import RemoteCollector
 from hdtsil.sil import SILBuffer
 from hdtsil.subgoals import cells_from_embedding
 
@@ -212,6 +213,43 @@ def build_collector(
     return col
 
 
+def build_policy(
+    spec: EmbeddingSpec,
+    env: Any,
+    agent: AgentConfig,
+    algo: AlgoSpec,
+    seed: int,
+    device: torch.device | str = "cpu",
+) -> TrajectoryPolicy:
+    """The trajectory-conditioned policy of a flat method for ``env``'s spaces (the encoder
+    sees observations unless ``net.encoder`` is ``none``)."""
+    obs_space = env.single_observation_space
+    obs_shape = None if agent.net.encoder == "none" else tuple(obs_space.shape)
+    return TrajectoryPolicy(
+        spec.dim,
+        env.single_action_space,
+        obs_shape=obs_shape,
+        config=replace(agent.net, use_demo=algo.policy_sees_demo),
+        seed=seed,
+        input_dims=spec.net_dims,
+        input_scale=spec.net_scale,
+    ).to(device)
+
+
+def make_follower(spec: EmbeddingSpec, agent: AgentConfig, num_envs: int) -> DemoFollower:
+    """The DemoFollower of ``num_envs`` envs with the agent's imitation settings."""
+    im = agent.imitation
+    return DemoFollower(
+        spec,
+        num_envs,
+        part_len=im.part_len,
+        lookahead=im.lookahead,
+        r_im=im.r_im,
+        reward_fn=_REWARD_FNS[im.reward_fn],
+        switch_margin=im.switch_margin,
+    )
+
+
 def _resolve_config(
     task: Any,
     config: RunConfig | AgentConfig | None,
@@ -286,7 +324,8 @@ class FlatDTSIL(AgentBase):
         self.seeds = seeds = component_seeds(cfg.seed)
         spec = self.task.embedding_for(cfg.task_options)
         self.spec = spec
-        env = self._make_env(self.task, a.num_envs)
+        # With collector workers the learner's process steps no env: one env gives the spaces.
+        env = self._make_env(self.task, 1 if cfg.collectors else a.num_envs)
         obs_space = env.single_observation_space
         obs_shape = None if a.net.encoder == "none" else tuple(obs_space.shape)
 
@@ -295,21 +334,14 @@ class FlatDTSIL(AgentBase):
         self.room_dim: int | None = getattr(self.task, "room_dim", None)
         if self.room_dim is not None:
             self.extra_columns = ("rooms_visited", "cells_per_room")
-        follower = self._make_follower(a.num_envs) if self.algo.uses_demo else None
+        follower = (
+            self._make_follower(a.num_envs) if self.algo.uses_demo and not cfg.collectors else None
+        )
         self.policy: TrajectoryPolicy | None = None
         self.optimizer: torch.optim.Optimizer | None = None
         sil_buffer = None
         if self.algo.learns:
-            net = replace(a.net, use_demo=self.algo.policy_sees_demo)
-            self.policy = TrajectoryPolicy(
-                spec.dim,
-                env.single_action_space,
-                obs_shape=obs_shape,
-                config=net,
-                seed=seeds.policy_init,
-                input_dims=spec.net_dims,
-                input_scale=spec.net_scale,
-            ).to(self.device)
+            self.policy = build_policy(spec, env, a, self.algo, seeds.policy_init, self.device)
             self.optimizer = make_optimizer(self.policy, a.ppo)
             if self.algo.sil:
                 sil_buffer = SILBuffer(
@@ -326,22 +358,29 @@ class FlatDTSIL(AgentBase):
         # supervised imitation, or by the SIL replay.
         self.obs_input = obs_shape is not None
         self.record_obs = self.obs_input and (a.buffer.store_obs or self.algo.sil)
-        self.collector = build_collector(
-            env,
-            spec,
-            self.algo,
-            self.buffer,
-            self.policy,
-            follower,
-            num_steps=a.rollout_steps,
-            count_coef=a.exploration.coef,
-            obs_input=self.obs_input,
-            bootstrap_truncated=a.ppo.bootstrap_truncated,
-            env_seed=seeds.env,
-            action_seed=seeds.action,
-            random_seed=seeds.explore,
-            record_obs=self.record_obs,
-        )
+        self.collector: Collector | RemoteCollector
+        if cfg.collectors:
+            close = getattr(env, "close", None)
+            if callable(close):
+                close()
+            self.collector = RemoteCollector(self.task, cfg, self.buffer, self.policy)
+        else:
+            self.collector = build_collector(
+                env,
+                spec,
+                self.algo,
+                self.buffer,
+                self.policy,
+                follower,
+                num_steps=a.rollout_steps,
+                count_coef=a.exploration.coef,
+                obs_input=self.obs_input,
+                bootstrap_truncated=a.ppo.bootstrap_truncated,
+                env_seed=seeds.env,
+                action_seed=seeds.action,
+                random_seed=seeds.explore,
+                record_obs=self.record_obs,
+            )
         self.learner = Learner(
             self.policy,
             self.optimizer,
@@ -367,16 +406,7 @@ class FlatDTSIL(AgentBase):
         return task.make_vector_env(num_envs, **task.env_options(self.config.task_options))
 
     def _make_follower(self, num_envs: int) -> DemoFollower:
-        im = self.config.agent.imitation
-        return DemoFollower(
-            self.spec,
-            num_envs,
-            part_len=im.part_len,
-            lookahead=im.lookahead,
-            r_im=im.r_im,
-            reward_fn=_REWARD_FNS[im.reward_fn],
-            switch_margin=im.switch_margin,
-        )
+        return make_follower(self.spec, self.config.agent, num_envs)
 
     # ------------------------------------------------------------------ training
 

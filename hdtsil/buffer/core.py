@@ -65,6 +65,18 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
         self._reset_checks()
         self._tables: _SamplingTables | None = None
 
+    def reseed(self, seed: int | dict[str, Any]) -> None:
+        """Give sampling a fresh generator from ``seed`` (a replica that draws its own demos),
+        or restore a generator state from :meth:`rng_state`."""
+        if isinstance(seed, dict):
+            self._rng.bit_generator.state = seed
+        else:
+            self._rng = np.random.default_rng(seed)
+
+    def rng_state(self) -> dict[str, Any]:
+        """The sampling generator's state (for :meth:`reseed`)."""
+        return self._rng.bit_generator.state
+
     def _storage(self) -> tuple[Table, ...]:
         """Every table of parallel arrays, in file order."""
         return (self._entries, self._start_keys, self._episodes, self._rows, self._obs)

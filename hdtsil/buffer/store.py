@@ -81,6 +81,12 @@ class _StoreMixin:
         np.maximum.at(need_obs, e["ep"][held], e["step"][held] + 1)
         return need, need_obs
 
+    def drop_observations(self) -> None:
+        """Release every entry's observations and free them (the entries, counts and
+        trajectories stay): a replica that only samples demonstrations needs no frames."""
+        self._entries["obs"][:] = False
+        self.compact()
+
     def compact(self) -> None:
         """Free stored episodes (and their parts) no entry points into; renumbers episodes."""
         self._compact(*self._needed())

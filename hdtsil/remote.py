@@ -1,0 +1,334 @@
+"""Collector workers feeding one learner: ``RunConfig.collectors = K`` (Ray actors, the ``dist``
+extra, or the same workers in-process with ``collector_backend = "inline"``).
+
+The learner's process keeps the policy that learns, the optimiser, the trajectory buffer (with
+its observations, for supervised imitation) and the SIL replay. Each of the K workers owns
+
+- its share of the envs: worker w steps envs ``w n .. (w + 1) n - 1`` of the run's
+  ``agent.num_envs`` (n = num_envs / K), seeded as in one process (env i: ``seeds.env + i``);
+- a copy of the policy, given the learner's weights at the start of every rollout;
+- a DemoFollower and a *replica* of the buffer without observations, from which it samples the
+  demonstrations of its episodes with a generator of its own;
+- a :class:`hdtsil.collector.Collector` over them, with no episode sinks.
+
+One iteration (:meth:`RemoteCollector.collect`) is synchronous, like the in-process loop
+(collect with the current weights, then update): every worker collects T steps of its envs;
+the learner concatenates the rollouts along the env axis in worker order (the PPO batch has
+the same shape as with one process), adds the finished episodes to its buffer in worker order,
+and sends the same episodes (embeddings, actions, rewards) to every replica with the next
+rollout request, so each replica applies the updates the learner applied, in the same order,
+and holds the same cells, visit counts and trajectories (``tests/hdtsil/test_remote.py``).
+
+Where this departs from one process (docs/training.md): an episode that finishes in iteration
+k is in the learner's buffer at the end of k and in the replicas from k + 1, so demos sampled
+during k do not see it (in one process they do from the next step). For PPO+EXP each worker
+starts a rollout from the learner's visit counts and adds its own visits; the learner sums the
+workers' new visits at the end of the rollout. Random streams are per worker, so a run with K
+workers is reproducible for that K, and the Ray and inline backends give the same run.
+
+Checkpoints hold each worker's collector state (envs, followers, recurrent states, random
+generators, episodes in progress) and its replica's generator; a restored run rebuilds the
+replicas from the restored buffer, which then equals what the replicas held.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+
+from hdtsil.buffer import Episode, TrajectoryBuffer
+from hdtsil.collector import CollectResult, FinishedEpisode, Rollout
+from hdtsil.config import ConfigError, RunConfig, component_seeds
+from hdtsil.control import CellCounter, CountBonusReward
+
+_ENV_AXIS = {"h0": 0, "last_values": 0}
+"""Rollout fields whose env axis is 0 (every other field is time-major, env axis 1)."""
+
+
+def merge_rollouts(rollouts: Sequence[Rollout]) -> Rollout:
+    """One rollout of the envs of several, concatenated along the env axis in the given order."""
+    out: dict[str, Any] = {}
+    for name in Rollout._fields:
+        parts = [getattr(r, name) for r in rollouts]
+        missing = [p is None for p in parts]
+        if any(missing) and not all(missing):
+            raise ValueError(f"merge_rollouts: field {name} is None in some rollouts only")
+        if all(missing):
+            out[name] = None
+        elif isinstance(parts[0], torch.Tensor):
+            out[name] = torch.cat(parts, dim=_ENV_AXIS.get(name, 1))
+        else:
+            out[name] = np.concatenate(parts, axis=_ENV_AXIS.get(name, 1))
+    return Rollout(**out)
+
+
+def worker_seeds(seed: int, index: int) -> tuple[int, int, int]:
+    """(action, explore, demo sampling) seeds of worker ``index`` of a run seeded ``seed``."""
+    s = np.random.SeedSequence([int(seed), int(index), 0xC011EC7]).generate_state(3)
+    return int(s[0]), int(s[1]), int(s[2])
+
+
+def replica_state(buffer: TrajectoryBuffer) -> dict[str, Any]:
+    """The state a worker's replica starts from: ``buffer`` without its observations."""
+    rep = buffer.copy()
+    rep.drop_observations()
+    return rep.state_dict()
+
+
+class CollectorWorker:
+    """One worker's envs, policy copy, follower, buffer replica and collector (module doc).
+
+    Args:
+        task: the run's task (a :class:`tasks.TaskSpec`).
+        config: the run's config.
+        index: this worker's index w in 0 .. ``config.collectors`` - 1.
+        buffer_state: :func:`replica_state` of the learner's buffer.
+    """
+
+    def __init__(
+        self, task: Any, config: RunConfig, index: int, buffer_state: dict[str, Any]
+    ) -> None:
+        from hdtsil import runtime
+        from hdtsil.agents.baselines import algo_spec
+        from hdtsil.agents.flat import build_collector, build_policy, make_follower
+
+        runtime.configure(1, config.tune_allocator)  # one CPU per worker
+        a = config.agent
+        self.index = int(index)
+        self.num_envs = n = a.num_envs // config.collectors
+        self.algo = algo = algo_spec(a.algo)
+        seeds = component_seeds(config.seed)
+        action_seed, explore_seed, self.buffer_seed = worker_seeds(config.seed, index)
+        spec = task.embedding_for(config.task_options)
+        env = task.make_vector_env(n, **task.env_options(config.task_options))
+        self.buffer = TrajectoryBuffer(spec, a.buffer, seed=self.buffer_seed)
+        self._load_replica(buffer_state, None)
+        self.policy = None
+        if algo.learns:
+            self.policy = build_policy(spec, env, a, algo, seeds.policy_init)
+            self.policy.requires_grad_(False)
+        obs_input = a.net.encoder != "none"
+        follower = make_follower(spec, a, n) if algo.uses_demo else None
+        self.collector = build_collector(
+            env,
+            spec,
+            algo,
+            self.buffer,
+            self.policy,
+            follower,
+            num_steps=a.rollout_steps,
+            count_coef=a.exploration.coef,
+            obs_input=obs_input,
+            bootstrap_truncated=a.ppo.bootstrap_truncated,
+            env_seed=seeds.env + self.index * n,
+            action_seed=action_seed,
+            random_seed=explore_seed,
+            record_obs=obs_input and (a.buffer.store_obs or algo.sil),
+        )
+        self.collector.sinks = []  # finished episodes go to the learner
+        reward = self.collector.reward
+        self.counts = isinstance(reward, CountBonusReward)
+        if self.counts:
+            reward.track_fresh()
+
+    def _load_replica(self, buffer_state: dict[str, Any], rng_state: Any) -> None:
+        self.buffer.load_state_dict(buffer_state)
+        self.buffer.reseed(self.buffer_seed if rng_state is None else rng_state)
+
+    def spaces(self) -> tuple[Any, Any]:
+        """(single observation space, single action space) of the worker's envs."""
+        env = self.collector.env
+        return env.single_observation_space, env.single_action_space
+
+    def collect(
+        self,
+        weights: dict[str, torch.Tensor] | None,
+        episodes: Sequence[Episode],
+        progress: float,
+        counts: dict[str, Any] | None,
+    ) -> tuple[CollectResult, dict[str, Any] | None]:
+        """Apply the learner's last episodes to the replica, take its weights (and visit
+        counts), collect one rollout; returns it with the visits made in it (PPO+EXP)."""
+        if episodes:
+            self.buffer.add_episodes(episodes)
+        if weights is not None and self.policy is not None:
+            self.policy.load_state_dict(weights)
+        reward = self.collector.reward
+        if counts is not None and self.counts:
+            reward.load_state_dict(counts)
+        result = self.collector.collect(progress)
+        fresh = reward.take_fresh() if self.counts else None
+        return result, fresh
+
+    def apply(self, episodes: Sequence[Episode]) -> None:
+        """Apply the learner's last episodes to the replica now (before inspecting it)."""
+        self.buffer.add_episodes(episodes)
+
+    def replica_entries(self) -> list[Any]:
+        """The replica's entries in stored order (for tests)."""
+        return list(self.buffer.entries("stored"))
+
+    def state_dict(self) -> dict[str, Any]:
+        """The collector's state and the replica's sampling generator (plain data)."""
+        return {
+            "collector": self.collector.state_dict(),
+            "buffer_rng": self.buffer.rng_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any], buffer_state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`, the replica rebuilt from ``buffer_state``."""
+        self._load_replica(buffer_state, state["buffer_rng"])
+        self.collector.load_state_dict(state["collector"])
+
+
+class _InlineWorkers:
+    """The workers as objects of this process, called in turn."""
+
+    def __init__(self, args: Sequence[tuple[Any, ...]]) -> None:
+        self.workers = [CollectorWorker(*a) for a in args]
+
+    def shared(self, obj: Any) -> Any:
+        return obj
+
+    def call(self, method: str, args: Sequence[tuple[Any, ...]]) -> list[Any]:
+        return [getattr(w, method)(*a) for w, a in zip(self.workers, args, strict=True)]
+
+    def close(self) -> None:
+        self.workers = []
+
+
+class _RayWorkers:
+    """The workers as Ray actors of one CPU each (a local Ray unless an address is given)."""
+
+    def __init__(self, args: Sequence[tuple[Any, ...]], address: str | None) -> None:
+        from hdtsil.runtime import init_ray
+
+        try:
+            self.ray = ray = init_ray(address, max(len(args), os.cpu_count() or 1))
+        except ImportError:
+            raise ConfigError(
+                "collectors with collector_backend='ray' need Ray: pip install -e '.[dist]' "
+                "(or set collector_backend=inline)"
+            ) from None
+        actor = ray.remote(num_cpus=1, max_restarts=0)(CollectorWorker)
+        self.workers = [actor.remote(*[ray.put(x) for x in a]) for a in args]
+
+    def shared(self, obj: Any) -> Any:
+        return self.ray.put(obj)
+
+    def call(self, method: str, args: Sequence[tuple[Any, ...]]) -> list[Any]:
+        refs = [getattr(w, method).remote(*a) for w, a in zip(self.workers, args, strict=True)]
+        return self.ray.get(refs)
+
+    def close(self) -> None:
+        for w in self.workers:
+            self.ray.kill(w)
+        self.workers = []
+
+
+class RemoteCollector:
+    """Stands where a :class:`hdtsil.collector.Collector` stands in the flat agent:
+    :meth:`collect`, ``action_space``, :meth:`state_dict` / :meth:`load_state_dict`, with the
+    envs stepped by ``config.collectors`` workers (module doc).
+
+    Args:
+        task: the run's task.
+        config: the run's config (``collectors`` >= 1).
+        buffer: the learner's trajectory buffer; finished episodes are added to it.
+        policy: the learner's policy (None for a method that does not learn): its weights go
+            to the workers before every rollout.
+    """
+
+    def __init__(
+        self,
+        task: Any,
+        config: RunConfig,
+        buffer: TrajectoryBuffer,
+        policy: torch.nn.Module | None,
+    ) -> None:
+        if config.collectors < 1:
+            raise ValueError(f"RemoteCollector: config.collectors is {config.collectors}")
+        self.config = config
+        self.buffer = buffer
+        self.policy = policy
+        self.num_workers = k = config.collectors
+        self.num_envs = config.agent.num_envs
+        self.envs_per_worker = self.num_envs // k
+        state = replica_state(buffer)
+        args = [(task, config, w, state) for w in range(k)]
+        if config.collector_backend == "inline":
+            self.workers: _InlineWorkers | _RayWorkers = _InlineWorkers(args)
+        else:
+            self.workers = _RayWorkers(args, config.ray_address)
+        self.observation_space, self.action_space = self.workers.call("spaces", [()] * k)[0]
+        self.counter: CellCounter | None = None
+        if config.agent.algo == "ppo_exp":
+            self.counter = CellCounter(buffer.spec.dim)
+        self._pending: list[Episode] = []
+        """Episodes the learner's buffer has and the replicas do not yet."""
+
+    def collect(self, progress: float = 0.0) -> CollectResult:
+        """One rollout of every worker, merged; its finished episodes into the buffer."""
+        k = self.num_workers
+        weights = None
+        if self.policy is not None:
+            weights = self.workers.shared(
+                {name: t.detach().cpu() for name, t in self.policy.state_dict().items()}
+            )
+        pending = self.workers.shared(self._pending)
+        counts = None if self.counter is None else self.workers.shared(self.counter.state_dict())
+        outs = self.workers.call("collect", [(weights, pending, float(progress), counts)] * k)
+        episodes: list[FinishedEpisode] = []
+        for w, (res, fresh) in enumerate(outs):
+            off = w * self.envs_per_worker
+            episodes.extend(fe._replace(env_id=fe.env_id + off) for fe in res.episodes)
+            if self.counter is not None and fresh is not None:
+                self.counter.add(fresh)
+        self.buffer.add_episodes(fe.episode for fe in episodes)
+        self._pending = [
+            Episode(fe.episode.embeddings, fe.episode.actions, fe.episode.rewards)
+            for fe in episodes
+        ]
+        rollouts = [res.rollout for res, _ in outs]
+        rollout = None if rollouts[0] is None else merge_rollouts(rollouts)
+        return CollectResult(
+            rollout=rollout, episodes=episodes, steps=sum(res.steps for res, _ in outs)
+        )
+
+    def replica_entries(self) -> list[list[Any]]:
+        """Every worker's replica entries in stored order (for tests); the pending episodes
+        are applied to the replicas first."""
+        if self._pending:
+            self.workers.call("apply", [(self._pending,)] * self.num_workers)
+            self._pending = []
+        return self.workers.call("replica_entries", [()] * self.num_workers)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Every worker's state and the learner-side visit counts (plain data)."""
+        return {
+            "workers": self.workers.call("state_dict", [()] * self.num_workers),
+            "counter": None if self.counter is None else self.counter.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; the replicas are rebuilt from the learner's buffer,
+        which must be restored first."""
+        workers = state["workers"]
+        if len(workers) != self.num_workers:
+            raise ValueError(
+                f"RemoteCollector: the state holds {len(workers)} workers, this run has "
+                f"{self.num_workers}"
+            )
+        buf = self.workers.shared(replica_state(self.buffer))
+        self.workers.call("load_state_dict", [(w, buf) for w in workers])
+        if self.counter is not None:
+            self.counter.load_state_dict(state["counter"])
+        self._pending = []
+
+    def close(self) -> None:
+        """Stop the workers."""
+        self.workers.close()

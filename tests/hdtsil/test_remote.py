@@ -1,0 +1,179 @@
+"""Collector workers (hdtsil.remote): merged rollouts, replicas equal to the learner's buffer,
+exact resume, summed PPO+EXP counts, and the Ray backend giving the inline backend's run."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import tasks
+from hdtsil import FlatDTSIL
+from hdtsil.buffer import Episode, TrajectoryBuffer
+from hdtsil.collector import Rollout
+from hdtsil.config import ConfigError
+from hdtsil.control import CellCounter
+from hdtsil.remote import merge_rollouts, replica_state, worker_seeds
+from tests.hdtsil.test_agents import _same, _strip, small_config
+from tests.hypothesis_profiles import examples
+
+
+def _rollout(n: int, base: float, with_obs: bool) -> Rollout:
+    t, d, h = 3, 2, 4
+    v = np.arange(t * n, dtype=np.float32).reshape(t, n) + base
+    return Rollout(
+        obs=np.broadcast_to(v[..., None], (t, n, 5)).copy() if with_obs else None,
+        emb=np.broadcast_to(v[..., None], (t, n, d)).copy(),
+        demo=None,
+        demo_mask=None,
+        reset=v > base + 2,
+        h0=torch.full((n, h), base),
+        actions=v.astype(np.int64),
+        log_probs=v,
+        values=v,
+        rewards=v,
+        env_rewards=v,
+        terminated=v > base + 3,
+        truncated=v > base + 4,
+        last_values=np.full(n, base, dtype=np.float32),
+        final_values=v,
+    )
+
+
+def test_merge_rollouts_concatenates_envs_in_worker_order():
+    a, b = _rollout(2, 0.0, True), _rollout(3, 100.0, True)
+    m = merge_rollouts([a, b])
+    assert m.emb.shape == (3, 5, 2) and m.obs.shape == (3, 5, 5) and m.h0.shape == (5, 4)
+    np.testing.assert_array_equal(m.values[:, :2], a.values)
+    np.testing.assert_array_equal(m.values[:, 2:], b.values)
+    np.testing.assert_array_equal(m.last_values, [0, 0, 100, 100, 100])
+    assert torch.equal(m.h0[2:], b.h0) and m.demo is None
+    with pytest.raises(ValueError, match="obs is None in some rollouts only"):
+        merge_rollouts([a, _rollout(3, 1.0, False)])
+
+
+@settings(max_examples=examples(40), deadline=None)
+@given(st.lists(st.lists(st.integers(0, 4), min_size=0, max_size=10), min_size=1, max_size=4))
+def test_cell_counter_add_sums_counts(parts):
+    total = CellCounter(1)
+    ref: dict[int, int] = defaultdict(int)
+    for part in parts:
+        c = CellCounter(1)
+        if part:
+            c.visit(np.array(part, dtype=np.int64)[:, None])
+        total.add(c.state_dict())
+        for k in part:
+            ref[k] += 1
+    probe = np.arange(6, dtype=np.int64)[:, None]
+    np.testing.assert_array_equal(total.count(probe), [ref.get(k, 0) for k in range(6)])
+    assert len(total) == len(ref)
+
+
+def test_worker_seeds_differ_per_worker_and_are_stable():
+    assert worker_seeds(0, 0) == worker_seeds(0, 0)
+    assert len({worker_seeds(0, w) for w in range(4)} | {worker_seeds(1, 0)}) == 5
+
+
+def _cfg(algo: str, workers: int = 2, backend: str = "inline", *extra: str):
+    return replace(
+        small_config(algo, "total_steps=2048", *extra),
+        collectors=workers,
+        collector_backend=backend,
+    )
+
+
+def _entries(entries):
+    return [
+        (
+            e.key,
+            e.start_key,
+            e.visits,
+            e.demo.embeddings.tobytes(),
+            e.demo.actions.tobytes(),
+            e.demo.rewards.tobytes(),
+        )
+        for e in entries
+    ]
+
+
+def test_collectors_must_divide_the_envs():
+    with pytest.raises(ConfigError, match="collectors must divide agent.num_envs"):
+        _cfg("dtsil", 3)
+
+
+@pytest.mark.parametrize("algo", ["dtsil", "dtra"])
+def test_every_replica_holds_the_learners_buffer(algo):
+    agent = FlatDTSIL("apple_gold", _cfg(algo))
+    rows = [agent.iterate() for _ in range(6)]
+    assert rows[-1].env_steps == 6 * 64 and rows[-1].num_cells > 1
+    want = _entries(agent.buffer.entries("stored"))
+    replicas = agent.collector.replica_entries()
+    assert len(replicas) == 2
+    for got in replicas:
+        assert _entries(got) == want
+    # the workers' envs are those of one process, split: env ids cover 0 .. 3
+    assert {fe.env_id for fe in agent.collector.collect(agent.progress).episodes} <= set(range(4))
+
+
+def test_replicas_keep_no_observations():
+    spec = tasks.get("apple_gold").embedding_spec
+    buf = TrajectoryBuffer(spec)
+    emb = np.array([[0.1, 0.1, 0.0], [0.2, 0.1, 0.0], [0.3, 0.1, 1.0]], dtype=np.float32)
+    buf.add_episode(Episode(emb, np.array([1, 2]), np.array([0.0, 1.0]), obs=np.ones((3, 4, 4))))
+    assert buf.stats().num_cells == 3 and any(e.demo.obs is not None for e in buf.entries())
+    rep = TrajectoryBuffer(spec)
+    rep.load_state_dict(replica_state(buf))
+    assert all(e.demo.obs is None for e in rep.entries())
+    assert _entries(rep.entries("stored")) == _entries(buf.entries("stored"))
+    assert any(e.demo.obs is not None for e in buf.entries())  # the learner's is untouched
+
+
+def test_workers_resume_exactly(tmp_path):
+    cfg = _cfg("dtsil")
+    a = FlatDTSIL("apple_gold", cfg)
+    a.train(256)
+    a.save(tmp_path / "a.pt")
+    rest_a = a.train(256)
+    b = FlatDTSIL.load(tmp_path / "a.pt")
+    rest_b = b.train(256)
+    assert _same(_strip(rest_a), _strip(rest_b))
+    for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
+        assert torch.equal(p, q)
+    assert _entries(b.buffer.entries("stored")) == _entries(a.buffer.entries("stored"))
+
+
+def test_ppo_exp_counts_every_workers_visits():
+    agent = FlatDTSIL("apple_gold", _cfg("ppo_exp"))
+    for _ in range(3):
+        agent.iterate()
+    counter = agent.collector.counter
+    assert int(counter.state_dict()["counts"].sum()) == agent.env_steps
+
+
+def test_ppo_sil_learns_from_the_workers_episodes():
+    agent = FlatDTSIL("apple_gold", _cfg("ppo_sil"))
+    rows = [agent.iterate() for _ in range(6)]
+    assert len(agent.learner.sil_buffer) > 0
+    assert any(np.isfinite(r.sil_loss) for r in rows)
+
+
+def test_ray_actors_give_the_inline_run():
+    pytest.importorskip("ray")
+    import ray
+
+    inline = FlatDTSIL("apple_gold", _cfg("dtsil"))
+    want = _strip([inline.iterate() for _ in range(2)])
+    try:
+        remote = FlatDTSIL("apple_gold", _cfg("dtsil", 2, "ray"))
+        got = _strip([remote.iterate() for _ in range(2)])
+        remote.collector.close()
+    finally:
+        ray.shutdown()
+    assert _same(got, want)
+    for p, q in zip(inline.policy.parameters(), remote.policy.parameters(), strict=True):
+        assert torch.equal(p, q)
