@@ -466,7 +466,10 @@ def _atari(algo: str, sticky: bool = False) -> AgentConfig:
     exploration only for the first 7/8 of training, then exploitation (``StepSchedule``).
 
     This project's choices: 32 envs x 128 steps and the other PPO numbers as Apple-Gold's,
-    bootstrapped truncation at the 4,500-step limit, SL as Apple-Gold's. Untuned; no runs yet.
+    bootstrapped truncation at the 4,500-step limit, SL as Apple-Gold's. Observations (B.3:
+    kept only for rarely visited cells) are kept while an entry's visit count n is below 100,
+    where its exploration weight 1 / sqrt(n) has fallen to a tenth of a new cell's
+    (``bench/bench_atari_memory.py`` measures the memory this takes).
     """
     uses_demo = algo in ("dtsil", "dtra")
     base = _apple_gold(algo)
@@ -476,7 +479,7 @@ def _atari(algo: str, sticky: bool = False) -> AgentConfig:
         ppo=replace(base.ppo, lr=2.5e-4, bootstrap_truncated=True),
         net=replace(base.net, encoder="cnn", use_demo=uses_demo),
         imitation=replace(base.imitation, part_len=20, lookahead=20, reward_fn="atari"),
-        buffer=replace(base.buffer, top_k=10, schedule=schedule),
+        buffer=replace(base.buffer, top_k=10, schedule=schedule, obs_max_visits=100),
         exploration=replace(base.exploration, coef=1.0),
     )
 

@@ -188,6 +188,18 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
 
     # -- statistics ----------------------------------------------------------------------------
 
+    def entry_arrays(self) -> dict[str, np.ndarray]:
+        """Per entry, in creation order (copies): ``length`` (steps of its trajectory),
+        ``visits`` (n), ``holds_obs`` (its observations are kept) and ``total_reward``."""
+        e = self._entries
+        inv = self._reward(1) if len(self) else self.config.reward_resolution
+        return {
+            "length": e["step"].astype(np.int64),
+            "visits": e["count"].astype(np.int64),
+            "holds_obs": e["obs"].astype(bool),
+            "total_reward": e["ret"].astype(np.float64) * inv,
+        }
+
     def stats(self) -> BufferStats:
         """Statistics for the logs."""
         n = len(self)

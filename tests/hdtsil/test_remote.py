@@ -177,3 +177,23 @@ def test_ray_actors_give_the_inline_run():
     assert _same(got, want)
     for p, q in zip(inline.policy.parameters(), remote.policy.parameters(), strict=True):
         assert torch.equal(p, q)
+
+
+def test_atari_workers_send_observations_only_to_the_learner():
+    pytest.importorskip("ale_py")
+    from hdtsil.config import apply_overrides, default_config_for
+
+    cfg = apply_overrides(
+        default_config_for(tasks.get("montezuma"), "dtsil"),
+        ["ppo.num_envs=4", "ppo.num_steps=128", "sl.min_demos=1", "sl.num_segments=4",
+         "sl.updates_below=1", "net.hidden_size=16", "net.attention_units=16",
+         "net.embed_units=8", "total_steps=64", "collectors=2", "collector_backend=inline"],
+    )  # fmt: skip
+    agent = FlatDTSIL("montezuma", cfg)
+    while len(agent.buffer) == 0 and agent.updates < 20:  # until a game is over
+        agent.iterate()
+    held = [e for e in agent.buffer.entries() if e.demo.obs is not None]
+    assert held and held[0].demo.obs.shape[1:] == (4, 84, 84)
+    for entries in agent.collector.replica_entries():
+        assert _entries(entries) == _entries(agent.buffer.entries("stored"))
+        assert all(e.demo.obs is None for e in entries)
