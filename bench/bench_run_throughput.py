@@ -72,6 +72,8 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch threads of each run")
     p.add_argument("--runs", default="runs/throughput", help="parent of the run directories")
+    p.add_argument("--set", action="append", default=[], help="config override of every run")
+    p.add_argument("--tag", default="", help="suffix of the run directories' names")
     p.add_argument("--summarise", nargs="+", metavar="DIR", help="only read these run dirs")
     p.add_argument("--out", default="bench/results/train_run.json")
     args = p.parse_args()
@@ -81,16 +83,21 @@ def main() -> int:
         results = [summarise(Path(d)) for d in args.summarise]
     else:
         for algo in args.algos.split(","):
-            run = Path(args.runs) / f"{args.tasks}_{algo}_s{args.seed}"
+            run = Path(args.runs) / f"{args.tasks}_{algo}_s{args.seed}{args.tag}"
             cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", args.tasks, "--algo", algo,
                    "--steps", args.steps, "--seed", str(args.seed), "--out", str(run),
                    "--no-progress", "--log_every", "2",
                    "--torch_threads", str(args.threads)]  # fmt: skip
+            for item in args.set:
+                cmd += ["--set", item]
             t0 = time.perf_counter()
             subprocess.run(cmd, check=True, cwd=ROOT)
             r = summarise(ROOT / run, time.perf_counter() - t0)
             r["algo"] = algo
             r["torch_threads"] = args.threads
+            r["overrides"] = list(args.set)
+            if args.tasks.split("-")[0] in ("montezuma", "pitfall", "venture"):
+                r["frames_per_s"] = round(4 * float(r["steps_per_s"]), 1)  # 4 frames a step
             print(r, flush=True)
             results.append(r)
     write_record(
