@@ -159,9 +159,14 @@ class EpisodeRecorder:
         obs_dtype: np.dtype | None = None,
         hidden_size: int = 0,
         capacity: int = 64,
+        max_len: int | None = None,
     ) -> None:
         self.num_envs = n = int(num_envs)
-        self.capacity = c = int(capacity)
+        self.max_len = None if max_len is None else int(max_len)
+        """Longest episode the env can give (its time limit); capacity never grows past it."""
+        if self.max_len is not None:
+            capacity = min(int(capacity), self.max_len)
+        self.capacity = c = max(int(capacity), 1)
         self.t = np.zeros(n, dtype=np.int64)
         self.emb = np.zeros((n, c + 1, emb_dim), dtype=np.float32)
         self.actions = np.zeros((n, c, *action_shape), dtype=action_dtype)
@@ -175,11 +180,17 @@ class EpisodeRecorder:
 
     def _grow(self) -> None:
         c = self.capacity
+        new = 2 * c if self.max_len is None else min(2 * c, self.max_len)
+        if new <= c:
+            raise ValueError(
+                f"EpisodeRecorder: an episode ran past {self.max_len} steps, the env's "
+                "declared max_episode_steps"
+            )
 
         def bigger(a: np.ndarray | None, extra: int) -> np.ndarray | None:
             if a is None:
                 return None
-            out = np.zeros((a.shape[0], 2 * c + extra, *a.shape[2:]), dtype=a.dtype)
+            out = np.zeros((a.shape[0], new + extra, *a.shape[2:]), dtype=a.dtype)
             out[:, : a.shape[1]] = a
             return out
 
@@ -188,7 +199,7 @@ class EpisodeRecorder:
         self.rewards = bigger(self.rewards, 0)
         self.obs = bigger(self.obs, 1)
         self.hidden = bigger(self.hidden, 0)
-        self.capacity = 2 * c
+        self.capacity = new
 
     def start(self, ids: np.ndarray, emb: np.ndarray, obs: np.ndarray | None = None) -> None:
         """Begin new episodes in envs ``ids`` at embeddings ``emb`` (k, D) (and ``obs``)."""
@@ -222,9 +233,19 @@ class EpisodeRecorder:
 
     _FIELDS = ("t", "emb", "actions", "rewards", "returns", "obs", "hidden")
 
+    _TIME_AXIS = {"emb": 1, "actions": 0, "rewards": 0, "obs": 1, "hidden": 0}
+    """Arrays with a time axis (axis 1), and the extra slots past the capacity they hold."""
+
     def state_dict(self) -> dict[str, Any]:
-        """The running episodes (copies of the padded arrays, capacity included)."""
-        return stamp("EpisodeRecorder", 1, **{k: _copy(getattr(self, k)) for k in self._FIELDS})
+        """The running episodes: copies of the arrays up to the longest running episode (at
+        least 64 steps), so a checkpoint does not carry the unused capacity."""
+        used = min(self.capacity, max(int(self.t.max()) if self.t.size else 0, 64))
+        out = {}
+        for k in self._FIELDS:
+            a = getattr(self, k)
+            extra = self._TIME_AXIS.get(k)
+            out[k] = _copy(a if extra is None or a is None else a[:, : used + extra])
+        return stamp("EpisodeRecorder", 1, **out)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` of a recorder built with the same arguments."""
@@ -325,6 +346,7 @@ class Collector:
             obs_shape=tuple(obs_space.shape) if record_obs else None,
             obs_dtype=obs_space.dtype if record_obs else None,
             hidden_size=0,
+            max_len=getattr(env, "max_episode_steps", None),
         )
         self.progress = 0.0
 

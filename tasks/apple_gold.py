@@ -613,6 +613,7 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
         )
         self.height, self.width, self.max_apples = tb.height, tb.width, tb.max_apples
         self._sampler = EpisodeSampler(self.structures, self.start_anywhere, self.sticky_prob > 0)
+        self.max_episode_steps = self._sampler.max_time_limit
         self._vector_obs = obs_type == "vector"
 
         self.single_action_space = spaces.Discrete(NUM_ACTIONS)

@@ -218,6 +218,7 @@ class AtariVectorEnv(NativeVectorState, VectorEnv):
         if game not in GAMES:
             raise ValueError(f"game must be one of {sorted(GAMES)}, got {game!r}")
         self.num_envs = n = int(num_envs)
+        self.max_episode_steps = TIME_LIMIT
         self.game_name, self.sticky = game, bool(sticky)
         self._games = [
             _Game(GAMES[game], STICKY if sticky else 0.0, 0 if sticky else NOOP_MAX, 0)

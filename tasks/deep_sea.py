@@ -224,6 +224,7 @@ class DeepSeaVectorEnv(NativeVectorState, VectorEnv):
         self.size, self.mapping_seed = _check_args(size, mapping_seed)
         self.num_envs = n = int(num_envs)
         self.stochastic = bool(stochastic)
+        self.max_episode_steps = self.size  # one row per step
         self.right_actions = right_actions(self.size, self.mapping_seed)
         self._right_flat = self.right_actions.reshape(-1)
         self.move_cost = MOVE_COST / self.size

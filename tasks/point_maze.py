@@ -431,6 +431,7 @@ class PointMazeVectorEnv(NativeVectorState, VectorEnv):
             raise ValueError(f"maze must be one of {sorted(MAZES)}, got {maze!r}")
         self.num_envs = n = int(num_envs)
         self.maze = maze
+        self.max_episode_steps = TIME_LIMIT
         self.layout = lay = layout(maze)
         self._phys = _Physics(maze, n)
         self._boxes, self._kinds = _boxes(lay)

@@ -110,6 +110,38 @@ def test_episode_recorder_appends_restarts_and_grows():
     np.testing.assert_array_equal(ep1.actions, [102, 103, 104])
 
 
+def test_episode_recorder_grows_to_the_time_limit_and_no_further():
+    obs = np.zeros((4,), dtype=np.uint8)
+    rec = EpisodeRecorder(1, 1, (), np.dtype(np.int64), obs_shape=(4,), obs_dtype=np.uint8,
+                          capacity=4, max_len=6)  # fmt: skip
+    rec.start(np.array([0]), np.array([[0.0]]), obs[None])
+    for t in range(6):
+        rec.append(np.array([t]), np.array([0.0]), np.array([[t + 1.0]]), (obs + t + 1)[None])
+    assert rec.capacity == 6 and rec.obs.shape[1] == 7  # 4 -> 6, not 8
+    ep, _ = rec.episode(0)
+    np.testing.assert_array_equal(ep.obs[:, 0], np.arange(7))
+    with pytest.raises(ValueError, match="ran past 6 steps"):
+        rec.append(np.array([6]), np.array([0.0]), np.array([[7.0]]), obs[None])
+
+
+def test_episode_recorder_state_holds_only_the_used_steps():
+    rec = EpisodeRecorder(2, 1, (), np.dtype(np.int64), capacity=64)
+    rec.start(np.array([0, 1]), np.array([[0.0], [1.0]]))
+    for _ in range(70):  # grows to 128
+        rec.append(np.array([1, 2]), np.array([1.0, 0.0]), np.array([[0.5], [0.5]]))
+    assert rec.capacity == 128
+    state = rec.state_dict()
+    assert state["rewards"].shape == (2, 70) and state["emb"].shape == (2, 71, 1)
+    back = EpisodeRecorder(2, 1, (), np.dtype(np.int64))
+    back.load_state_dict(state)
+    for r in (rec, back):  # both go on alike past the restored capacity
+        r.append(np.array([3, 4]), np.array([2.0, 2.0]), np.array([[0.7], [0.8]]))
+    a, b = rec.episode(0)[0], back.episode(0)[0]
+    np.testing.assert_array_equal(a.embeddings, b.embeddings)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert back.returns[0] == rec.returns[0] == 72.0
+
+
 # ----------------------------------------------------------------------------- Collector
 
 
