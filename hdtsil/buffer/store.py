@@ -7,7 +7,12 @@ both). An entry points at (episode, step): its trajectory is the prefix ``e_0 ..
 that episode. Only the prefix some entry needs is written. When the store has doubled since
 the last check, the rows entries still point into are counted; if that is less than half the
 store, it is compacted (live prefixes copied, episodes renumbered), so stored rows stay within
-a small constant of the live steps, amortised O(1) per step.
+a small constant of the live steps, amortised O(1) per step. Observations are large (28 KB a
+step on Atari) and held more tightly: once they pass 16 MB, every update counts the ones the
+entries holding observations still need (cheap: only rarely visited entries hold any) and
+compacts when more than a fifth are dead (entries that crossed ``obs_max_visits`` or moved to
+better trajectories); their table grows by 1.25. Each dead row pays for at most four copies of
+a live one: amortised O(1) per stored observation.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ if TYPE_CHECKING:
     from hdtsil.buffer.table import Table
 
 _MIN_CHECK = 1 << 15  # stored rows below which compaction is never considered
+_OBS_SLACK = 1.25  # observations: compact once they exceed the live ones by a quarter
+_MIN_OBS_CHECK_BYTES = 16 << 20
 
 
 class _StoreMixin:
@@ -37,7 +44,7 @@ class _StoreMixin:
     def _reset_checks(self) -> None:
         """Store sizes above which the next compaction check happens."""
         self._check_rows = _MIN_CHECK
-        self._check_obs_rows = _MIN_CHECK
+        self._check_obs_rows = 0  # observation rows after the last check (kept in states)
 
     def _append_episodes(
         self,
@@ -63,12 +70,36 @@ class _StoreMixin:
 
     def _maybe_compact(self) -> None:
         obs_rows = len(self._obs)
-        if len(self._rows) > self._check_rows or obs_rows > self._check_obs_rows:
-            need, need_obs = self._needed()
-            if len(self._rows) > 2 * need.sum() or obs_rows > 2 * need_obs.sum():
-                self._compact(need, need_obs)
+        rows_due = len(self._rows) > self._check_rows
+        if not rows_due:
+            # observations: checked after every update once they pass 16 MB, over the entries
+            # that hold some only (few: the rarely visited), compacted once a quarter is dead
+            if obs_rows <= self._min_obs_check() or obs_rows <= _OBS_SLACK * int(
+                self._needed_obs().sum()
+            ):
+                return
+        need, need_obs = self._needed()
+        if len(self._rows) > 2 * need.sum() or obs_rows > _OBS_SLACK * need_obs.sum():
+            self._compact(need, need_obs)
+        if rows_due:
             self._check_rows = max(2 * len(self._rows), _MIN_CHECK)
-            self._check_obs_rows = max(2 * len(self._obs), _MIN_CHECK)
+        self._check_obs_rows = len(self._obs)
+
+    def _min_obs_check(self) -> int:
+        """Observation rows below which compaction is never considered: 16 MB of them."""
+        g = self._obs.grow("obs")
+        if g is None:
+            return _MIN_CHECK
+        row = int(np.prod(g.data.shape[1:], dtype=np.int64)) * g.data.itemsize
+        return max(_MIN_OBS_CHECK_BYTES // max(row, 1), 1)
+
+    def _needed_obs(self) -> np.ndarray:
+        """Observations of each stored episode that some entry holding them points into."""
+        e = self._entries
+        need_obs = np.zeros(len(self._episodes), dtype=np.int64)
+        held = e["obs"]
+        np.maximum.at(need_obs, e["ep"][held], e["step"][held] + 1)
+        return need_obs
 
     def _needed(self) -> tuple[np.ndarray, np.ndarray]:
         """States (and observations) of each stored episode that some entry points into."""
@@ -76,16 +107,7 @@ class _StoreMixin:
         e = self._entries
         need = np.zeros(n_eps, dtype=np.int64)
         np.maximum.at(need, e["ep"], e["step"] + 1)
-        need_obs = np.zeros(n_eps, dtype=np.int64)
-        held = e["obs"]
-        np.maximum.at(need_obs, e["ep"][held], e["step"][held] + 1)
-        return need, need_obs
-
-    def drop_observations(self) -> None:
-        """Release every entry's observations and free them (the entries, counts and
-        trajectories stay): a replica that only samples demonstrations needs no frames."""
-        self._entries["obs"][:] = False
-        self.compact()
+        return need, self._needed_obs()
 
     def compact(self) -> None:
         """Free stored episodes (and their parts) no entry points into; renumbers episodes."""

@@ -20,13 +20,15 @@ _INT_MIN = np.iinfo(np.int64).min
 
 
 class _Grow:
-    """A numpy array with amortised O(1) appends along axis 0 (capacity doubling)."""
+    """A numpy array with amortised O(1) appends along axis 0 (capacity grows geometrically,
+    by ``growth``: 2 for small rows, less for large ones such as observations)."""
 
-    __slots__ = ("data", "size")
+    __slots__ = ("data", "size", "growth")
 
-    def __init__(self, dtype: Any, tail: tuple[int, ...] = ()) -> None:
+    def __init__(self, dtype: Any, tail: tuple[int, ...] = (), growth: float = 2.0) -> None:
         self.data = np.empty((0, *tail), dtype=dtype)
         self.size = 0
+        self.growth = float(growth)
 
     @property
     def v(self) -> np.ndarray:
@@ -37,7 +39,7 @@ class _Grow:
         n = len(values)
         need = self.size + n
         if need > len(self.data):
-            self.reserve(max(need, 2 * len(self.data), 64))
+            self.reserve(max(need, int(self.growth * len(self.data)), 64))
         self.data[self.size : need] = values
         self.size = need
 
@@ -84,15 +86,21 @@ class Column:
 class Table:
     """Parallel growable arrays, one row per item, all columns always of the same length."""
 
-    __slots__ = ("columns", "grows", "row", "mismatch")
+    __slots__ = ("columns", "grows", "row", "mismatch", "growth")
 
     def __init__(
-        self, columns: tuple[Column, ...], row: str = "row", mismatch: str | None = None
+        self,
+        columns: tuple[Column, ...],
+        row: str = "row",
+        mismatch: str | None = None,
+        growth: float = 2.0,
     ) -> None:
         self.columns = columns
         """The layout: column specs in file order."""
+        self.growth = float(growth)
+        """Capacity growth factor of every column."""
         self.grows: dict[str, _Grow | None] = {
-            c.name: None if c.dtype is None else _Grow(c.dtype, c.tail) for c in columns
+            c.name: None if c.dtype is None else _Grow(c.dtype, c.tail, growth) for c in columns
         }
         """Storage per column (None for a column whose dtype is not fixed yet)."""
         self.row = row
@@ -121,7 +129,7 @@ class Table:
     def fix(self, name: str, dtype: Any, tail: tuple[int, ...]) -> None:
         """Fix the dtype and row shape of a column declared without one (once)."""
         if self.grows[name] is None:
-            self.grows[name] = _Grow(dtype, tail)
+            self.grows[name] = _Grow(dtype, tail, self.growth)
 
     @property
     def nbytes(self) -> int:
@@ -273,5 +281,8 @@ def row_table(dim: int) -> Table:
 
 
 def obs_table() -> Table:
-    """The episode store's observations, one row per stored observation."""
-    return Table((Column("obs", "obs", None, placeholder=np.uint8),), row="observation")
+    """The episode store's observations, one row per stored observation (capacity grows by
+    1.25: an Atari row is 28 KB, and doubling would leave up to half the table unused)."""
+    return Table(
+        (Column("obs", "obs", None, placeholder=np.uint8),), row="observation", growth=1.25
+    )

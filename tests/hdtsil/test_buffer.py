@@ -279,6 +279,32 @@ def test_automatic_compaction_keeps_results(monkeypatch):
     assert min(np.diff(stored)) < 0  # compaction happened during the stream
 
 
+def test_dead_observations_are_freed(monkeypatch):
+    """Observations of entries past obs_max_visits are freed once more than a fifth of the
+    held ones are dead: after every update the store holds at most 1.25 x the live ones
+    (above the 16-row floor set here), results unchanged."""
+    monkeypatch.setattr(store_mod, "_MIN_OBS_CHECK_BYTES", 64 * 16)  # 16 rows of 64 bytes
+    rng = np.random.default_rng(5)
+    cfg = BufferConfig(obs_max_visits=3)
+    buf = TrajectoryBuffer(SPEC3, cfg)
+    ref = ReferenceBuffer(SPEC3, obs_max_visits=3)
+    held = []
+    for _ in range(300):
+        t = int(rng.integers(1, 10))
+        xy = np.clip(np.cumsum(rng.integers(-1, 2, (t + 1, 2)), 0), 0, 24)
+        emb = np.concatenate([xy, np.zeros((t + 1, 1))], 1).astype(np.float32)
+        obs = np.repeat(np.arange(t + 1, dtype=np.uint8)[:, None], 64, 1)
+        e = Episode(emb, rng.integers(0, 5, t), np.zeros(t, np.float32), obs)
+        buf.add_episode(e)
+        ref.add_episode(e.embeddings, e.actions, e.rewards, e.obs)
+        live = int(buf._needed_obs().sum())
+        stored = buf.stats().num_obs_steps
+        assert stored <= max(16, store_mod._OBS_SLACK * live), (stored, live)
+        held.append(stored)
+    assert_same_as_reference(buf, ref)
+    assert min(np.diff(held)) < 0  # observations were freed during the stream
+
+
 # ----------------------------------------------------------------------------------------------
 # Alg. 3 on hand-made episodes
 # ----------------------------------------------------------------------------------------------
