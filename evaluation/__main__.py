@@ -26,6 +26,13 @@ def _parser() -> argparse.ArgumentParser:
         default="avg_reward,best_reward,num_cells,success_ratio",
         help="comma-separated metrics.csv columns, one panel each",
     )
+    c.add_argument(
+        "--group-by",
+        default=None,
+        metavar="FIELD",
+        help="config field telling runs of one algorithm apart, one curve per value "
+        "(e.g. imitation.lookahead, task_options.sticky_prob)",
+    )
 
     t = sub.add_parser("trajectories", help="the buffer's stored trajectories on the map")
     t.add_argument("run", help="run directory (config.json + buffer)")
@@ -65,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             titles = {**dict(HIERARCHY_PANELS), **dict(DEFAULT_PANELS)}
             panels = [(c, titles.get(c, c.replace("_", " "))) for c in args.panels.split(",")]
-            runs = [load_run(d) for d in args.runs]
+            runs = [load_run(d, args.group_by) for d in args.runs]
             for run in runs:
                 missing = [c for c, _ in panels if c not in run.columns]
                 if missing:

@@ -71,6 +71,9 @@ class RunData:
     """Seed from config.json."""
     columns: dict[str, np.ndarray]
     """metrics.csv columns by name, float64."""
+    setting: str = ""
+    """``field=value`` of the config field the runs are grouped by (``load_run(group_by=)``),
+    or empty."""
 
     @property
     def steps(self) -> np.ndarray:
@@ -78,8 +81,23 @@ class RunData:
         return self.columns["env_steps"]
 
 
-def load_run(run_dir: str | os.PathLike[str]) -> RunData:
-    """Read a run directory; errors name the missing or malformed file."""
+def config_value(cfg: dict, field: str, source: str) -> object:
+    """The value of a dotted config field (``imitation.lookahead``, ``task_options.cell_size``;
+    ``agent.`` may be left out) in a config.json dict; KeyError naming it when absent."""
+    for root in (cfg, cfg.get("agent", {})):
+        node: object = root
+        for part in field.split("."):
+            if not isinstance(node, dict) or part not in node:
+                break
+            node = node[part]
+        else:
+            return node
+    raise KeyError(f"{source}: no config field {field!r}")
+
+
+def load_run(run_dir: str | os.PathLike[str], group_by: str | None = None) -> RunData:
+    """Read a run directory; errors name the missing or malformed file. ``group_by``: a
+    dotted config field whose value tells runs of one algorithm apart (a study's setting)."""
     path = Path(run_dir)
     cfg_path, csv_path = path / "config.json", path / METRICS_FILE
     for p in (cfg_path, csv_path):
@@ -93,14 +111,18 @@ def load_run(run_dir: str | os.PathLike[str]) -> RunData:
     columns = {k: np.asarray(v, dtype=np.float64) for k, v in read_metrics(csv_path).items()}
     if "env_steps" not in columns:
         raise ValueError(f"{csv_path}: no env_steps column")
-    return RunData(path, task, algo, seed, columns)
+    setting = ""
+    if group_by:
+        name = group_by.split(".")[-1]
+        setting = f"{name}={config_value(cfg, group_by, str(cfg_path))}"
+    return RunData(path, task, algo, seed, columns, setting)
 
 
-def group_runs(runs: Sequence[RunData]) -> dict[tuple[str, str], list[RunData]]:
-    """Runs by (task, algo), seeds sorted, groups in first-seen order."""
-    groups: dict[tuple[str, str], list[RunData]] = {}
+def group_runs(runs: Sequence[RunData]) -> dict[tuple[str, str, str], list[RunData]]:
+    """Runs by (task, algo, setting), seeds sorted, groups in first-seen order."""
+    groups: dict[tuple[str, str, str], list[RunData]] = {}
     for run in runs:
-        groups.setdefault((run.task, run.algo), []).append(run)
+        groups.setdefault((run.task, run.algo, run.setting), []).append(run)
     return {k: sorted(v, key=lambda r: r.seed) for k, v in groups.items()}
 
 
@@ -195,12 +217,15 @@ def plot_curves(
     if not runs:
         raise ValueError("no runs to plot")
     groups = group_runs(runs)
-    multi_task = len({task for task, _ in groups}) > 1
+    multi_task = len({task for task, _, _ in groups}) > 1
+    by_setting = any(setting for _, _, setting in groups)
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     fallback = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4)
-    for (task, algo), members in groups.items():
-        colour = ALGO_COLOURS.get(algo) or next(fallback)
+    for (task, algo, setting), members in groups.items():
+        # one colour per setting when a study's settings are compared
+        colour = next(fallback) if by_setting else (ALGO_COLOURS.get(algo) or next(fallback))
         label = ALGO_LABELS.get(algo, algo) + (f" ({task})" if multi_task else "")
+        label += f", {setting}" if setting else ""
         label += f", {len(members)} seed{'s' if len(members) != 1 else ''}"
         for ax, (column, _name) in zip(axes[0], panels, strict=True):
             present = [r for r in members if column in r.columns]
@@ -222,6 +247,7 @@ def plot_curves(
                         r.algo,
                         r.seed,
                         {"env_steps": r.steps, column: smooth(r.columns[column], smoothing)},
+                        r.setting,
                     )
                     for r in present
                 ]

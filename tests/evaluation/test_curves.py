@@ -73,8 +73,27 @@ def test_group_runs_by_task_and_algo_sorted_by_seed(tmp_path):
         load_run(write_run(tmp_path, "p0", "ppo", 0, [1], [0])),
     ]
     groups = group_runs(runs)
-    assert list(groups) == [("apple_gold", "ppo"), ("apple_gold", "dtsil")]
-    assert [r.seed for r in groups[("apple_gold", "ppo")]] == [0, 1]
+    assert list(groups) == [("apple_gold", "ppo", ""), ("apple_gold", "dtsil", "")]
+    assert [r.seed for r in groups[("apple_gold", "ppo", "")]] == [0, 1]
+
+
+def test_group_by_a_config_field_splits_one_algorithm(tmp_path):
+    runs = []
+    for name, seed, dt in (("a", 0, 2), ("b", 0, 4), ("c", 1, 2)):
+        run = write_run(tmp_path, name, "dtsil", seed, [1], [0])
+        cfg = json.loads((run / "config.json").read_text())
+        cfg["agent"]["imitation"] = {"lookahead": dt}
+        cfg["task_options"] = {"sticky_prob": 0.1 * dt}
+        (run / "config.json").write_text(json.dumps(cfg))
+        runs.append(run)
+    groups = group_runs([load_run(r, "imitation.lookahead") for r in runs])
+    assert {k: [r.seed for r in v] for k, v in groups.items()} == {
+        ("apple_gold", "dtsil", "lookahead=2"): [0, 1],
+        ("apple_gold", "dtsil", "lookahead=4"): [0],
+    }
+    assert load_run(runs[1], "task_options.sticky_prob").setting == "sticky_prob=0.4"
+    with pytest.raises(KeyError, match="no config field 'imitation.nope'"):
+        load_run(runs[0], "imitation.nope")
 
 
 @settings(max_examples=examples(50), deadline=None)
