@@ -53,6 +53,7 @@ from hdtsil.control import (
     action_layout,
 )
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.framestack import newest_frames
 from hdtsil.safestate import StateError, check_stamp, stamp
 
 __all__ = [
@@ -307,6 +308,9 @@ class Collector:
             imitation); default ``obs_input``.
         bootstrap_truncated: record V(final state) of truncated steps for GAE.
         env_seed: env i is reset with seed ``env_seed + i``.
+        frame_stack: K > 1: observations are stacks of the last K frames
+            (``TaskSpec.frame_stack``); finished episodes keep each step's newest frame only,
+            (T + 1, 1, H, W) (:mod:`hdtsil.framestack`).
     """
 
     def __init__(
@@ -322,6 +326,7 @@ class Collector:
         bootstrap_truncated: bool = False,
         env_seed: int = 0,
         record_obs: bool | None = None,
+        frame_stack: int = 0,
     ) -> None:
         self.env = env
         self.spec = spec
@@ -338,12 +343,22 @@ class Collector:
         self.action_space = env.single_action_space
         self.action_shape, self.action_dtype = action_layout(self.action_space)
         obs_space = env.single_observation_space
+        obs_shape = tuple(obs_space.shape)
+        self.frames = record_obs and int(frame_stack) > 1
+        """Episodes keep the newest frame of each observation (a frame-stack task)."""
+        if self.frames:
+            if len(obs_shape) != 3 or obs_shape[0] != int(frame_stack):
+                raise ValueError(
+                    f"Collector: frame_stack={frame_stack} but observations are {obs_shape}, "
+                    f"expected ({frame_stack}, H, W)"
+                )
+            obs_shape = (1, *obs_shape[1:])
         self.recorder = EpisodeRecorder(
             n,
             spec.dim,
             self.action_shape,
             self.action_dtype,
-            obs_shape=tuple(obs_space.shape) if record_obs else None,
+            obs_shape=obs_shape if record_obs else None,
             obs_dtype=obs_space.dtype if record_obs else None,
             hidden_size=0,
             max_len=getattr(env, "max_episode_steps", None),
@@ -359,8 +374,12 @@ class Collector:
             self.structure[:] = info["maze_id"]
         controller.start(n)
         all_ids = np.arange(n)
-        self.recorder.start(all_ids, self.emb, obs if record_obs else None)
+        self.recorder.start(all_ids, self.emb, self._kept(obs) if record_obs else None)
         self._new_demos(all_ids, self.emb)
+
+    def _kept(self, obs: np.ndarray) -> np.ndarray:
+        """What finished episodes keep of a batch of observations."""
+        return newest_frames(obs) if self.frames else obs
 
     def record_hidden(self) -> None:
         """Also record the recurrent state fed into each step (for the SIL replay)."""
@@ -484,7 +503,7 @@ class Collector:
                     )
                     final_val_buf[t] = np.where(cut, v, 0.0)
             self.recorder.append(
-                actions, reward, final_emb, final_obs if obs_rec else None, hidden_in
+                actions, reward, final_emb, self._kept(final_obs) if obs_rec else None, hidden_in
             )
 
             emb = np.asarray(info["embedding"], dtype=np.float32)
@@ -493,7 +512,7 @@ class Collector:
                 finished.extend(self._finish(ids))
                 if "maze_id" in info:
                     self.structure[ids] = np.asarray(info["maze_id"])[ids]
-                self.recorder.start(ids, emb[ids], obs[ids] if obs_rec else None)
+                self.recorder.start(ids, emb[ids], self._kept(obs[ids]) if obs_rec else None)
                 self._new_demos(ids, emb[ids])
             self.reset = done if switched is None else (done | switched)
             self.obs = obs

@@ -128,6 +128,7 @@ class CollectorWorker:
             action_seed=action_seed,
             random_seed=explore_seed,
             record_obs=obs_input and (a.buffer.store_obs or algo.sil),
+            frame_stack=int(getattr(task, "frame_stack", 0) or 0),
         )
         self.collector.sinks = []  # finished episodes go to the learner
         reward = self.collector.reward

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from hdtsil.finite import guarded_step
+from hdtsil.framestack import gather_stacks
 from hdtsil.nets.heads import CategoricalDist
 from hdtsil.nets.policy import TrajectoryPolicy
 
@@ -141,9 +142,12 @@ def sample_segments(
     part_len: int,
     rng: np.random.Generator,
     with_obs: bool = False,
+    frame_stack: int = 0,
 ) -> SLBatch:
     """``batch_size`` segments of ``part_len`` steps from demos picked uniformly (with
-    replacement) among those with at least one step; see the module docstring."""
+    replacement) among those with at least one step; see the module docstring.
+    ``frame_stack`` K > 1: the demos hold (L + 1, 1, H, W) newest frames and the segments'
+    observations are the (K, H, W) stacks rebuilt from them (:mod:`hdtsil.framestack`)."""
     if part_len < 1:
         raise ValueError(f"sample_segments: part_len must be >= 1, got {part_len}")
     pool = [d for d in demos if len(d.actions) > 0]
@@ -179,7 +183,12 @@ def sample_segments(
         if any(getattr(d, "obs", None) is None for d in chosen):
             raise ValueError("sample_segments: the policy needs observations but a demo has none")
         flat_obs = np.concatenate([np.asarray(d.obs) for d in chosen])
-        obs = torch.from_numpy(flat_obs[state_idx[:, :m]].swapaxes(0, 1).copy())
+        if frame_stack > 1:
+            first = np.broadcast_to(state_off[:, None], state_idx.shape)[:, :m]
+            seg_obs = gather_stacks(flat_obs, state_idx[:, :m], first, frame_stack)
+        else:
+            seg_obs = flat_obs[state_idx[:, :m]]
+        obs = torch.from_numpy(seg_obs.swapaxes(0, 1).copy())
 
     emb_t = torch.from_numpy(part[:, :m].swapaxes(0, 1).copy())  # agent's own states
     demo_t = torch.from_numpy(part).unsqueeze(0).expand(m, *part.shape)
@@ -229,8 +238,10 @@ def sl_update(
     config: SLConfig,
     rng: np.random.Generator,
     last_accuracy: float | None,
+    frame_stack: int = 0,
 ) -> SLStats:
-    """J = :func:`num_sl_updates` (last_accuracy) SL updates on segments of ``demos``.
+    """J = :func:`num_sl_updates` (last_accuracy) SL updates on segments of ``demos``
+    (``frame_stack``: see :func:`sample_segments`).
 
     Nothing runs (NaN loss and accuracy, 0 updates) when J is 0 or fewer than
     ``config.min_demos`` of ``demos`` have at least one step. That count is over the list as
@@ -256,7 +267,9 @@ def sl_update(
     losses, accs = [], []
     try:
         for _ in range(updates):
-            batch = sample_segments(demos, config.num_segments, part_len, rng, with_obs)
+            batch = sample_segments(
+                demos, config.num_segments, part_len, rng, with_obs, frame_stack
+            )
             batch = _to(batch, policy.device)
             order = rng.permutation(config.num_segments)
             for idx in np.array_split(order, config.num_minibatches):

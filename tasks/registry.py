@@ -145,6 +145,12 @@ class TaskSpec:
     fps: int = 10
     """Agent steps per second of simulated time, stated in exports (LeRobot datasets): the
     MuJoCo mazes step 0.1 s, Atari 4 frames of 60 Hz (15); grid worlds have no clock (10)."""
+    frame_stack: int = 0
+    """K > 1: an observation (K, H, W) is the episode's last K frames, oldest first, an
+    episode's first observation being its first frame repeated K times (Atari: 4). Finished
+    episodes then keep only each step's newest frame, and stacks are rebuilt from them where a
+    network needs one (``hdtsil.framestack``): a quarter of the memory. 0: observations as
+    they are."""
 
     def option(self, name: str) -> TaskOption:
         """The declared option ``name``; :class:`TaskOptionError` lists the declared ones."""
@@ -547,6 +553,7 @@ def _register_atari(name: str, game: str, sticky: bool) -> None:
             default_algo="dtsil",
             room_dim=0,
             fps=15,  # 4 emulator frames of 60 Hz per agent step
+            frame_stack=4,
         )
     )
 

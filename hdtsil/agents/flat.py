@@ -173,6 +173,7 @@ def build_collector(
     random_seed: int = 0,
     record_obs: bool | None = None,
     deterministic: bool = False,
+    frame_stack: int = 0,
 ) -> Collector:
     """The collector of a flat method: its controller, demo source and learning reward.
 
@@ -207,6 +208,7 @@ def build_collector(
         bootstrap_truncated=bootstrap_truncated,
         env_seed=env_seed,
         record_obs=record_obs,
+        frame_stack=frame_stack,
     )
     if algo.sil:
         col.record_hidden()
@@ -358,6 +360,8 @@ class FlatDTSIL(AgentBase):
         # supervised imitation, or by the SIL replay.
         self.obs_input = obs_shape is not None
         self.record_obs = self.obs_input and (a.buffer.store_obs or self.algo.sil)
+        self.frame_stack = int(getattr(self.task, "frame_stack", 0) or 0)
+        """K > 1: finished episodes (and the buffer) keep newest frames (hdtsil.framestack)."""
         self.collector: Collector | RemoteCollector
         if cfg.collectors:
             close = getattr(env, "close", None)
@@ -380,6 +384,7 @@ class FlatDTSIL(AgentBase):
                 action_seed=seeds.action,
                 random_seed=seeds.explore,
                 record_obs=self.record_obs,
+                frame_stack=self.frame_stack,
             )
         self.learner = Learner(
             self.policy,
@@ -390,6 +395,7 @@ class FlatDTSIL(AgentBase):
             seeds.ppo,
             seeds.sl,
             sil_buffer,
+            frame_stack=self.frame_stack,
         )
         self.window = EpisodeWindow(cfg.window)
         self.env_steps = 0

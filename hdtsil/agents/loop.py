@@ -27,6 +27,7 @@ import torch
 from hdtsil.agents.baselines import AlgoSpec
 from hdtsil.collector import CollectResult, FinishedEpisode, Rollout
 from hdtsil.config import AgentConfig
+from hdtsil.framestack import stack_frames
 from hdtsil.ppo import RolloutBatch, gae, ppo_update
 from hdtsil.safestate import check_stamp, restore_generator, stamp
 from hdtsil.sil import SILBuffer, sil_update
@@ -102,8 +103,12 @@ class Learner:
         ppo_seed: int,
         sl_seed: int,
         sil_buffer: SILBuffer | None = None,
+        frame_stack: int = 0,
     ) -> None:
         self.policy = policy
+        self.frame_stack = int(frame_stack)
+        """K > 1: episodes and buffer trajectories hold newest frames (hdtsil.framestack);
+        SL segments and the SIL replay get the stacks rebuilt."""
         self.optimizer = optimizer
         self.config = config
         self.algo = algo
@@ -138,6 +143,7 @@ class Learner:
                 cfg.sl,
                 self.sl_rng,
                 self.sl_accuracy,
+                frame_stack=self.frame_stack,
             )
             sl_loss, sl_acc, sl_updates = float(sl.loss), float(sl.accuracy), int(sl.num_updates)
             if sl_updates > 0 and not math.isnan(sl_acc):
@@ -186,11 +192,14 @@ class Learner:
             ep = fe.episode
             if len(ep.actions) == 0:
                 continue
+            obs = ep.obs
+            if obs is not None and self.frame_stack > 1:
+                obs = stack_frames(obs, self.frame_stack)
             self.sil_buffer.add_episode(
                 ep.embeddings[:-1],
                 ep.actions,
                 ep.rewards,
-                obs=None if ep.obs is None else ep.obs[:-1],
+                obs=None if obs is None else obs[:-1],
                 hidden=fe.hidden,
             )
 

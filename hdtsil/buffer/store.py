@@ -109,6 +109,12 @@ class _StoreMixin:
         np.maximum.at(need, e["ep"], e["step"] + 1)
         return need, self._needed_obs()
 
+    def drop_observations(self) -> None:
+        """Release every entry's observations and free them (the entries, counts and
+        trajectories stay): a replica that only samples demonstrations needs no frames."""
+        self._entries["obs"][:] = False
+        self.compact()
+
     def compact(self) -> None:
         """Free stored episodes (and their parts) no entry points into; renumbers episodes."""
         self._compact(*self._needed())

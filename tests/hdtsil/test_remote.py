@@ -193,7 +193,7 @@ def test_atari_workers_send_observations_only_to_the_learner():
     while len(agent.buffer) == 0 and agent.updates < 20:  # until a game is over
         agent.iterate()
     held = [e for e in agent.buffer.entries() if e.demo.obs is not None]
-    assert held and held[0].demo.obs.shape[1:] == (4, 84, 84)
+    assert held and held[0].demo.obs.shape[1:] == (1, 84, 84)  # newest frames (framestack)
     for entries in agent.collector.replica_entries():
         assert _entries(entries) == _entries(agent.buffer.entries("stored"))
         assert all(e.demo.obs is None for e in entries)
