@@ -73,8 +73,8 @@ def sl_calls(monkeypatch):
     calls: list[tuple[list, float | None, object]] = []
     real = loop.sl_update
 
-    def spy(policy, optimizer, demos, part_len, config, rng, last_accuracy):
-        out = real(policy, optimizer, demos, part_len, config, rng, last_accuracy)
+    def spy(policy, optimizer, demos, part_len, config, rng, last_accuracy, frame_stack=0):
+        out = real(policy, optimizer, demos, part_len, config, rng, last_accuracy, frame_stack)
         calls.append((demos, last_accuracy, out))
         return out
 
