@@ -421,21 +421,27 @@ def test_smoke_run(algo):
         assert math.isnan(last.success_ratio)
 
 
-def test_same_seed_same_run_and_save_load_continues_exactly(tmp_path):
-    cfg = small_config("dtsil", "total_steps=1024")
+def save_load_continues_exactly(cfg, tmp_path, steps: int):
+    """Train ``steps``, save, train ``steps`` more; the saved agent loaded and trained
+    ``steps`` gives the same rows and weights. Returns (agent, loaded agent, their rows)."""
     a = FlatDTSIL("apple_gold", cfg)
-    a.train(512)
+    a.train(steps)
     a.save(tmp_path / "a.pt")
-    rest_a = a.train(512)
+    rest_a = a.train(steps)
     b = FlatDTSIL.load(tmp_path / "a.pt")
-    rest_b = b.train(512)
-    strip = [replace(r, time_s=0.0, steps_per_s=0.0) for r in rest_a]
-    strip_b = [replace(r, time_s=0.0, steps_per_s=0.0) for r in rest_b]
-    assert _same(strip, strip_b)
+    rest_b = b.train(steps)
+    assert _same(_strip(rest_a), _strip(rest_b))
     for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
         assert torch.equal(p, q)
+    return a, b, rest_a
+
+
+def test_same_seed_same_run_and_save_load_continues_exactly(tmp_path):
+    cfg = small_config("dtsil", "total_steps=1024")
+    _, _, rest_a = save_load_continues_exactly(cfg, tmp_path, 512)
+    strip = _strip(rest_a)
     c = FlatDTSIL("apple_gold", cfg)
-    assert _same([replace(r, time_s=0.0, steps_per_s=0.0) for r in c.train(1024)[8:]], strip)
+    assert _same(_strip(c.train(1024)[8:]), strip)
 
 
 def _strip(rows):

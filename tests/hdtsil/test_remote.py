@@ -19,7 +19,7 @@ from hdtsil.collector import Rollout
 from hdtsil.config import ConfigError
 from hdtsil.control import CellCounter
 from hdtsil.remote import merge_rollouts, replica_state, worker_seeds
-from tests.hdtsil.test_agents import _same, _strip, small_config
+from tests.hdtsil.test_agents import _same, _strip, save_load_continues_exactly, small_config
 from tests.hypothesis_profiles import examples
 
 
@@ -134,16 +134,7 @@ def test_replicas_keep_no_observations():
 
 
 def test_workers_resume_exactly(tmp_path):
-    cfg = _cfg("dtsil")
-    a = FlatDTSIL("apple_gold", cfg)
-    a.train(256)
-    a.save(tmp_path / "a.pt")
-    rest_a = a.train(256)
-    b = FlatDTSIL.load(tmp_path / "a.pt")
-    rest_b = b.train(256)
-    assert _same(_strip(rest_a), _strip(rest_b))
-    for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
-        assert torch.equal(p, q)
+    a, b, _ = save_load_continues_exactly(_cfg("dtsil"), tmp_path, 256)
     assert _entries(b.buffer.entries("stored")) == _entries(a.buffer.entries("stored"))
 
 
