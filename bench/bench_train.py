@@ -1,7 +1,8 @@
-"""Training throughput on Apple-Gold: environment steps per second, learning included.
+"""Training throughput: environment steps per second, learning included (``--task``, default
+Apple-Gold).
 
-For each configuration, a :class:`hdtsil.FlatDTSIL` with the Apple-Gold defaults (32 envs x 128
-steps, Table 1) runs ``--warmup`` iterations, then ``--iters`` timed iterations; the time of
+For each configuration, a :class:`hdtsil.FlatDTSIL` with the task's defaults (Apple-Gold: 32 envs
+x 128 steps, Table 1) runs ``--warmup`` iterations, then ``--iters`` timed iterations; the time of
 each phase is measured around the collector and the learner's parts (PPO, SL, SIL). Configs:
 
 - ``dtsil``: as it trains early on, SL accuracy below 0.75, so J = 10 SL updates per iteration;
@@ -31,8 +32,9 @@ import time
 import torch
 from _common import write_record
 
+import tasks
 from hdtsil.agents.flat import FlatDTSIL
-from hdtsil.config import apply_overrides, default_config
+from hdtsil.config import apply_overrides, default_config_for
 
 CONFIGS = {
     "dtsil": ("dtsil", []),
@@ -58,10 +60,12 @@ class PhaseTimer:
             self.seconds += time.perf_counter() - t0
 
 
-def bench(name: str, iters: int, warmup: int, seed: int, threads: int) -> dict[str, object]:
+def bench(
+    name: str, iters: int, warmup: int, seed: int, threads: int, task: str = "apple_gold"
+) -> dict[str, object]:
     algo, overrides = CONFIGS[name]
     cfg = apply_overrides(
-        default_config("apple_gold", algo),
+        default_config_for(tasks.get(task), algo),
         [
             *overrides,
             "sl.min_demos=1",
@@ -71,7 +75,7 @@ def bench(name: str, iters: int, warmup: int, seed: int, threads: int) -> dict[s
             "tensorboard=false",
         ],
     )
-    agent = FlatDTSIL("apple_gold", cfg)
+    agent = FlatDTSIL(task, cfg)
     for _ in range(warmup):
         agent.iterate()
     import hdtsil.agents.loop as loop
@@ -117,6 +121,7 @@ def main() -> int:
     p.add_argument("--iters", type=int, default=6, help="timed iterations per config")
     p.add_argument("--warmup", type=int, default=2, help="untimed iterations first")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default="apple_gold", help="task (its family's defaults)")
     p.add_argument("--configs", default="dtsil,dtsil_j1,ppo", help="comma-separated")
     p.add_argument("--all", action="store_true", help="every config")
     p.add_argument("--out", default="bench/results/train.json")
@@ -128,7 +133,7 @@ def main() -> int:
     for rnd in range(args.rounds):
         for name in names:
             for n in threads:
-                r = bench(name, args.iters, args.warmup, args.seed, n)
+                r = bench(name, args.iters, args.warmup, args.seed, n, args.task)
                 r["torch_threads"] = torch.get_num_threads()
                 r["round"] = rnd
                 print(json.dumps(r), flush=True)
@@ -143,7 +148,7 @@ def main() -> int:
         results.append(row)
     write_record(
         args.out,
-        "training throughput on Apple-Gold (env steps/s, learning included)",
+        f"training throughput on {args.task} (env steps/s, learning included)",
         results,
         load_before,
     )
