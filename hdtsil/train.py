@@ -131,12 +131,24 @@ def _fail(parser: argparse.ArgumentParser, message: str) -> NoReturn:
     parser.exit(EXIT_USAGE, f"{parser.prog}: error: {message}\n")
 
 
-def _check_writable(directory: Path) -> None:
-    """Create ``directory`` and prove a file can be written in it (OSError otherwise)."""
+def _check_writable(directory: Path) -> list[Path]:
+    """Create ``directory`` and prove a file can be written in it (OSError otherwise);
+    returns the directories this created, deepest first."""
+    created = [p for p in (directory, *directory.parents) if not p.exists()]
     directory.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".write-test.", dir=directory)
     os.close(fd)
     os.unlink(tmp)
+    return created
+
+
+def _remove_empty(created: list[Path]) -> None:
+    """Remove the directories :func:`_check_writable` created, while they are empty."""
+    for p in created:
+        try:
+            p.rmdir()
+        except OSError:
+            return
 
 
 def _overrides(args: argparse.Namespace) -> list[tuple[str, str]]:
@@ -239,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         cfg, out = resolve(args)
-        _check_writable(out)
+        created = _check_writable(out)
     except (ConfigError, registry.UnknownTaskError) as exc:
         _fail(parser, str(exc))
     except OSError as exc:
@@ -272,6 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         OSError,
     ) as exc:
         message = str(exc) or type(exc).__name__
+        _remove_empty(created)  # nothing half-made: no empty run directory is left behind
         if args.resume:
             path = str(out / CHECKPOINT_FILE)
             _fail(parser, message if path in message else f"{path}: cannot resume ({message})")

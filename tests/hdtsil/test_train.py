@@ -280,9 +280,13 @@ def test_cli_agent_that_cannot_be_built_exits_2(tmp_path, capsys, monkeypatch):
         raise ValueError("net: 3 heads do not divide 32 units")
 
     monkeypatch.setattr(FlatDTSIL, "__init__", refuse)
-    assert _run(["--out", str(tmp_path / "r"), "--steps", "64", *SMALL]) == 2
+    assert _run(["--out", str(tmp_path / "a" / "r"), "--steps", "64", *SMALL]) == 2
     err = capsys.readouterr().err
     assert "cannot build the dtsil agent for apple_gold: net: 3 heads" in err
+    assert not (tmp_path / "a").exists()  # the run directories it made are gone again
+    (tmp_path / "kept").mkdir()
+    assert _run(["--out", str(tmp_path / "kept"), "--steps", "64", *SMALL]) == 2
+    assert (tmp_path / "kept").is_dir()  # one that existed stays
 
 
 def _strip_timing(path: Path) -> list[dict[str, str]]:
