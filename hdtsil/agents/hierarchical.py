@@ -138,6 +138,11 @@ class HierarchicalDTSIL(AgentBase):
         a = cfg.agent
         if a.algo != "hdtsil":
             raise ConfigError(f"HierarchicalDTSIL needs agent.algo 'hdtsil', got {a.algo!r}")
+        if cfg.collectors:
+            raise ConfigError(
+                f"RunConfig.collectors is {cfg.collectors}: collector workers serve the flat "
+                "agent only; the hierarchical agent collects in its own process (collectors=0)"
+            )
         self.structures = tuple(self.task.structures)
         self.structure_ids = tuple(getattr(self.task, "structure_ids", ()) or ())
         if not self.structures or len(self.structure_ids) != len(self.structures):
