@@ -216,7 +216,12 @@ class _RayWorkers:
                 "(or set collector_backend=inline)"
             ) from None
         actor = ray.remote(num_cpus=1, max_restarts=0)(CollectorWorker)
-        self.workers = [actor.remote(*[ray.put(x) for x in a]) for a in args]
+        refs: dict[int, Any] = {}  # each shared argument (task, config, replica) put once
+
+        def put(x: Any) -> Any:
+            return refs.setdefault(id(x), ray.put(x)) if not isinstance(x, int) else x
+
+        self.workers = [actor.remote(*[put(x) for x in a]) for a in args]
 
     def shared(self, obj: Any) -> Any:
         return self.ray.put(obj)
