@@ -146,8 +146,9 @@ def sample_segments(
 ) -> SLBatch:
     """``batch_size`` segments of ``part_len`` steps from demos picked uniformly (with
     replacement) among those with at least one step; see the module docstring.
-    ``frame_stack`` K > 1: the demos hold (L + 1, 1, H, W) newest frames and the segments'
-    observations are the (K, H, W) stacks rebuilt from them (:mod:`hdtsil.framestack`)."""
+    ``frame_stack`` K > 1: demos holding (L + 1, 1, H, W) newest frames give segments of the
+    (K, H, W) stacks rebuilt from them (:mod:`hdtsil.framestack`); demos holding whole stacks
+    (a buffer written before frames were kept) are used as they are."""
     if part_len < 1:
         raise ValueError(f"sample_segments: part_len must be >= 1, got {part_len}")
     pool = [d for d in demos if len(d.actions) > 0]
@@ -183,7 +184,7 @@ def sample_segments(
         if any(getattr(d, "obs", None) is None for d in chosen):
             raise ValueError("sample_segments: the policy needs observations but a demo has none")
         flat_obs = np.concatenate([np.asarray(d.obs) for d in chosen])
-        if frame_stack > 1:
+        if frame_stack > 1 and flat_obs.shape[1:2] == (1,):  # newest frames: rebuild stacks
             first = np.broadcast_to(state_off[:, None], state_idx.shape)[:, :m]
             seg_obs = gather_stacks(flat_obs, state_idx[:, :m], first, frame_stack)
         else:

@@ -69,6 +69,9 @@ def test_segments_from_frames_equal_segments_from_stacks(lengths, seed):
     b = sample_segments(stack_demos, 6, 3, np.random.default_rng(seed), True)
     assert a.obs.shape == b.obs.shape == (3, 6, 4, 4, 3)
     assert (a.obs == b.obs).all() and (a.actions == b.actions).all() and (a.emb == b.emb).all()
+    # demos of whole stacks (a buffer from before frames were kept) are taken as they are
+    c = sample_segments(stack_demos, 6, 3, np.random.default_rng(seed), True, frame_stack=4)
+    assert (c.obs == b.obs).all()
 
 
 def test_atari_stacks_are_rebuilt_exactly_from_newest_frames():
