@@ -271,8 +271,11 @@ class RemoteCollector:
         else:
             self.workers = _RayWorkers(args, config.ray_address)
         self.observation_space, self.action_space = self.workers.call("spaces", [()] * k)[0]
+        from hdtsil.agents.baselines import algo_spec
+
         self.counter: CellCounter | None = None
-        if config.agent.algo == "ppo_exp":
+        """The learner's visit counts (methods with a count bonus): every worker's summed."""
+        if algo_spec(config.agent.algo).reward == "env_count":
             self.counter = CellCounter(buffer.spec.dim)
         self._pending: list[Episode] = []
         """Episodes the learner's buffer has and the replicas do not yet."""
