@@ -94,7 +94,12 @@ class CollectorWorker:
     ) -> None:
         from hdtsil import runtime
         from hdtsil.agents.baselines import algo_spec
-        from hdtsil.agents.flat import build_collector, build_policy, make_follower
+        from hdtsil.agents.flat import (
+            build_collector,
+            build_policy,
+            collector_options,
+            make_follower,
+        )
 
         runtime.configure(1, config.tune_allocator)  # one CPU per worker
         a = config.agent
@@ -111,7 +116,6 @@ class CollectorWorker:
         if algo.learns:
             self.policy = build_policy(spec, env, a, algo, seeds.policy_init)
             self.policy.requires_grad_(False)
-        obs_input = a.net.encoder != "none"
         follower = make_follower(spec, a, n) if algo.uses_demo else None
         self.collector = build_collector(
             env,
@@ -120,15 +124,10 @@ class CollectorWorker:
             self.buffer,
             self.policy,
             follower,
-            num_steps=a.rollout_steps,
-            count_coef=a.exploration.coef,
-            obs_input=obs_input,
-            bootstrap_truncated=a.ppo.bootstrap_truncated,
             env_seed=seeds.env + self.index * n,
             action_seed=action_seed,
             random_seed=explore_seed,
-            record_obs=obs_input and (a.buffer.store_obs or algo.sil),
-            frame_stack=int(getattr(task, "frame_stack", 0) or 0),
+            **collector_options(task, a, algo),
         )
         self.collector.sinks = []  # finished episodes go to the learner
         reward = self.collector.reward

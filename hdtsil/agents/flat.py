@@ -215,6 +215,23 @@ def build_collector(
     return col
 
 
+def collector_options(task: Any, agent: AgentConfig, algo: AlgoSpec) -> dict[str, Any]:
+    """The :func:`build_collector` arguments a run's task and agent config decide (the same
+    in the learner's process and in every collector worker): rollout length, count bonus,
+    truncation bootstrap, what the policy sees and what finished episodes keep."""
+    obs_input = agent.net.encoder != "none"
+    return {
+        "num_steps": agent.rollout_steps,
+        "count_coef": agent.exploration.coef,
+        "obs_input": obs_input,
+        "bootstrap_truncated": agent.ppo.bootstrap_truncated,
+        # observations kept in finished episodes only where they are used: by the buffer
+        # (store_obs) for supervised imitation, or by the SIL replay
+        "record_obs": obs_input and (agent.buffer.store_obs or algo.sil),
+        "frame_stack": int(getattr(task, "frame_stack", 0) or 0),
+    }
+
+
 def build_policy(
     spec: EmbeddingSpec,
     env: Any,
@@ -328,8 +345,6 @@ class FlatDTSIL(AgentBase):
         self.spec = spec
         # With collector workers the learner's process steps no env: one env gives the spaces.
         env = self._make_env(self.task, 1 if cfg.collectors else a.num_envs)
-        obs_space = env.single_observation_space
-        obs_shape = None if a.net.encoder == "none" else tuple(obs_space.shape)
 
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
         self._seed_from_config()
@@ -350,17 +365,17 @@ class FlatDTSIL(AgentBase):
                     a.sil,
                     spec.dim,
                     action_shape=self.policy.action_shape,
-                    obs_shape=obs_shape,
+                    obs_shape=self.policy.obs_shape,
                     hidden_size=self.policy.hidden_size,
                     seed=seeds.sil,
-                    obs_dtype=obs_space.dtype,
+                    obs_dtype=env.single_observation_space.dtype,
                 )
-        # Observations go to the policy only with an observation encoder, and are kept in the
-        # finished episodes only where they are used: by the buffer (store_obs) for its
-        # supervised imitation, or by the SIL replay.
-        self.obs_input = obs_shape is not None
-        self.record_obs = self.obs_input and (a.buffer.store_obs or self.algo.sil)
-        self.frame_stack = int(getattr(self.task, "frame_stack", 0) or 0)
+        opts = collector_options(self.task, a, self.algo)
+        self.obs_input: bool = opts["obs_input"]
+        """Observations go to the policy (an observation encoder)."""
+        self.record_obs: bool = opts["record_obs"]
+        """Finished episodes keep observations (for the buffer's SL or the SIL replay)."""
+        self.frame_stack: int = opts["frame_stack"]
         """K > 1: finished episodes (and the buffer) keep newest frames (hdtsil.framestack)."""
         self.collector: Collector | RemoteCollector
         if cfg.collectors:
@@ -376,15 +391,10 @@ class FlatDTSIL(AgentBase):
                 self.buffer,
                 self.policy,
                 follower,
-                num_steps=a.rollout_steps,
-                count_coef=a.exploration.coef,
-                obs_input=self.obs_input,
-                bootstrap_truncated=a.ppo.bootstrap_truncated,
                 env_seed=seeds.env,
                 action_seed=seeds.action,
                 random_seed=seeds.explore,
-                record_obs=self.record_obs,
-                frame_stack=self.frame_stack,
+                **opts,
             )
         self.learner = Learner(
             self.policy,
