@@ -139,7 +139,7 @@ class _FileMixin:
             if g is not None
         }
         capacity["index"] = len(self._index.t_id)  # type: ignore[attr-defined]
-        checks = [int(self._check_rows), int(self._check_obs_rows)]  # type: ignore[attr-defined]
+        checks = [int(self._check_rows)]  # type: ignore[attr-defined]
         return {"format": _STATE_FORMAT, "version": FORMAT_VERSION, "data": data,
                 "capacity": capacity, "checks": checks}  # fmt: skip
 
@@ -165,11 +165,13 @@ class _FileMixin:
                 if g is not None and f"{i}.{name}" in capacity:
                     g.reserve(capacity[f"{i}.{name}"])
         checks = state.get("checks")
-        if checks is not None:  # when the store is next considered for compaction
-            if not (isinstance(checks, list) and len(checks) == 2
+        if checks is not None:  # when the store's states are next considered for compaction
+            # (states written before observations were checked after every update also carry
+            # an observation threshold, no longer used)
+            if not (isinstance(checks, list) and len(checks) in (1, 2)
                     and all(isinstance(c, int) and c >= 0 for c in checks)):  # fmt: skip
                 raise BufferFormatError("state dict has a malformed compaction record")
-            new._check_rows, new._check_obs_rows = checks
+            new._check_rows = checks[0]
         self.__dict__.update(new.__dict__)
 
     def copy(self) -> TrajectoryBuffer:

@@ -39,12 +39,10 @@ class _StoreMixin:
     _rows: Table
     _obs: Table
     _check_rows: int
-    _check_obs_rows: int
 
     def _reset_checks(self) -> None:
-        """Store sizes above which the next compaction check happens."""
+        """Stored states above which the next compaction check happens."""
         self._check_rows = _MIN_CHECK
-        self._check_obs_rows = 0  # observation rows after the last check (kept in states)
 
     def _append_episodes(
         self,
@@ -71,19 +69,19 @@ class _StoreMixin:
     def _maybe_compact(self) -> None:
         obs_rows = len(self._obs)
         rows_due = len(self._rows) > self._check_rows
-        if not rows_due:
-            # observations: checked after every update once they pass 16 MB, over the entries
-            # that hold some only (few: the rarely visited), compacted once a quarter is dead
-            if obs_rows <= self._min_obs_check() or obs_rows <= _OBS_SLACK * int(
-                self._needed_obs().sum()
-            ):
-                return
-        need, need_obs = self._needed()
-        if len(self._rows) > 2 * need.sum() or obs_rows > _OBS_SLACK * need_obs.sum():
+        # observations: checked after every update once they pass 16 MB, over the entries that
+        # hold some only (few: the rarely visited), compacted once a fifth is dead
+        if not (rows_due or obs_rows > self._min_obs_check()):
+            return
+        need_obs = self._needed_obs()
+        obs_over = obs_rows > _OBS_SLACK * need_obs.sum()
+        if not (rows_due or obs_over):
+            return
+        need = self._needed_rows()
+        if len(self._rows) > 2 * need.sum() or obs_over:
             self._compact(need, need_obs)
         if rows_due:
             self._check_rows = max(2 * len(self._rows), _MIN_CHECK)
-        self._check_obs_rows = len(self._obs)
 
     def _min_obs_check(self) -> int:
         """Observation rows below which compaction is never considered: 16 MB of them."""
@@ -101,13 +99,16 @@ class _StoreMixin:
         np.maximum.at(need_obs, e["ep"][held], e["step"][held] + 1)
         return need_obs
 
-    def _needed(self) -> tuple[np.ndarray, np.ndarray]:
-        """States (and observations) of each stored episode that some entry points into."""
-        n_eps = len(self._episodes)
+    def _needed_rows(self) -> np.ndarray:
+        """States of each stored episode that some entry points into."""
         e = self._entries
-        need = np.zeros(n_eps, dtype=np.int64)
+        need = np.zeros(len(self._episodes), dtype=np.int64)
         np.maximum.at(need, e["ep"], e["step"] + 1)
-        return need, self._needed_obs()
+        return need
+
+    def _needed(self) -> tuple[np.ndarray, np.ndarray]:
+        """States and observations of each stored episode that some entry points into."""
+        return self._needed_rows(), self._needed_obs()
 
     def drop_observations(self) -> None:
         """Release every entry's observations and free them (the entries, counts and
