@@ -117,8 +117,9 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
             visits=int(e["count"][i]),
         )
 
-    def _reward(self, units: int) -> float:
-        """A total in reward_resolution units as a float (exact decimals for 1e-6)."""
+    def _reward(self, units: Any) -> Any:
+        """A total in reward_resolution units as a float (exact decimals for 1e-6); an array
+        of totals gives an array."""
         inv = 1.0 / self.config.reward_resolution
         if abs(inv - round(inv)) < 1e-6:
             return units / round(inv)
@@ -192,12 +193,11 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
         """Per entry, in creation order (copies): ``length`` (steps of its trajectory),
         ``visits`` (n), ``holds_obs`` (its observations are kept) and ``total_reward``."""
         e = self._entries
-        inv = self._reward(1) if len(self) else self.config.reward_resolution
         return {
             "length": e["step"].astype(np.int64),
             "visits": e["count"].astype(np.int64),
             "holds_obs": e["obs"].astype(bool),
-            "total_reward": e["ret"].astype(np.float64) * inv,
+            "total_reward": np.asarray(self._reward(e["ret"].astype(np.float64))),
         }
 
     def stats(self) -> BufferStats:

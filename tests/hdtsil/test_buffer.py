@@ -987,3 +987,20 @@ def test_entries_order_is_checked():
     buf = TrajectoryBuffer(SPEC2, BufferConfig(), seed=0)
     with pytest.raises(ValueError, match="order must be 'created' or 'stored'"):
         list(buf.entries("newest"))
+
+
+def test_entry_arrays_agree_with_the_entries():
+    rng = np.random.default_rng(2)
+    buf = TrajectoryBuffer(SPEC3, BufferConfig(obs_max_visits=2))
+    for _ in range(20):
+        t = int(rng.integers(1, 8))
+        xy = np.clip(np.cumsum(rng.integers(-1, 2, (t + 1, 2)), 0), 0, 4)
+        emb = np.concatenate([xy, np.zeros((t + 1, 1))], 1).astype(np.float32)
+        rew = rng.choice([0.0, 0.1, 1.0], t).astype(np.float32)
+        buf.add_episode(Episode(emb, rng.integers(0, 5, t), rew, np.zeros((t + 1, 2), np.uint8)))
+    arr = buf.entry_arrays()
+    entries = list(buf.entries())
+    assert list(arr["length"]) == [e.demo.length for e in entries]
+    assert list(arr["visits"]) == [e.visits for e in entries]
+    assert list(arr["holds_obs"]) == [e.demo.obs is not None for e in entries]
+    assert list(arr["total_reward"]) == [e.demo.total_reward for e in entries]
