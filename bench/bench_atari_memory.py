@@ -29,33 +29,30 @@ from _common import write_record
 import tasks
 from hdtsil import FlatDTSIL
 from hdtsil.config import apply_overrides, default_config_for
+from hdtsil.log import Metrics
+from tasks.atari import FRAME_SKIP
 
 
-def measure(agent: FlatDTSIL) -> dict[str, float]:
-    """The numbers of one record (module doc)."""
+def measure(agent: FlatDTSIL, m: Metrics) -> dict[str, float]:
+    """The numbers of one record (module doc), after the iteration whose metrics are ``m``."""
     buf = agent.buffer
     arr = buf.entry_arrays()
     states = arr["length"] + 1  # e_0 .. e_step
     col = agent.collector
     obs_space = getattr(col, "observation_space", None) or col.env.single_observation_space
     obs_bytes = int(np.prod(obs_space.shape)) * np.dtype(obs_space.dtype).itemsize
-    d = agent.spec.dim
-    per_state = 4 * d + 8 + 4  # float32 embedding, int64 action, float32 reward
+    per_state = 4 * agent.spec.dim + 8 + 4  # float32 embedding, int64 action, float32 reward
     stats = buf.stats()
-    keys = buf.end_keys()
-    rooms = (
-        len(np.unique(keys[:, agent.room_dim])) if len(keys) and agent.room_dim is not None else 0
-    )
     return {
-        "env_steps": agent.env_steps,
-        "frames": 4 * agent.env_steps,
-        "cells": stats.num_cells,
-        "rooms": rooms,
-        "best_reward": agent.window.best_return,
+        "env_steps": m.env_steps,
+        "frames": FRAME_SKIP * m.env_steps,
+        "cells": m.num_cells,
+        "rooms": int(m.extra.get("rooms_visited", 0)),
+        "best_reward": m.best_reward,
         "entries_with_obs": int(arr["holds_obs"].sum()),
         "stored_states": stats.num_stored_steps,
         "stored_obs": stats.num_obs_steps,
-        "buffer_bytes": int(buf.nbytes),
+        "buffer_bytes": m.buffer_bytes,
         "per_entry_bytes": int(
             states.sum() * per_state + states[arr["holds_obs"]].sum() * obs_bytes
         ),
@@ -96,12 +93,10 @@ def main() -> None:
     agent = FlatDTSIL(spec, cfg)
     records = []
     t0 = time.perf_counter()
-    it = 0
     while agent.env_steps < int(args.steps):
-        agent.iterate()
-        it += 1
-        if it % args.every == 0 or agent.env_steps >= int(args.steps):
-            r = measure(agent)
+        m = agent.iterate()
+        if agent.updates % args.every == 0 or agent.env_steps >= int(args.steps):
+            r = measure(agent, m)
             r["wall_s"] = round(time.perf_counter() - t0, 1)
             records.append(r)
             print(

@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 from _common import ROOT, write_record
 
+import tasks
+
 
 def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
     """Rates of one run directory from its metrics.csv (and the process wall time if known)."""
@@ -82,6 +84,9 @@ def main() -> int:
     if args.summarise:
         results = [summarise(Path(d)) for d in args.summarise]
     else:
+        atari = tasks.get(args.tasks).family.startswith("atari")  # frames = 4 a step
+        if atari:
+            from tasks.atari import FRAME_SKIP
         for algo in args.algos.split(","):
             run = Path(args.runs) / f"{args.tasks}_{algo}_s{args.seed}{args.tag}"
             cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", args.tasks, "--algo", algo,
@@ -96,8 +101,8 @@ def main() -> int:
             r["algo"] = algo
             r["torch_threads"] = args.threads
             r["overrides"] = list(args.set)
-            if args.tasks.split("-")[0] in ("montezuma", "pitfall", "venture"):
-                r["frames_per_s"] = round(4 * float(r["steps_per_s"]), 1)  # 4 frames a step
+            if atari:
+                r["frames_per_s"] = round(FRAME_SKIP * float(r["steps_per_s"]), 1)
             print(r, flush=True)
             results.append(r)
     write_record(

@@ -142,8 +142,8 @@ class CNNEncoder(ObsEncoder):
         x = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs.float()
         if self.channels_last:
             x = x.permute(0, 3, 1, 2)
-        # Convolutions on channels-last input run about 1.3x faster forward and backward on
-        # the CPU (84x84x4 frames, batch 256, one thread: 0.38 s against 0.51 s).
+        # Convolutions on channels-last input run forward and backward 1.41x faster on the
+        # CPU (84x84x4 frames, batch 256, one thread: bench/results/cnn_encoder.json).
         x = x.contiguous(memory_format=torch.channels_last)
         return self.fc(self.convs(x))
 
