@@ -153,8 +153,7 @@ class CollectorWorker:
     ) -> tuple[CollectResult, dict[str, Any] | None]:
         """Apply the learner's last episodes to the replica, take its weights (and visit
         counts), collect one rollout; returns it with the visits made in it (PPO+EXP)."""
-        if episodes:
-            self.buffer.add_episodes(episodes)
+        self.apply(episodes)
         if weights is not None and self.policy is not None:
             self.policy.load_state_dict(weights)
         reward = self.collector.reward
@@ -188,7 +187,10 @@ class CollectorWorker:
 class _InlineWorkers:
     """The workers as objects of this process, called in turn."""
 
-    def __init__(self, args: Sequence[tuple[Any, ...]]) -> None:
+    def __init__(self) -> None:
+        self.workers: list[CollectorWorker] = []
+
+    def start(self, args: Sequence[tuple[Any, ...]]) -> None:
         self.workers = [CollectorWorker(*a) for a in args]
 
     def shared(self, obj: Any) -> Any:
@@ -204,23 +206,21 @@ class _InlineWorkers:
 class _RayWorkers:
     """The workers as Ray actors of one CPU each (a local Ray unless an address is given)."""
 
-    def __init__(self, args: Sequence[tuple[Any, ...]], address: str | None) -> None:
+    def __init__(self, num_workers: int, address: str | None) -> None:
         from hdtsil.runtime import init_ray
 
         try:
-            self.ray = ray = init_ray(address, max(len(args), os.cpu_count() or 1))
+            self.ray = init_ray(address, max(num_workers, os.cpu_count() or 1))
         except ImportError:
             raise ConfigError(
                 "collectors with collector_backend='ray' need Ray: pip install -e '.[dist]' "
                 "(or set collector_backend=inline)"
             ) from None
-        actor = ray.remote(num_cpus=1, max_restarts=0)(CollectorWorker)
-        refs: dict[int, Any] = {}  # each shared argument (task, config, replica) put once
+        self.workers: list[Any] = []
 
-        def put(x: Any) -> Any:
-            return refs.setdefault(id(x), ray.put(x)) if not isinstance(x, int) else x
-
-        self.workers = [actor.remote(*[put(x) for x in a]) for a in args]
+    def start(self, args: Sequence[tuple[Any, ...]]) -> None:
+        actor = self.ray.remote(num_cpus=1, max_restarts=0)(CollectorWorker)
+        self.workers = [actor.remote(*a) for a in args]
 
     def shared(self, obj: Any) -> Any:
         return self.ray.put(obj)
@@ -263,12 +263,13 @@ class RemoteCollector:
         self.num_workers = k = config.collectors
         self.num_envs = config.agent.num_envs
         self.envs_per_worker = self.num_envs // k
-        state = replica_state(buffer)
-        args = [(task, config, w, state) for w in range(k)]
         if config.collector_backend == "inline":
-            self.workers: _InlineWorkers | _RayWorkers = _InlineWorkers(args)
+            self.workers: _InlineWorkers | _RayWorkers = _InlineWorkers()
         else:
-            self.workers = _RayWorkers(args, config.ray_address)
+            self.workers = _RayWorkers(k, config.ray_address)
+        # task, config and the replica's first state are sent once for all workers
+        t, c, state = (self.workers.shared(x) for x in (task, config, replica_state(buffer)))
+        self.workers.start([(t, c, w, state) for w in range(k)])
         self.observation_space, self.action_space = self.workers.call("spaces", [()] * k)[0]
         from hdtsil.agents.baselines import algo_spec
 
