@@ -233,6 +233,10 @@ class RunConfig:
     """Where the workers run: ``ray`` (Ray actors, one CPU each; the ``dist`` extra) or
     ``inline`` (the same workers called in turn in this process, for tests and debugging:
     the same run as with Ray)."""
+    collector_overlap: bool = False
+    """With collectors: the workers collect the next rollout while the learner updates on
+    this one, with the weights from before that update (one update of policy lag; a
+    departure from the paper, docs/training.md). Off: collect, then update, as in one process."""
     ray_address: str | None = None
     """Ray cluster to join (``auto``, ``ray://host:10001``); None starts a local Ray."""
     agent: AgentConfig = field(default_factory=AgentConfig)
@@ -265,6 +269,13 @@ class RunConfig:
             "collector_backend",
             "must be 'ray' or 'inline'",
             self.collector_backend,
+        )
+        _require(
+            self.collectors > 0 or not self.collector_overlap,
+            c,
+            "collector_overlap",
+            "needs collectors >= 1 (it overlaps the workers' collection with the update)",
+            self.collector_overlap,
         )
         if self.collectors:
             _require(

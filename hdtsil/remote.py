@@ -11,8 +11,8 @@ its observations, for supervised imitation) and the SIL replay. Each of the K wo
   demonstrations of its episodes with a generator of its own;
 - a :class:`hdtsil.collector.Collector` over them, with no episode sinks.
 
-One iteration (:meth:`RemoteCollector.collect`) is synchronous, like the in-process loop
-(collect with the current weights, then update): every worker collects T steps of its envs;
+One iteration (:meth:`RemoteCollector.collect`) is synchronous by default, like the in-process
+loop (collect with the current weights, then update): every worker collects T steps of its envs;
 the learner concatenates the rollouts along the env axis in worker order (the PPO batch has
 the same shape as with one process), adds the finished episodes to its buffer in worker order,
 and sends the same episodes (embeddings, actions, rewards) to every replica with the next
@@ -26,9 +26,21 @@ starts a rollout from the learner's visit counts and adds its own visits; the le
 workers' new visits at the end of the rollout. Random streams are per worker, so a run with K
 workers is reproducible for that K, and the Ray and inline backends give the same run.
 
+With ``RunConfig.collector_overlap`` the workers collect the next rollout while the learner
+updates on this one: :meth:`RemoteCollector.collect` returns rollout k and at once sends the
+request for rollout k + 1, with the weights the learner holds then (before its update on
+rollout k), so rollout k + 1 comes from the policy one update behind the one that learns from
+it (PPO's ratio is taken against the policy that acted, so the clipped objective stays that of
+the behaviour policy). Everything else is sent as without overlap: the episodes and visit
+counts of rollout k reach the workers with the request for k + 1, and that rollout reads the
+exploration schedule at the progress it will be learned at. The lag is fixed, not a matter of
+timing, so an overlapped run is as reproducible as a synchronous one (inline == Ray).
+
 Checkpoints hold each worker's collector state (envs, followers, recurrent states, random
 generators, episodes in progress) and its replica's generator; a restored run rebuilds the
-replicas from the restored buffer, which then equals what the replicas held.
+replicas from the restored buffer, which then equals what the replicas held. With overlap,
+the rollout collected ahead is waited for and stored in the checkpoint too (the workers' states
+are those after it), so a resumed run learns from it next, as the uninterrupted run does.
 """
 
 from __future__ import annotations
@@ -199,6 +211,14 @@ class _InlineWorkers:
     def call(self, method: str, args: Sequence[tuple[Any, ...]]) -> list[Any]:
         return [getattr(w, method)(*a) for w, a in zip(self.workers, args, strict=True)]
 
+    def submit(self, method: str, args: Sequence[tuple[Any, ...]]) -> Any:
+        """Start a call on every worker; :meth:`wait` returns its results (inline: it runs
+        now, with the arguments as they are now, which is what a remote call sees too)."""
+        return self.call(method, args)
+
+    def wait(self, handle: Any) -> list[Any]:
+        return handle
+
     def close(self) -> None:
         self.workers = []
 
@@ -226,8 +246,13 @@ class _RayWorkers:
         return self.ray.put(obj)
 
     def call(self, method: str, args: Sequence[tuple[Any, ...]]) -> list[Any]:
-        refs = [getattr(w, method).remote(*a) for w, a in zip(self.workers, args, strict=True)]
-        return self.ray.get(refs)
+        return self.wait(self.submit(method, args))
+
+    def submit(self, method: str, args: Sequence[tuple[Any, ...]]) -> Any:
+        return [getattr(w, method).remote(*a) for w, a in zip(self.workers, args, strict=True)]
+
+    def wait(self, handle: Any) -> list[Any]:
+        return self.ray.get(handle)
 
     def close(self) -> None:
         for w in self.workers:
@@ -277,20 +302,23 @@ class RemoteCollector:
         """The learner's visit counts (methods with a count bonus): every worker's summed."""
         if algo_spec(config.agent.algo).reward == "env_count":
             self.counter = CellCounter(buffer.spec.dim)
+        self.overlap = bool(config.collector_overlap)
         self._pending: list[Episode] = []
         """Episodes the learner's buffer has and the replicas do not yet."""
+        self._inflight: Any = None
+        """The backend's handle of the rollout requested and not yet received."""
+        self._ready: list[Any] | None = None
+        """Every worker's (CollectResult, visits) received and not yet returned (overlap)."""
 
     def collect(self, progress: float = 0.0) -> CollectResult:
-        """One rollout of every worker, merged; its finished episodes into the buffer."""
-        k = self.num_workers
-        weights = None
-        if self.policy is not None:
-            weights = self.workers.shared(
-                {name: t.detach().cpu() for name, t in self.policy.state_dict().items()}
-            )
-        pending = self.workers.shared(self._pending)
-        counts = None if self.counter is None else self.workers.shared(self.counter.state_dict())
-        outs = self.workers.call("collect", [(weights, pending, float(progress), counts)] * k)
+        """One rollout of every worker, merged; its finished episodes into the buffer. With
+        overlap: the rollout collected ahead (the first call collects one), and the request
+        for the next is sent before returning."""
+        if self._ready is None:
+            if self._inflight is None:
+                self._submit(progress)
+            self._drain()
+        outs, self._ready = self._ready, None
         episodes: list[FinishedEpisode] = []
         for w, (res, fresh) in enumerate(outs):
             off = w * self.envs_per_worker
@@ -304,23 +332,52 @@ class RemoteCollector:
         ]
         rollouts = [res.rollout for res, _ in outs]
         rollout = None if rollouts[0] is None else merge_rollouts(rollouts)
-        return CollectResult(
-            rollout=rollout, episodes=episodes, steps=sum(res.steps for res, _ in outs)
-        )
+        steps = sum(res.steps for res, _ in outs)
+        if self.overlap:  # the progress this rollout ahead will be learned at
+            total = self.config.total_steps
+            self._submit(min(progress + steps / total, 1.0) if total > 0 else 1.0)
+        return CollectResult(rollout=rollout, episodes=episodes, steps=steps)
+
+    def _submit(self, progress: float) -> None:
+        """Send every worker the request for its next rollout: the learner's weights now, the
+        episodes the replicas lack, the visit counts."""
+        weights = None
+        if self.policy is not None:
+            weights = self.workers.shared(
+                {name: t.detach().cpu() for name, t in self.policy.state_dict().items()}
+            )
+        pending = self.workers.shared(self._pending)
+        self._pending = []
+        counts = None if self.counter is None else self.workers.shared(self.counter.state_dict())
+        args = [(weights, pending, float(progress), counts)] * self.num_workers
+        self._inflight = self.workers.submit("collect", args)
+
+    def _drain(self) -> None:
+        """Wait for the rollout in flight, keeping it for the next :meth:`collect`."""
+        if self._inflight is not None:
+            self._ready = self.workers.wait(self._inflight)
+            self._inflight = None
 
     def replica_entries(self) -> list[list[Any]]:
         """Every worker's replica entries in stored order (for tests); the pending episodes
-        are applied to the replicas first."""
+        are applied to the replicas first (with overlap, after the rollout in flight)."""
+        self._drain()
         if self._pending:
             self.workers.call("apply", [(self._pending,)] * self.num_workers)
             self._pending = []
         return self.workers.call("replica_entries", [()] * self.num_workers)
 
     def state_dict(self) -> dict[str, Any]:
-        """Every worker's state and the learner-side visit counts (plain data)."""
+        """Every worker's state, the learner-side visit counts and (overlap) the rollout
+        collected ahead, waited for first (plain data)."""
+        self._drain()
+        ready = None
+        if self._ready is not None:
+            ready = [{"result": _result_state(res), "visits": v} for res, v in self._ready]
         return {
             "workers": self.workers.call("state_dict", [()] * self.num_workers),
             "counter": None if self.counter is None else self.counter.state_dict(),
+            "ready": ready,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -337,7 +394,44 @@ class RemoteCollector:
         if self.counter is not None:
             self.counter.load_state_dict(state["counter"])
         self._pending = []
+        self._inflight = None
+        ready = state.get("ready")
+        if ready is not None and len(ready) != self.num_workers:
+            raise ValueError(
+                f"RemoteCollector: the state's rollout ahead has {len(ready)} workers, this "
+                f"run has {self.num_workers}"
+            )
+        self._ready = None
+        if ready is not None:
+            self._ready = [(_result_from_state(r["result"]), r["visits"]) for r in ready]
 
     def close(self) -> None:
-        """Stop the workers."""
+        """Stop the workers (a rollout in flight is dropped)."""
+        self._inflight = None
         self.workers.close()
+
+
+def _result_state(res: CollectResult) -> dict[str, Any]:
+    """A worker's :class:`CollectResult` as plain data (a checkpoint's rollout ahead)."""
+    episodes = []
+    for fe in res.episodes:
+        ep = fe.episode
+        d = fe._asdict()
+        d["episode"] = {
+            "embeddings": ep.embeddings, "actions": ep.actions, "rewards": ep.rewards,
+            "obs": ep.obs,
+        }  # fmt: skip
+        episodes.append(d)
+    rollout = None if res.rollout is None else res.rollout._asdict()
+    return {"rollout": rollout, "episodes": episodes, "steps": int(res.steps)}
+
+
+def _result_from_state(state: dict[str, Any]) -> CollectResult:
+    """Inverse of :func:`_result_state`."""
+    episodes = []
+    for d in state["episodes"]:
+        d = dict(d)
+        d["episode"] = Episode(**d["episode"])
+        episodes.append(FinishedEpisode(**d))
+    rollout = None if state["rollout"] is None else Rollout(**state["rollout"])
+    return CollectResult(rollout=rollout, episodes=episodes, steps=int(state["steps"]))

@@ -3,8 +3,8 @@ exact resume, summed PPO+EXP counts, and the Ray backend giving the inline backe
 
 from __future__ import annotations
 
+import copy
 from collections import defaultdict
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -80,10 +80,8 @@ def test_worker_seeds_differ_per_worker_and_are_stable():
 
 
 def _cfg(algo: str, workers: int = 2, backend: str = "inline", *extra: str):
-    return replace(
-        small_config(algo, "total_steps=2048", *extra),
-        collectors=workers,
-        collector_backend=backend,
+    return small_config(
+        algo, "total_steps=2048", f"collectors={workers}", f"collector_backend={backend}", *extra
     )
 
 
@@ -106,9 +104,9 @@ def test_collectors_must_divide_the_envs():
         _cfg("dtsil", 3)
 
 
-@pytest.mark.parametrize("algo", ["dtsil", "dtra"])
-def test_every_replica_holds_the_learners_buffer(algo):
-    agent = FlatDTSIL("apple_gold", _cfg(algo))
+@pytest.mark.parametrize(("algo", "overlap"), [("dtsil", False), ("dtra", False), ("dtsil", True)])
+def test_every_replica_holds_the_learners_buffer(algo, overlap):
+    agent = FlatDTSIL("apple_gold", _cfg(algo, 2, "inline", f"collector_overlap={overlap}"))
     rows = [agent.iterate() for _ in range(6)]
     assert rows[-1].env_steps == 6 * 64 and rows[-1].num_cells > 1
     want = _entries(agent.buffer.entries("stored"))
@@ -133,9 +131,48 @@ def test_replicas_keep_no_observations():
     assert any(e.demo.obs is not None for e in buf.entries())  # the learner's is untouched
 
 
-def test_workers_resume_exactly(tmp_path):
-    a, b, _ = save_load_continues_exactly(_cfg("dtsil"), tmp_path, 256)
+@pytest.mark.parametrize("overlap", [False, True])
+def test_workers_resume_exactly(tmp_path, overlap):
+    cfg = _cfg("dtsil", 2, "inline", f"collector_overlap={overlap}")
+    a, b, _ = save_load_continues_exactly(cfg, tmp_path, 256)
     assert _entries(b.buffer.entries("stored")) == _entries(a.buffer.entries("stored"))
+
+
+def test_overlap_needs_collectors():
+    with pytest.raises(ConfigError, match="collector_overlap needs collectors >= 1"):
+        small_config("dtsil", "collector_overlap=true")
+
+
+def test_overlap_collects_each_rollout_with_the_weights_from_before_the_last_update():
+    """Rollout k + 1 is requested when rollout k is returned, before the update on k: its
+    log-probabilities are those of the weights learned up to update k - 1 (rollouts 1 and 2
+    both of the initial weights), and not those of the weights that learn from it."""
+    agent = FlatDTSIL("apple_gold", _cfg("dtsil", 2, "inline", "collector_overlap=true"))
+    policy = agent.policy
+    snapshots, batches = [], []
+    update = agent.learner.update
+
+    def recording_update(result):
+        snapshots.append(copy.deepcopy(policy.state_dict()))  # the weights before this update
+        batches.append(result.rollout)
+        return update(result)
+
+    agent.learner.update = recording_update
+    for _ in range(4):
+        agent.iterate()
+
+    def log_probs(weights, r):
+        ref = copy.deepcopy(policy)
+        ref.load_state_dict(weights)
+        with torch.no_grad():
+            ev = ref.evaluate_actions(None, r.emb, r.demo, r.demo_mask, r.reset, r.h0, r.actions)
+        return ev.log_prob.numpy()
+
+    for k in range(1, 4):  # batches[k] was collected with the weights before update k - 1
+        r = batches[k]
+        np.testing.assert_allclose(log_probs(snapshots[k - 1], r), r.log_probs, atol=1e-5)
+        assert not np.allclose(log_probs(snapshots[k], r), r.log_probs, atol=1e-5)
+    np.testing.assert_allclose(log_probs(snapshots[0], batches[0]), batches[0].log_probs, atol=1e-5)
 
 
 def test_ppo_exp_counts_every_workers_visits():
@@ -153,15 +190,17 @@ def test_ppo_sil_learns_from_the_workers_episodes():
     assert any(np.isfinite(r.sil_loss) for r in rows)
 
 
-def test_ray_actors_give_the_inline_run():
+@pytest.mark.parametrize("overlap", [False, True])
+def test_ray_actors_give_the_inline_run(overlap):
     pytest.importorskip("ray")
     import ray
 
-    inline = FlatDTSIL("apple_gold", _cfg("dtsil"))
-    want = _strip([inline.iterate() for _ in range(2)])
+    extra = f"collector_overlap={overlap}"
+    inline = FlatDTSIL("apple_gold", _cfg("dtsil", 2, "inline", extra))
+    want = _strip([inline.iterate() for _ in range(3)])
     try:
-        remote = FlatDTSIL("apple_gold", _cfg("dtsil", 2, "ray"))
-        got = _strip([remote.iterate() for _ in range(2)])
+        remote = FlatDTSIL("apple_gold", _cfg("dtsil", 2, "ray", extra))
+        got = _strip([remote.iterate() for _ in range(3)])
         remote.collector.close()
     finally:
         ray.shutdown()
