@@ -107,6 +107,9 @@ class Rollout(NamedTuple):
     final_values: np.ndarray | None = None
     """(T, N) float32 V of the state a truncated step arrived at (read where truncated and
     not terminated, 0 elsewhere); None when truncation is treated as termination."""
+    acted: np.ndarray | None = None
+    """(T, N) bool: the policy chose a_t (PPO's policy loss counts only those steps); None
+    when it chose every action (see ``ControlStep.acted``)."""
 
 
 class FinishedEpisode(NamedTuple):
@@ -452,6 +455,7 @@ class Collector:
         term_buf = np.empty((T, n), dtype=bool)
         trunc_buf = np.empty((T, n), dtype=bool)
         final_val_buf = np.zeros((T, n), dtype=np.float32) if self.bootstrap_truncated else None
+        acted_buf: np.ndarray | None = None
         h0 = ctrl.hidden.clone()
         finished: list[FinishedEpisode] = []
         record_hidden = self.recorder.hidden is not None
@@ -474,6 +478,10 @@ class Collector:
             if learns:
                 logp_buf[t] = step.log_prob
                 val_buf[t] = step.value
+                if step.acted is not None:
+                    if acted_buf is None:
+                        acted_buf = np.ones((T, n), dtype=bool)
+                    acted_buf[t] = step.acted
             act_buf[t] = actions
 
             obs, reward, terminated, truncated, info = self.env.step(self._env_actions(actions))
@@ -539,6 +547,7 @@ class Collector:
                 truncated=trunc_buf,
                 last_values=np.asarray(last_values, dtype=np.float32),
                 final_values=final_val_buf,
+                acted=acted_buf,
             )
         return CollectResult(rollout=rollout, episodes=finished, steps=T * n)
 

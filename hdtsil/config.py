@@ -86,10 +86,21 @@ class ImitationConfig:
     """f of Eq. 1: identity (Apple-Gold) or atari (2 * clip(r, 0, 1))."""
     switch_margin: int = 0
     """The demo part switches once u >= p + m - switch_margin (0: the official release)."""
+    after_demo: Literal["policy", "random"] = "policy"
+    """What acts once nothing is left to follow (the demonstration completed, or empty):
+    ``policy``, the policy shown no demo part (the official release); ``random``, uniform
+    random actions, left out of the PPO policy loss (the point mazes; docs/tasks.md)."""
 
     def __post_init__(self) -> None:
         c = type(self)
         _require(self.part_len >= 1, c, "part_len", "must be >= 1", self.part_len)
+        _require(
+            self.after_demo in ("policy", "random"),
+            c,
+            "after_demo",
+            "must be 'policy' or 'random'",
+            self.after_demo,
+        )
         _require(self.lookahead >= 1, c, "lookahead", "must be >= 1", self.lookahead)
         _require(self.r_im >= 0, c, "r_im", "must be >= 0", self.r_im)
         _require(
@@ -456,7 +467,9 @@ def _point_maze(algo: str) -> AgentConfig:
     encoder (position, velocity, keys held, the range sensor); truncation at the 1,000-step
     limit is bootstrapped (``ppo.bootstrap_truncated``, the task is not time-limit terminal);
     32 envs x 128 steps and the other PPO numbers as Apple-Gold's; the release's exploitation
-    schedule. Untuned.
+    schedule; once a demonstration is completed the agent acts uniformly at random
+    (``imitation.after_demo = "random"``, the paper's "random exploration" after the
+    demonstration: the policy's own noise there kept the trap's drift, docs/tasks.md).
     """
     uses_demo = algo in ("dtsil", "dtra")
     base = _apple_gold(algo)
@@ -465,7 +478,7 @@ def _point_maze(algo: str) -> AgentConfig:
         ppo=replace(base.ppo, lr=1e-4, bootstrap_truncated=True),
         net=replace(base.net, encoder="mlp", use_demo=uses_demo),
         sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
-        imitation=replace(base.imitation, part_len=10, lookahead=10),
+        imitation=replace(base.imitation, part_len=10, lookahead=10, after_demo="random"),
         buffer=replace(base.buffer, top_k=10),
         exploration=replace(base.exploration, coef=1.0),
     )

@@ -57,6 +57,9 @@ class ControlStep(NamedTuple):
     """(N,) float32 log pi(a_t), None for a controller that does not learn."""
     value: np.ndarray | None
     """(N,) float32 V(s_t), None for a controller that does not learn."""
+    acted: np.ndarray | None = None
+    """(N,) bool: the policy chose the action (the PPO policy loss counts the step); None
+    when it chose every one."""
 
 
 # ----------------------------------------------------------------------------- controllers
@@ -176,6 +179,58 @@ class PolicyController:
         self.generator.set_state(state["generator"])
 
 
+class RandomAfterDemoController(PolicyController):
+    """The policy while there is a demonstration to follow, uniform random actions once
+    nothing is left (the shown part fully masked: the demo completed, or empty): the
+    "random exploration" after the demonstration of the paper's Sec. 3.2 / Fig. 2, taken
+    literally. The policy still runs on every step (its values, recurrent state and the
+    value of every state are those of the policy); the random steps are marked
+    ``acted = False`` so PPO leaves them out of its policy loss. Random actions come from a
+    numpy generator of their own."""
+
+    def __init__(
+        self,
+        policy: Any,
+        seed: int,
+        use_obs: bool,
+        sees_condition: bool,
+        action_space: spaces.Space,
+        random_seed: int,
+        deterministic: bool = False,
+    ) -> None:
+        super().__init__(policy, seed, use_obs, sees_condition, deterministic)
+        self.action_space = action_space
+        self.random = np.random.default_rng(random_seed)
+
+    def act(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> ControlStep:
+        step = super().act(obs, emb, cond, reset)
+        if cond.mask is None:
+            return step
+        free = ~np.asarray(cond.mask).any(axis=-1)
+        actions = step.actions
+        if free.any():
+            random = random_actions(self.action_space, self.random, len(free))
+            where = free[:, None] if actions.ndim > 1 else free
+            actions = np.where(where, random, actions).astype(actions.dtype)
+        return ControlStep(actions, step.log_prob, step.value, acted=~free)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "random": self.random.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        restore_generator(self.random, state["random"], "controller.random")
+
+
+def random_actions(space: spaces.Space, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` uniform draws from a Discrete or Box action space."""
+    if isinstance(space, spaces.Discrete):
+        return space.start + rng.integers(0, space.n, size=n)
+    return rng.uniform(space.low, space.high, size=(n, *space.shape)).astype(np.float32)
+
+
 class ReplayRandomController:
     """DTRA (Sec. 5.1): the sampled demonstration's stored actions, then uniform random ones.
 
@@ -227,11 +282,7 @@ class ReplayRandomController:
             self._demo_len[i] = len(d.actions)
 
     def _random_actions(self) -> np.ndarray:
-        space = self.action_space
-        if isinstance(space, spaces.Discrete):
-            return space.start + self.random.integers(0, space.n, size=self.num_envs)
-        low, high = space.low, space.high
-        return self.random.uniform(low, high, size=(self.num_envs, *space.shape)).astype(np.float32)
+        return random_actions(self.action_space, self.random, self.num_envs)
 
     def act(
         self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray

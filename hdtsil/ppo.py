@@ -183,6 +183,10 @@ class RolloutBatch(NamedTuple):
     """(T, N) GAE advantages."""
     returns: Tensor
     """(T, N) advantages + values."""
+    acted: Tensor | None = None
+    """(T, N) bool: steps whose action the policy chose (the policy loss, entropy and
+    advantage normalisation count only these; the value loss counts every step), or None
+    for all."""
 
     def select_envs(self, idx: np.ndarray | Tensor) -> RolloutBatch:
         """The sub-batch of environments ``idx`` (whole sequences)."""
@@ -197,8 +201,8 @@ class RolloutBatch(NamedTuple):
         if self.emb.dim() != 3:
             raise ValueError(f"RolloutBatch.emb has shape {tuple(self.emb.shape)}, need (T, N, D)")
         t, n = self.emb.shape[:2]
-        for name in ("reset", "log_probs", "values", "advantages", "returns"):
-            if tuple(getattr(self, name).shape) != (t, n):
+        for name in ("reset", "log_probs", "values", "advantages", "returns", "acted"):
+            if getattr(self, name) is not None and tuple(getattr(self, name).shape) != (t, n):
                 shape = tuple(getattr(self, name).shape)
                 raise ValueError(f"RolloutBatch.{name} has shape {shape}, expected ({t}, {n})")
         for name in ("obs", "demo", "demo_mask", "actions"):
@@ -248,6 +252,7 @@ def ppo_loss(
     returns: Tensor,
     entropy: Tensor,
     config: PPOConfig,
+    acted: Tensor | None = None,
 ) -> LossTerms:
     """The PPO loss over samples of any common shape (advantages used as given).
 
@@ -255,6 +260,9 @@ def ppo_loss(
     ``policy = mean(max(-A ratio, -A clip(ratio, 1 - c, 1 + c)))``;
     ``value = 0.5 mean(max((V - R)^2, (V_old + clip(V - V_old, -c, c) - R)^2))`` when
     ``config.clip_value`` (PPO2, the official release), else ``0.5 mean((V - R)^2)``.
+    ``acted`` (bool, the same shape): the policy and entropy terms, the KL estimate and the
+    clip fraction are means over those samples only (0 when there is none); the value term
+    is over every sample.
     """
     shape = log_probs.shape
     for name, x in (
@@ -269,20 +277,32 @@ def ppo_loss(
             raise ValueError(
                 f"ppo_loss: {name} has shape {tuple(x.shape)}, expected {tuple(shape)}"
             )
+    if acted is not None and tuple(acted.shape) != tuple(shape):
+        raise ValueError(f"ppo_loss: acted has shape {tuple(acted.shape)}, expected {tuple(shape)}")
     c = config.clip
     log_ratio = log_probs - old_log_probs
     ratio = log_ratio.exp()
-    policy = torch.maximum(-advantages * ratio, -advantages * ratio.clamp(1.0 - c, 1.0 + c)).mean()
+    if acted is None:
+        mean = torch.mean
+    else:
+        weight = acted.to(log_probs.dtype)
+        count = weight.sum().clamp(min=1.0)
+
+        def mean(x: Tensor) -> Tensor:
+            return (x * weight).sum() / count
+
+    surrogate = torch.maximum(-advantages * ratio, -advantages * ratio.clamp(1.0 - c, 1.0 + c))
+    policy = mean(surrogate)
     err = (values - returns).square()
     if config.clip_value:
         clipped = old_values + (values - old_values).clamp(-c, c)
         err = torch.maximum(err, (clipped - returns).square())
     value = 0.5 * err.mean()
-    ent = entropy.mean()
+    ent = mean(entropy)
     total = policy + config.vf_coef * value - config.ent_coef * ent
     with torch.no_grad():
-        approx_kl = ((ratio - 1.0) - log_ratio).mean()
-        clip_fraction = ((ratio - 1.0).abs() > c).float().mean()
+        approx_kl = mean((ratio - 1.0) - log_ratio)
+        clip_fraction = mean(((ratio - 1.0).abs() > c).float())
     return LossTerms(total, policy, value, ent, approx_kl, clip_fraction)
 
 
@@ -337,6 +357,18 @@ def explained_variance(values: Tensor, returns: Tensor) -> float:
     return float(1.0 - (returns - values).var(unbiased=False) / var)
 
 
+def _normalised(adv: Tensor, acted: Tensor | None) -> Tensor:
+    """Advantages shifted and scaled to zero mean and unit std over the ``acted`` samples (all
+    when None)."""
+    if acted is None:
+        return (adv - adv.mean()) / (adv.std(unbiased=False) + 1e-8)
+    w = acted.to(adv.dtype)
+    count = w.sum().clamp(min=1.0)
+    mean = (adv * w).sum() / count
+    std = (((adv - mean).square() * w).sum() / count).sqrt()
+    return (adv - mean) / (std + 1e-8)
+
+
 def ppo_update(
     policy: SequencePolicy,
     optimizer: torch.optim.Optimizer,
@@ -362,10 +394,11 @@ def ppo_update(
             )
             adv = mb.advantages
             if config.norm_adv:
-                adv = (adv - adv.mean()) / (adv.std(unbiased=False) + 1e-8)
+                adv = _normalised(adv, mb.acted)
             terms = ppo_loss(
-                ev.log_prob, mb.log_probs, adv, ev.value, mb.values, mb.returns, ev.entropy, config
-            )
+                ev.log_prob, mb.log_probs, adv, ev.value, mb.values, mb.returns, ev.entropy,
+                config, mb.acted,
+            )  # fmt: skip
             grad_norm = guarded_step(
                 optimizer, terms.total, params, config.max_grad_norm,
                 f"{loss_name} (policy + value - entropy)",

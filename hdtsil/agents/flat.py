@@ -64,6 +64,7 @@ from hdtsil.control import (
     ImitationReward,
     LearningReward,
     PolicyController,
+    RandomAfterDemoController,
     ReplayRandomController,
 )
 from hdtsil.embedding import EmbeddingSpec
@@ -174,25 +175,38 @@ def build_collector(
     record_obs: bool | None = None,
     deterministic: bool = False,
     frame_stack: int = 0,
+    random_after_demo: bool = False,
 ) -> Collector:
     """The collector of a flat method: its controller, demo source and learning reward.
 
     The policy acts for every method that learns (conditioned on the demo part when the method
-    is demo-conditioned); DTRA replays the demo's actions, then acts at random. Every method
-    hands its finished episodes to the buffer.
+    is demo-conditioned; with ``random_after_demo``, uniform random actions once the
+    demonstration is completed); DTRA replays the demo's actions, then acts at random. Every
+    method hands its finished episodes to the buffer.
     """
     if algo.uses_demo and follower is None:
         raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
     if algo.actor == "policy":
         if policy is None:
             raise ValueError(f"algo {algo.name} acts with a policy: none given")
-        controller: Any = PolicyController(
-            policy,
-            action_seed,
-            use_obs=obs_input,
-            sees_condition=algo.policy_sees_demo,
-            deterministic=deterministic,
-        )
+        if random_after_demo and algo.uses_demo:
+            controller: Any = RandomAfterDemoController(
+                policy,
+                action_seed,
+                use_obs=obs_input,
+                sees_condition=algo.policy_sees_demo,
+                action_space=env.single_action_space,
+                random_seed=random_seed,
+                deterministic=deterministic,
+            )
+        else:
+            controller = PolicyController(
+                policy,
+                action_seed,
+                use_obs=obs_input,
+                sees_condition=algo.policy_sees_demo,
+                deterministic=deterministic,
+            )
     else:
         controller = ReplayRandomController(env.single_action_space, random_seed)
     demos = DemoSource(buffer, follower) if algo.uses_demo and follower is not None else None
@@ -229,6 +243,7 @@ def collector_options(task: Any, agent: AgentConfig, algo: AlgoSpec) -> dict[str
         # (store_obs) for supervised imitation, or by the SIL replay
         "record_obs": obs_input and (agent.buffer.store_obs or algo.sil),
         "frame_stack": int(getattr(task, "frame_stack", 0) or 0),
+        "random_after_demo": agent.imitation.after_demo == "random",
     }
 
 
@@ -586,6 +601,7 @@ class FlatDTSIL(AgentBase):
             action_seed=seed + 1,
             random_seed=seed + 2,
             deterministic=greedy,
+            random_after_demo=a.imitation.after_demo == "random",
         )
         col.sinks = []  # evaluation episodes do not enter even the copied buffer
         ids = tuple(getattr(task, "structure_ids", ()) or ())

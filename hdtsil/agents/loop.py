@@ -87,6 +87,7 @@ def rollout_batch(
         values=_tensor(rollout.values),
         advantages=_tensor(np.asarray(advantages, dtype=np.float32)),
         returns=_tensor(np.asarray(returns, dtype=np.float32)),
+        acted=_tensor(rollout.acted),
     )
 
 

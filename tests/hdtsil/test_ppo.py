@@ -417,3 +417,59 @@ def test_ppo_update_clips_the_global_gradient_norm(max_grad_norm):
     torch.testing.assert_close(after - before, -coef * g, rtol=1e-3, atol=1e-7)
     if max_grad_norm < norm:
         assert float((after - before).norm()) == pytest.approx(max_grad_norm, rel=1e-3)
+
+
+# ------------------------------------------------- steps the policy did not choose (acted)
+
+
+@settings(max_examples=examples(30), deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(2, 12))
+def test_ppo_loss_with_acted_is_the_loss_of_the_acted_samples(seed, n):
+    """Policy, entropy, KL and clip fraction are those of the acted samples alone (their
+    gradients too); the value term is over every sample; all acted equals no mask."""
+    g = torch.Generator().manual_seed(seed)
+    cfg = PPOConfig()
+    old, adv, values, old_values, returns, entropy = (torch.randn(n, generator=g) for _ in range(6))
+    new = (old + 0.2 * torch.randn(n, generator=g)).requires_grad_()
+    acted = torch.rand(n, generator=g) < 0.6
+    acted[0] = True
+    terms = ppo_loss(new, old, adv, values, old_values, returns, entropy, cfg, acted)
+    sub = new.detach()[acted].clone().requires_grad_()
+    ref = ppo_loss(
+        sub, old[acted], adv[acted], values[acted], old_values[acted], returns[acted],
+        entropy[acted], cfg,
+    )  # fmt: skip
+    full = ppo_loss(new.detach(), old, adv, values, old_values, returns, entropy, cfg)
+    for name in ("policy", "entropy", "approx_kl", "clip_fraction"):
+        assert torch.allclose(getattr(terms, name), getattr(ref, name), atol=1e-6), name
+    assert torch.allclose(terms.value, full.value)
+    terms.policy.backward()
+    ref.policy.backward()
+    np.testing.assert_allclose(new.grad[acted].numpy(), sub.grad.numpy(), atol=1e-6)
+    assert bool((new.grad[~acted] == 0).all())
+    every = ppo_loss(new.detach(), old, adv, values, old_values, returns, entropy, cfg,
+                     torch.ones(n, dtype=torch.bool))  # fmt: skip
+    for a, b in zip(every, full, strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_ppo_loss_with_no_acted_sample_keeps_only_the_value_term():
+    z = torch.zeros(3)
+    terms = ppo_loss(z, z, torch.ones(3), z, z, torch.ones(3), torch.ones(3), PPOConfig(),
+                     torch.zeros(3, dtype=torch.bool))  # fmt: skip
+    assert float(terms.policy) == 0.0 and float(terms.entropy) == 0.0
+    assert math.isclose(float(terms.total), 0.5 * 0.5 * 1.0)
+
+
+def test_advantages_are_normalised_over_the_acted_samples():
+    from hdtsil.ppo import _normalised
+
+    adv = torch.tensor([1.0, 3.0, 100.0, 5.0])
+    acted = torch.tensor([True, True, False, True])
+    out = _normalised(adv, acted)
+    sub = adv[acted]
+    want = (sub - sub.mean()) / (sub.std(unbiased=False) + 1e-8)
+    assert torch.allclose(out[acted], want)
+    assert torch.allclose(
+        _normalised(adv, None), (adv - adv.mean()) / (adv.std(unbiased=False) + 1e-8)
+    )
