@@ -469,7 +469,10 @@ def _point_maze(algo: str) -> AgentConfig:
     32 envs x 128 steps and the other PPO numbers as Apple-Gold's; the release's exploitation
     schedule; once a demonstration is completed the agent acts uniformly at random
     (``imitation.after_demo = "random"``, the paper's "random exploration" after the
-    demonstration: the policy's own noise there kept the trap's drift, docs/tasks.md).
+    demonstration: the policy's own noise there kept the trap's drift, docs/tasks.md); the
+    top-10 exploitation candidates are only trajectories with the buffer's best total
+    (``buffer.exploit_gap = 0``, Alg. 2's "reaching the near-optimal score": without it the
+    ten best hold trajectories that end in the trap, whatever the agent has found).
     """
     uses_demo = algo in ("dtsil", "dtra")
     base = _apple_gold(algo)
@@ -479,7 +482,7 @@ def _point_maze(algo: str) -> AgentConfig:
         net=replace(base.net, encoder="mlp", use_demo=uses_demo),
         sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
         imitation=replace(base.imitation, part_len=10, lookahead=10, after_demo="random"),
-        buffer=replace(base.buffer, top_k=10),
+        buffer=replace(base.buffer, top_k=10, exploit_gap=0.0),
         exploration=replace(base.exploration, coef=1.0),
     )
 

@@ -2,7 +2,7 @@
 
 Per demo, two uniform draws from the buffer's generator: with probability p = schedule(progress)
 exploitation, uniformly one of the top-K entries ordered by (total reward desc, length asc, age
-asc); otherwise exploration, an entry with probability proportional to 1 / sqrt(n). The tables
+asc), with ``exploit_gap`` among those within the gap of the best total only; otherwise exploration, an entry with probability proportional to 1 / sqrt(n). The tables
 this needs (:class:`_SamplingTables`) are rebuilt lazily after each update.
 """
 
@@ -28,27 +28,32 @@ if TYPE_CHECKING:
 class _SamplingTables:
     """Entries grouped by start, cumulative 1/sqrt(n) weights, cached top-K per start."""
 
-    def __init__(self, order, bounds, cum, ret, step, top_k) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, order, bounds, cum, ret, step, top_k, gap=None) -> None:  # type: ignore[no-untyped-def]
         self.order = order
         self.bounds = bounds
         self.cum = cum
         self._ret = ret
         self._step = step
         self._k = top_k
+        self._gap = gap
+        """Exploitation candidates within this many reward units of the group's best (None:
+        any)."""
         self._top: dict[tuple[int, int], np.ndarray] = {}
 
     @classmethod
-    def build(cls, start, count, ret, step, n_starts, top_k) -> _SamplingTables:  # type: ignore[no-untyped-def]
+    def build(cls, start, count, ret, step, n_starts, top_k, gap=None) -> _SamplingTables:  # type: ignore[no-untyped-def]
         order = np.arange(len(start)) if n_starts == 1 else np.argsort(start, kind="stable")
         bounds = np.searchsorted(start[order], np.arange(n_starts + 1))
         cum = np.cumsum(1.0 / np.sqrt(count[order].astype(np.float64)))
-        return cls(order, bounds, cum, ret.copy(), step.copy(), top_k)
+        return cls(order, bounds, cum, ret.copy(), step.copy(), top_k, gap)
 
     def top(self, s: int, k: int | None = None) -> np.ndarray:
         k = self._k if k is None else k
         got = self._top.get((s, k))
         if got is None:
             ids = self.order[self.bounds[s] : self.bounds[s + 1]]
+            if self._gap is not None and len(ids):
+                ids = ids[self._ret[ids] >= self._ret[ids].max() - self._gap]
             best = np.lexsort((ids, self._step[ids], -self._ret[ids]))[:k]
             got = self._top[(s, k)] = ids[best]
         return got
@@ -67,9 +72,11 @@ class _SamplingMixin:
     def _sampling(self) -> _SamplingTables:
         if self._tables is None:
             e = self._entries
+            gap = self.config.exploit_gap
             self._tables = _SamplingTables.build(
                 e["start"], e["count"], e["ret"], e["step"],
                 max(len(self._starts), 1), self.config.top_k,
+                None if gap is None else int(np.floor(gap / self.config.reward_resolution + 1e-9)),
             )  # fmt: skip
         return self._tables
 

@@ -127,6 +127,11 @@ class BufferConfig:
 
     top_k: int = 1
     """K: exploitation draws uniformly among the K best trajectories (official Apple-Gold: 1)."""
+    exploit_gap: float | None = None
+    """Exploitation candidates are only trajectories whose total reward is within this of the
+    buffer's best (Alg. 2: "the top-K trajectories reaching the near-optimal score"), the
+    top-K of those; fewer than K when fewer reach it. None: the K best whatever their totals
+    (the official release; the same as any gap with K = 1)."""
     schedule: ExploitSchedule = LinearSchedule()
     """Exploitation probability p(progress); LinearSchedule(0.875) is the official release's."""
     random_initial: bool = False
@@ -181,6 +186,15 @@ class BufferConfig:
                 f"BufferConfig.seed_dataset must be None or a directory path, "
                 f"got {self.seed_dataset!r}"
             )
+        if self.exploit_gap is not None and (
+            isinstance(self.exploit_gap, bool)
+            or not isinstance(self.exploit_gap, int | float)
+            or not (math.isfinite(self.exploit_gap) and self.exploit_gap >= 0)
+        ):
+            raise ValueError(
+                f"BufferConfig.exploit_gap must be None or a finite number >= 0, "
+                f"got {self.exploit_gap!r}"
+            )
         if not (math.isfinite(self.reward_resolution) and self.reward_resolution > 0):
             raise ValueError(
                 f"BufferConfig.reward_resolution must be positive, got {self.reward_resolution}"
@@ -192,6 +206,8 @@ class BufferConfig:
         out["schedule"] = schedule_to_dict(self.schedule)
         if self.seed_dataset is None:
             del out["seed_dataset"]
+        if self.exploit_gap is None:  # files stay as they were before it
+            del out["exploit_gap"]
         if not self.group_dims:  # files of ungrouped buffers stay as they were before it
             del out["group_dims"]
         else:

@@ -444,6 +444,30 @@ def test_exploitation_draws_uniformly_among_top_k():
     assert [cells_of(d)[-1] for d in TrajectoryBuffer(SPEC2).top()] == []
 
 
+def test_exploit_gap_keeps_only_the_near_best_among_the_top_k():
+    """exploit_gap g: candidates are the top-K of the trajectories within g of the best total
+    (fewer than K when fewer reach it); the buffer file keeps the setting."""
+
+    def filled(gap):
+        buf = TrajectoryBuffer(SPEC2, BufferConfig(top_k=3, schedule=EXPLOIT, exploit_gap=gap))
+        buf.add_episode(ep2([(0, 0), (1, 0)], [2.0]))
+        buf.add_episode(ep2([(0, 0), (3, 0)], [3.0]))  # the best
+        buf.add_episode(ep2([(0, 0), (5, 5), (2, 0)], [1.0, 2.0]))  # total 3, longer
+        buf.add_episode(ep2([(0, 0), (6, 0)], [2.5]))
+        return buf
+
+    buf = filled(0.0)
+    assert [cells_of(d)[-1] for d in buf.top()] == [(3, 0), (2, 0)]
+    assert {cells_of(d)[-1] for d in buf.sample(400, 0.0)} == {(3, 0), (2, 0)}
+    assert [cells_of(d)[-1] for d in filled(0.5).top()] == [(3, 0), (2, 0), (6, 0)]
+    assert [cells_of(d)[-1] for d in filled(None).top()] == [(3, 0), (2, 0), (6, 0)]
+    cfg = buf.config
+    assert "exploit_gap" not in BufferConfig().to_dict()  # files as before when unset
+    assert BufferConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="exploit_gap must be None or a finite number >= 0"):
+        BufferConfig(exploit_gap=-1.0)
+
+
 def test_exploitation_probability_follows_the_schedule():
     buf = TrajectoryBuffer(SPEC2, BufferConfig(schedule=LinearSchedule()), seed=4)
     buf.add_episode(ep2([(0, 0), (1, 0)]))
