@@ -466,6 +466,9 @@ def _point_maze(algo: str) -> AgentConfig:
     ``Box``). This project's choices: the policy sees the 62-value observation through the MLP
     encoder (position, velocity, keys held, the range sensor); truncation at the 1,000-step
     limit is bootstrapped (``ppo.bootstrap_truncated``, the task is not time-limit terminal);
+    no entropy bonus (``ppo.ent_coef = 0``, PPO's own setting for MuJoCo: with 0.01 the
+    Gaussian's standard deviation grew from 1.0 to 1.2 in 3.4M steps, actions clipped to the
+    box, and the exploitation return fell back from 7.2 to 3.0, docs/tasks.md);
     32 envs x 128 steps and the other PPO numbers as Apple-Gold's; the release's exploitation
     schedule; once a demonstration is completed the agent acts uniformly at random
     (``imitation.after_demo = "random"``, the paper's "random exploration" after the
@@ -478,7 +481,7 @@ def _point_maze(algo: str) -> AgentConfig:
     base = _apple_gold(algo)
     return replace(
         base,
-        ppo=replace(base.ppo, lr=1e-4, bootstrap_truncated=True),
+        ppo=replace(base.ppo, lr=1e-4, bootstrap_truncated=True, ent_coef=0.0),
         net=replace(base.net, encoder="mlp", use_demo=uses_demo),
         sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
         imitation=replace(base.imitation, part_len=10, lookahead=10, after_demo="random"),
