@@ -48,7 +48,10 @@ for study in "$@"; do
     steps=$STEPS
     case " $args " in *" --steps "*) steps=$(sed 's/.*--steps \([^ ]*\).*/\1/' <<< "$args")
         args=$(sed 's/--steps [^ ]* //' <<< "$args") ;; esac
-    COMMON=(--tasks apple_gold --steps "$steps" --num-cpus 2 --threshold 8.4
+    tasks=apple_gold  # a study naming its own --tasks replaces it
+    case " $args " in *" --tasks "*) tasks=$(sed 's/.*--tasks \([^ ]*\).*/\1/' <<< "$args")
+        args=$(sed 's/--tasks [^ ]* //' <<< "$args") ;; esac
+    COMMON=(--tasks "$tasks" --steps "$steps" --num-cpus 2 --threshold 8.4
             --set torch_threads=1 --set tensorboard=false --set log_every=2)
     runs=runs/studies/$study
     out=bench/results/studies/$study

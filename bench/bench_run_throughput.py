@@ -38,7 +38,10 @@ def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
     with open(run_dir / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
-        raise ValueError(f"{run_dir / 'metrics.csv'}: no rows")
+        raise ValueError(
+            f"{run_dir / 'metrics.csv'}: no rows (runs here log every 2 iterations: --steps must "
+            "cover at least two rollouts of the task's ppo.num_envs x ppo.num_steps)"
+        )
     steps = np.array([float(r["env_steps"]) for r in rows])
     times = np.array([float(r["time_s"]) for r in rows])
     sl = np.array([float(r["sl_updates"] or 0) for r in rows])
