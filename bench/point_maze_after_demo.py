@@ -56,7 +56,9 @@ def _episode(seed: int, steps: int, act) -> dict[str, float | bool]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("run_dir", help="a pointmaze1 DTSIL run directory (checkpoint)")
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--steps", type=int, default=600)
@@ -105,15 +107,17 @@ def main() -> None:
         for _ in range(5):
             env.step(np.zeros(2))
         x, y = env.position
-        out = pol.act(env._obs()[None].astype(np.float32), np.array([[x, y, 1.0]], np.float32),
-                      demo, mask, np.array([True]), pol.initial_state(1), deterministic=True)  # fmt: skip
+        emb = np.array([[x, y, 1.0]], np.float32)
+        obs = env._obs()[None].astype(np.float32)
+        h0 = pol.initial_state(1)
+        out = pol.act(obs, emb, demo, mask, np.array([True]), h0, deterministic=True)
         means[f"({x:.1f}, {y:.1f})"] = [round(float(v), 3) for v in out.action.numpy()[0]]
     print("policy mean action, key held, no demo part:", means)
     if args.out:
         rows = [{"actor": k, **v} for k, v in results.items()]
         write_record(
             args.out,
-            "pointmaze1: what acts after a demonstration ends (from above the lower door, key held)",
+            "pointmaze1: what acts after a demonstration ends (above the lower door, key held)",
             rows,
             load_before,
             run=args.run_dir,
@@ -124,6 +128,7 @@ def main() -> None:
             policy_log_std=[round(float(v), 4) for v in pol.pi_head.log_std.detach()],
             policy_mean_action_no_demo=means,
         )
+
 
 if __name__ == "__main__":
     main()
