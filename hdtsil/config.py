@@ -468,7 +468,7 @@ def _point_maze(algo: str) -> AgentConfig:
     limit is bootstrapped (``ppo.bootstrap_truncated``, the task is not time-limit terminal);
     no entropy bonus (``ppo.ent_coef = 0``, PPO's own setting for MuJoCo: with 0.01 the
     Gaussian's standard deviation grew from 1.0 to 1.2 in 3.4M steps, actions clipped to the
-    box, and the exploitation return fell back from 7.2 to 3.0, docs/tasks.md);
+    box, and the exploitation return fell back from 7.5 to 3.0, docs/tasks.md);
     32 envs x 128 steps and the other PPO numbers as Apple-Gold's; the release's exploitation
     schedule; once a demonstration is completed the agent acts uniformly at random
     (``imitation.after_demo = "random"``, the paper's "random exploration" after the
