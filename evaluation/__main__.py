@@ -33,6 +33,12 @@ def _parser() -> argparse.ArgumentParser:
         help="config field telling runs of one algorithm apart, one curve per value "
         "(e.g. imitation.lookahead, task_options.sticky_prob)",
     )
+    c.add_argument(
+        "--x",
+        choices=("env_steps", "frames"),
+        default="env_steps",
+        help="x axis: agent steps, or emulator frames (Atari: 4 a step)",
+    )
 
     t = sub.add_parser("trajectories", help="the buffer's stored trajectories on the map")
     t.add_argument("run", help="run directory (config.json + buffer)")
@@ -78,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if missing:
                     raise ValueError(f"{run.path}/metrics.csv: no column(s) {missing}")
             out = plot_curves(
-                runs, args.out, panels=panels, smoothing=args.smooth, title=args.title
+                runs, args.out, panels=panels, smoothing=args.smooth, title=args.title, x=args.x
             )
             print(f"wrote {out}")
         elif args.command == "trajectories":

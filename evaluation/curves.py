@@ -201,14 +201,31 @@ def sustained(run: RunData, column: str, threshold: float, last_steps: float) ->
     return Sustained(float(above[window].mean()), int(window.sum()), stays)
 
 
+def frames_per_step(task: str) -> int:
+    """Emulator frames per agent step of a task (Atari's action repeat); ValueError for a
+    task that has no frames (every other family)."""
+    import tasks as registry
+
+    if registry.get(task).family.startswith("atari"):
+        from tasks.atari import FRAME_SKIP
+
+        return int(FRAME_SKIP)
+    raise ValueError(f"task {task!r} has no emulator frames: plot it over environment steps")
+
+
 def plot_curves(
     runs: Sequence[RunData],
     out: str | os.PathLike[str],
     panels: Sequence[tuple[str, str]] = DEFAULT_PANELS,
     smoothing: int = 1,
     title: str | None = None,
+    x: str = "env_steps",
 ) -> Path:
-    """Draw one panel per metric (light per-seed curves, dark mean per group); save to ``out``."""
+    """Draw one panel per metric (light per-seed curves, dark mean per group); save to ``out``.
+    ``x``: ``env_steps`` (agent steps) or ``frames`` (emulator frames, Atari)."""
+    if x not in ("env_steps", "frames"):
+        raise ValueError(f"plot_curves: x must be 'env_steps' or 'frames', got {x!r}")
+    scale = {r.task: (frames_per_step(r.task) if x == "frames" else 1) for r in runs}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -233,7 +250,7 @@ def plot_curves(
                 y = smooth(run.columns[column], smoothing)
                 ok = np.isfinite(y)  # sparse columns (periodic evaluations) as lines
                 ax.plot(
-                    run.steps[ok],
+                    run.steps[ok] * scale[run.task],
                     y[ok],
                     color=colour,
                     alpha=0.25,
@@ -246,16 +263,19 @@ def plot_curves(
                         r.task,
                         r.algo,
                         r.seed,
-                        {"env_steps": r.steps, column: smooth(r.columns[column], smoothing)},
+                        {
+                            "env_steps": r.steps * scale[r.task],
+                            column: smooth(r.columns[column], smoothing),
+                        },
                         r.setting,
                     )
                     for r in present
                 ]
-                x, y = mean_curve(smoothed, column)
-                ax.plot(x, y, color=colour, linewidth=2.0, label=label)
+                mx, my = mean_curve(smoothed, column)
+                ax.plot(mx, my, color=colour, linewidth=2.0, label=label)
     for ax, (_, name) in zip(axes[0], panels, strict=True):
         ax.set_title(name)
-        ax.set_xlabel("environment steps")
+        ax.set_xlabel("frames" if x == "frames" else "environment steps")
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8, loc="best")
     if title:

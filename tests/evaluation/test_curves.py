@@ -146,3 +146,29 @@ def test_sustained_by_hand():
     assert steps_to_reach(r, "m", 8.4) == 200
     assert sustained(run([9, 9, 9]), "m", 8.4, 1e9) == (1.0, 3, 100)
     assert sustained(run([9, 9, 1]), "m", 8.4, 150).stays_from is None
+
+
+def test_frames_axis_scales_atari_runs_and_refuses_frameless_tasks(tmp_path, monkeypatch):
+    pytest.importorskip("ale_py")
+    import matplotlib.axes
+
+    from evaluation.curves import frames_per_step
+
+    assert frames_per_step("montezuma") == 4 and frames_per_step("pitfall-sticky") == 4
+    with pytest.raises(ValueError, match="'apple_gold' has no emulator frames"):
+        frames_per_step("apple_gold")
+    drawn = []
+    plot = matplotlib.axes.Axes.plot
+
+    def spy(self, *args, **kwargs):
+        drawn.append(np.asarray(args[0]))
+        return plot(self, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
+    run = load_run(write_run(tmp_path, "m", "dtsil", 0, [0, 100, 200], [0, 1, 2], task="montezuma"))
+    plot_curves([run], tmp_path / "f.png", panels=[("avg_reward", "r")], x="frames")
+    assert drawn[0].tolist() == [0, 400, 800]  # the seed's own curve, in frames
+    assert float(drawn[-1].max()) == 800.0  # the mean curve too
+    ag = load_run(write_run(tmp_path, "a", "dtsil", 0, [0, 100], [0, 1]))
+    with pytest.raises(ValueError, match="no emulator frames"):
+        plot_curves([ag], tmp_path / "g.png", x="frames")
