@@ -282,14 +282,9 @@ def ppo_loss(
     c = config.clip
     log_ratio = log_probs - old_log_probs
     ratio = log_ratio.exp()
-    if acted is None:
-        mean = torch.mean
-    else:
-        weight = acted.to(log_probs.dtype)
-        count = weight.sum().clamp(min=1.0)
 
-        def mean(x: Tensor) -> Tensor:
-            return (x * weight).sum() / count
+    def mean(x: Tensor) -> Tensor:
+        return x.mean() if acted is None else _masked_mean(x, acted)
 
     surrogate = torch.maximum(-advantages * ratio, -advantages * ratio.clamp(1.0 - c, 1.0 + c))
     policy = mean(surrogate)
@@ -357,15 +352,19 @@ def explained_variance(values: Tensor, returns: Tensor) -> float:
     return float(1.0 - (returns - values).var(unbiased=False) / var)
 
 
+def _masked_mean(x: Tensor, acted: Tensor) -> Tensor:
+    """Mean of ``x`` over the samples where ``acted`` (0 when there is none)."""
+    w = acted.to(x.dtype)
+    return (x * w).sum() / w.sum().clamp(min=1.0)
+
+
 def _normalised(adv: Tensor, acted: Tensor | None) -> Tensor:
     """Advantages shifted and scaled to zero mean and unit std over the ``acted`` samples (all
     when None)."""
     if acted is None:
         return (adv - adv.mean()) / (adv.std(unbiased=False) + 1e-8)
-    w = acted.to(adv.dtype)
-    count = w.sum().clamp(min=1.0)
-    mean = (adv * w).sum() / count
-    std = (((adv - mean).square() * w).sum() / count).sqrt()
+    mean = _masked_mean(adv, acted)
+    std = _masked_mean((adv - mean).square(), acted).sqrt()
     return (adv - mean) / (std + 1e-8)
 
 

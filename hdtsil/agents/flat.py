@@ -189,24 +189,18 @@ def build_collector(
     if algo.actor == "policy":
         if policy is None:
             raise ValueError(f"algo {algo.name} acts with a policy: none given")
+        kw = {
+            "use_obs": obs_input,
+            "sees_condition": algo.policy_sees_demo,
+            "deterministic": deterministic,
+        }
         if random_after_demo and algo.uses_demo:
             controller: Any = RandomAfterDemoController(
-                policy,
-                action_seed,
-                use_obs=obs_input,
-                sees_condition=algo.policy_sees_demo,
-                action_space=env.single_action_space,
-                random_seed=random_seed,
-                deterministic=deterministic,
-            )
+                policy, action_seed, action_space=env.single_action_space,
+                random_seed=random_seed, **kw,
+            )  # fmt: skip
         else:
-            controller = PolicyController(
-                policy,
-                action_seed,
-                use_obs=obs_input,
-                sees_condition=algo.policy_sees_demo,
-                deterministic=deterministic,
-            )
+            controller = PolicyController(policy, action_seed, **kw)
     else:
         controller = ReplayRandomController(env.single_action_space, random_seed)
     demos = DemoSource(buffer, follower) if algo.uses_demo and follower is not None else None
@@ -392,6 +386,8 @@ class FlatDTSIL(AgentBase):
         """Finished episodes keep observations (for the buffer's SL or the SIL replay)."""
         self.frame_stack: int = opts["frame_stack"]
         """K > 1: finished episodes (and the buffer) keep newest frames (hdtsil.framestack)."""
+        self.random_after_demo: bool = opts["random_after_demo"]
+        """Uniform random actions once a demonstration is completed (imitation.after_demo)."""
         self.collector: Collector | RemoteCollector
         if cfg.collectors:
             close = getattr(env, "close", None)
@@ -601,7 +597,7 @@ class FlatDTSIL(AgentBase):
             action_seed=seed + 1,
             random_seed=seed + 2,
             deterministic=greedy,
-            random_after_demo=a.imitation.after_demo == "random",
+            random_after_demo=self.random_after_demo,
         )
         col.sinks = []  # evaluation episodes do not enter even the copied buffer
         ids = tuple(getattr(task, "structure_ids", ()) or ())

@@ -2,8 +2,9 @@
 
 Per demo, two uniform draws from the buffer's generator: with probability p = schedule(progress)
 exploitation, uniformly one of the top-K entries ordered by (total reward desc, length asc, age
-asc), with ``exploit_gap`` among those within the gap of the best total only; otherwise exploration, an entry with probability proportional to 1 / sqrt(n). The tables
-this needs (:class:`_SamplingTables`) are rebuilt lazily after each update.
+asc), with ``exploit_gap`` among those within the gap of the best total only; otherwise
+exploration, an entry with probability proportional to 1 / sqrt(n). The tables this needs
+(:class:`_SamplingTables`) are rebuilt lazily after each update.
 """
 
 from __future__ import annotations
