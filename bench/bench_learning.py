@@ -43,6 +43,17 @@ profiler inflates some of the large element-wise operations several times over o
 machine). Prints milliseconds per update; ``--out`` also writes them.
 
     .venv/bin/python bench/bench_learning.py --mode profile [--trials 4]
+
+``--mode attention``: whole PPO updates (DTSIL, the synthetic rollout above) with the additive
+attention computed in query chunks of 64, 128 (the default, ``attention.QUERY_CHUNK``), 256
+and 1,024 rows (all of a minibatch at once, the tanh still recomputed in the backward pass),
+and with ``kept``: the implementation before the chunks, one pass that keeps the (N, M, A)
+tanh and the gathered (N, M, E) values for the backward pass; on the rollout above (every
+part distinct, ~120 per minibatch) and on one whose parts come from a pool of 24 (as many
+as an Apple-Gold minibatch held at 0.3M steps). Interleaved trials; writes
+``bench/results/attention_chunks.json``.
+
+    .venv/bin/python bench/bench_learning.py --mode attention [--trials 40]
 """
 
 from __future__ import annotations
@@ -53,6 +64,7 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -61,7 +73,7 @@ from _common import command_line, machine_info, write_json, write_record
 from torch import Tensor
 from torch.nn.utils.rnn import pack_sequence, pad_packed_sequence, pad_sequence
 
-from hdtsil.nets import NetConfig, TrajectoryPolicy
+from hdtsil.nets import NetConfig, TrajectoryPolicy, attention
 from hdtsil.nets.gru import GRU_BACKENDS, GRUGroup, gru_unroll, gru_unroll_many
 from hdtsil.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_update
 from hdtsil.sil import SILBuffer, SILConfig, sil_update
@@ -73,15 +85,23 @@ D, M, N, T, EPISODE = 3, 10, 32, 128, 45
 
 
 def rollout(
-    policy: TrajectoryPolicy, rng: np.random.Generator, part_resets: bool = True
+    policy: TrajectoryPolicy,
+    rng: np.random.Generator,
+    part_resets: bool = True,
+    distinct_parts: int | None = None,
 ) -> RolloutBatch:
     """Synthetic rollout; ``part_resets=False``: resets at episode starts only (no demo
-    follower, as for the PPO baselines)."""
+    follower, as for the PPO baselines); ``distinct_parts``: the parts drawn from a pool of
+    that many (in training most environments follow one of a few stored trajectories), else
+    all distinct."""
     emb = torch.from_numpy(rng.random((T, N, D), dtype=np.float32))
     step = (np.arange(T)[:, None] + rng.integers(0, EPISODE, N)[None, :]) % EPISODE
     # Episode starts and part switches.
     reset = torch.from_numpy((step % M) == 0 if part_resets else step == 0)
     parts = torch.from_numpy(rng.random((T, N, M + 1, D), dtype=np.float32))
+    if distinct_parts is not None:
+        pool = parts.reshape(T * N, M + 1, D)[:distinct_parts]
+        parts = pool[torch.from_numpy(rng.integers(0, distinct_parts, (T, N)))]
     part_id = torch.from_numpy(np.cumsum(reset.numpy(), axis=0))
     demo = parts.gather(0, part_id.clamp(max=T - 1)[..., None, None].expand_as(parts))
     mask = torch.ones(T, N, M + 1, dtype=torch.bool)
@@ -269,6 +289,99 @@ def bench_gru(args: argparse.Namespace) -> None:
     )
 
 
+class _KeptAttention(torch.autograd.Function):
+    """The additive attention before the query chunks (``--mode attention``'s baseline)."""
+
+    @staticmethod
+    def forward(
+        ctx: Any, query: Tensor, keys: Tensor, values: Tensor, v: Tensor, ids: Tensor,
+        mask: Tensor,
+    ) -> Tensor:  # fmt: skip
+        n, a = query.shape
+        m = keys.shape[1]
+        # Parts are few: make them contiguous so that the gathers below (and the scatters of
+        # the backward pass) take the fast path; encodings arrive transposed from the GRU.
+        keys, values = keys.contiguous(), values.contiguous()
+        th = keys.index_select(0, ids)  # (N, M, A)
+        th.add_(query.unsqueeze(1)).tanh_()
+        score = torch.mv(th.view(n * m, a), v).view(n, m)
+        score.masked_fill_(~mask, attention.MASKED_SCORE)
+        w = torch.softmax(score, dim=-1)
+        w.mul_(mask.any(-1, keepdim=True))  # rows without a valid state: all weights 0
+        vals = values.index_select(0, ids)  # (N, M, E)
+        readout = torch.bmm(w.unsqueeze(1), vals).squeeze(1)
+        ctx.save_for_backward(keys, values, v, ids, th, w, vals)
+        return readout
+
+    @staticmethod
+    def backward(ctx: Any, d_readout: Tensor) -> tuple[Tensor | None, ...]:
+        keys, values, v, ids, th, w, vals = ctx.saved_tensors
+        d_readout = d_readout.contiguous()
+        n, m, a = th.shape
+        # Readout: d w[n, j] = values[ids[n], j] . d_readout[n]; d values = sum_n w[n] x d_r[n].
+        d_w = torch.bmm(vals, d_readout.unsqueeze(2)).squeeze(2)  # (N, M)
+        d_vals = w.unsqueeze(2) * d_readout.unsqueeze(1)
+        d_values = torch.zeros_like(values).index_add_(0, ids, d_vals)
+        # Softmax (masked weights are 0, so their score gradient is 0).
+        d_score = w * (d_w - (w * d_w).sum(-1, keepdim=True))
+        # score = v . th: d v = sum th * d_score; d pre = (1 - th^2) * d_score * v, with the
+        # factor v applied after the reductions over M (queries) and over N (keys).
+        d_v = torch.mv(th.view(n * m, a).t(), d_score.reshape(-1))
+        u = torch.ops.aten.tanh_backward(d_score.unsqueeze(2).expand(n, m, a), th)
+        d_query = u.sum(1).mul_(v)
+        d_keys = torch.zeros_like(keys).index_add_(0, ids, u).mul_(v)
+        return d_query, d_keys, d_values, d_v, None, None
+
+
+def bench_attention(args: argparse.Namespace) -> None:
+    """``--mode attention``: see the module docstring."""
+    torch.set_num_threads(1)
+    load_before = os.getloadavg()
+    cfg = PPOConfig()
+    pol = TrajectoryPolicy(D, gym.spaces.Discrete(5))
+    opt = make_optimizer(pol, cfg)
+    rng = np.random.default_rng(0)
+    batches = {
+        "distinct": rollout(pol, np.random.default_rng(1)),
+        "pool_24": rollout(pol, np.random.default_rng(1), distinct_parts=24),
+    }
+    default_fn, default_chunk = attention._AdditiveAttention, attention.QUERY_CHUNK
+
+    def update(
+        fn: type[torch.autograd.Function], chunk: int, batch: RolloutBatch
+    ) -> Callable[[], None]:
+        def run() -> None:
+            attention._AdditiveAttention, attention.QUERY_CHUNK = fn, chunk  # type: ignore[misc]
+            try:
+                ppo_update(pol, opt, batch, cfg, rng)
+            finally:
+                attention._AdditiveAttention, attention.QUERY_CHUNK = default_fn, default_chunk
+
+        return run
+
+    results = []
+    for parts, batch in batches.items():
+        ids = pol._unique_parts(batch.demo[:, : N // 4], batch.demo_mask[:, : N // 4])[2]
+        k = int(ids.max()) + 1
+        fns = {"kept": update(_KeptAttention, default_chunk, batch)}
+        fns.update({f"chunk_{c}": update(default_fn, c, batch) for c in (64, 128, 256, 1024)})
+        secs = interleaved(fns, args.trials)
+        base = float(np.median(secs["kept"]))
+        for name, s in secs.items():
+            med = float(np.median(s))
+            results.append({"parts": parts, "minibatch_distinct_parts": k, "variant": name,
+                            "median_ms": med * 1e3, "min_ms": min(s) * 1e3, "vs_kept": med / base,
+                            "trial_ms": [x * 1e3 for x in s]})  # fmt: skip
+            print(f"{parts:9s} (K={k:3d}) {name:10s} {med * 1e3:8.1f} ms per PPO update "
+                  f"({med / base:.3f} of kept)", flush=True)  # fmt: skip
+    note = (
+        "one whole PPO update (4 epochs x 4 minibatches of 8 envs x 128 steps, DTSIL policy) "
+        "per trial, variants interleaved round by round, torch.set_num_threads(1)"
+    )
+    write_record(args.out or RESULTS.with_name("attention_chunks.json"), "attention_chunks",
+                 results, load_before, note=note)  # fmt: skip
+
+
 def bench_profile(args: argparse.Namespace) -> None:
     """``--mode profile``: see the module docstring."""
     import hdtsil.nets.attention as attention
@@ -355,15 +468,21 @@ def bench_profile(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--mode", choices=("learning", "gru", "profile"), default="learning")
     parser.add_argument(
-        "--trials", type=int, default=None, help="5 (learning), 40 (gru), 4 (profile)"
+        "--mode", choices=("learning", "gru", "profile", "attention"), default="learning"
+    )
+    parser.add_argument(
+        "--trials", type=int, default=None, help="5 (learning), 40 (gru, attention), 4 (profile)"
     )
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
     if args.mode == "gru":
         args.trials = args.trials or 40
         bench_gru(args)
+        return
+    if args.mode == "attention":
+        args.trials = args.trials or 40
+        bench_attention(args)
         return
     if args.mode == "profile":
         args.trials = args.trials or 4

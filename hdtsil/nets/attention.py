@@ -14,10 +14,12 @@ makes about twenty passes over tensors of that size, some through slow broadcast
 multiply by an (N, M, 1) tensor in place took several times as long as one by an (N, M, A)
 tensor on the 2-core machine). This one makes twelve, each with the fastest operation measured
 for it: a matrix-vector product for the scores and for the gradient of ``v``, batched products
-for the readout, the tanh derivative from the saved output with the score gradient broadcast
+for the readout, the tanh derivative from its output with the score gradient broadcast
 as a view, and ``v`` multiplied in after the reductions over M (queries) and over N (keys)
 instead of before them. The parts are made contiguous first: gathering rows of the transposed
-encodings the GRU returns took ten times as long.
+encodings the GRU returns took ten times as long. The queries are taken in chunks small enough
+for the cache (:data:`QUERY_CHUNK`), and the backward pass recomputes each chunk's tanh instead
+of keeping it.
 
 :func:`additive_attention_reference` is the plain autograd version; ``tests/hdtsil/test_nets.py``
 checks one against the other and with ``torch.autograd.gradcheck``.
@@ -34,6 +36,16 @@ from torch import Tensor
 MASKED_SCORE = -1e9
 
 
+QUERY_CHUNK = 128
+"""Queries per chunk: the (chunk, M, A) slice of ``tanh(keys[ids] + query)`` (720 KB at
+M = 11, A = 128) and its gradient stay in the 2-core machine's 4 MB per-core L2 cache. The
+chunks are computed in turn and nothing of size (N, M, A) or (N, M, E) is kept for the
+backward pass, which recomputes each chunk's slice: keeping the whole tensor (5.8 MB in a PPO
+minibatch) meant reading it back from memory, which cost more than the recomputation (the PPO
+update of the DTSIL policy took 9 % less time; ``bench/bench_learning.py --mode ppo``).
+Chunks of a multiple of 64 rows gave the same bits as one pass over all queries."""
+
+
 class _AdditiveAttention(torch.autograd.Function):
     @staticmethod
     def forward(
@@ -41,39 +53,60 @@ class _AdditiveAttention(torch.autograd.Function):
         mask: Tensor,
     ) -> Tensor:  # fmt: skip
         n, a = query.shape
-        m = keys.shape[1]
         # Parts are few: make them contiguous so that the gathers below (and the scatters of
         # the backward pass) take the fast path; encodings arrive transposed from the GRU.
         keys, values = keys.contiguous(), values.contiguous()
-        th = keys.index_select(0, ids)  # (N, M, A)
-        th.add_(query.unsqueeze(1)).tanh_()
-        score = torch.mv(th.view(n * m, a), v).view(n, m)
+        score = query.new_empty(n, keys.shape[1])
+        for s, e in _chunks(n):
+            th = _tanh_pre(query, keys, ids, s, e)  # (chunk, M, A)
+            torch.mv(th.view(-1, a), v, out=score[s:e].view(-1))
         score.masked_fill_(~mask, MASKED_SCORE)
         w = torch.softmax(score, dim=-1)
         w.mul_(mask.any(-1, keepdim=True))  # rows without a valid state: all weights 0
-        vals = values.index_select(0, ids)  # (N, M, E)
-        readout = torch.bmm(w.unsqueeze(1), vals).squeeze(1)
-        ctx.save_for_backward(keys, values, v, ids, th, w, vals)
+        readout = query.new_empty(n, values.shape[2])
+        for s, e in _chunks(n):
+            vals = values.index_select(0, ids[s:e])  # (chunk, M, E)
+            torch.bmm(w[s:e].unsqueeze(1), vals, out=readout[s:e].unsqueeze(1))
+        ctx.save_for_backward(query, keys, values, v, ids, w)
         return readout
 
     @staticmethod
     def backward(ctx: Any, d_readout: Tensor) -> tuple[Tensor | None, ...]:
-        keys, values, v, ids, th, w, vals = ctx.saved_tensors
+        query, keys, values, v, ids, w = ctx.saved_tensors
         d_readout = d_readout.contiguous()
-        n, m, a = th.shape
-        # Readout: d w[n, j] = values[ids[n], j] . d_readout[n]; d values = sum_n w[n] x d_r[n].
-        d_w = torch.bmm(vals, d_readout.unsqueeze(2)).squeeze(2)  # (N, M)
-        d_vals = w.unsqueeze(2) * d_readout.unsqueeze(1)
-        d_values = torch.zeros_like(values).index_add_(0, ids, d_vals)
-        # Softmax (masked weights are 0, so their score gradient is 0).
-        d_score = w * (d_w - (w * d_w).sum(-1, keepdim=True))
-        # score = v . th: d v = sum th * d_score; d pre = (1 - th^2) * d_score * v, with the
-        # factor v applied after the reductions over M (queries) and over N (keys).
-        d_v = torch.mv(th.view(n * m, a).t(), d_score.reshape(-1))
-        u = torch.ops.aten.tanh_backward(d_score.unsqueeze(2).expand(n, m, a), th)
-        d_query = u.sum(1).mul_(v)
-        d_keys = torch.zeros_like(keys).index_add_(0, ids, u).mul_(v)
-        return d_query, d_keys, d_values, d_v, None, None
+        n, a = query.shape
+        m = keys.shape[1]
+        d_query = torch.empty_like(query)
+        d_keys = torch.zeros_like(keys)
+        d_values = torch.zeros_like(values)
+        d_v = torch.zeros_like(v)
+        for s, e in _chunks(n):
+            ids_c, w_c, d_r = ids[s:e], w[s:e], d_readout[s:e]
+            # Readout: d w[n, j] = values[ids[n], j] . d_r[n]; d values = sum_n w[n] x d_r[n].
+            vals = values.index_select(0, ids_c)
+            d_w = torch.bmm(vals, d_r.unsqueeze(2)).squeeze(2)  # (chunk, M)
+            d_values.index_add_(0, ids_c, w_c.unsqueeze(2) * d_r.unsqueeze(1))
+            # Softmax (masked weights are 0, so their score gradient is 0).
+            d_score = w_c * (d_w - (w_c * d_w).sum(-1, keepdim=True))
+            # score = v . th: d v = sum th * d_score; d pre = (1 - th^2) * d_score * v, with
+            # the factor v applied after the reductions over M (queries) and N (keys).
+            th = _tanh_pre(query, keys, ids, s, e)
+            d_v.addmv_(th.view(-1, a).t(), d_score.reshape(-1))
+            u = torch.ops.aten.tanh_backward(d_score.unsqueeze(2).expand(e - s, m, a), th)
+            torch.sum(u, 1, out=d_query[s:e])
+            d_keys.index_add_(0, ids_c, u)
+        return d_query.mul_(v), d_keys.mul_(v), d_values, d_v, None, None
+
+
+def _chunks(n: int) -> list[tuple[int, int]]:
+    """Row ranges [s, e) of the query chunks."""
+    return [(s, min(n, s + QUERY_CHUNK)) for s in range(0, n, QUERY_CHUNK)]
+
+
+def _tanh_pre(query: Tensor, keys: Tensor, ids: Tensor, s: int, e: int) -> Tensor:
+    """``tanh(keys[ids[s:e]] + query[s:e])``, (e - s, M, A)."""
+    th = keys.index_select(0, ids[s:e])
+    return th.add_(query[s:e].unsqueeze(1)).tanh_()
 
 
 def additive_attention(

@@ -237,6 +237,29 @@ def test_additive_attention_gradients_are_exact():
     )
 
 
+@pytest.mark.parametrize("chunk", [1, 3, 64])
+def test_additive_attention_in_query_chunks(monkeypatch, chunk):
+    """Chunks of queries (the last one partial) give the readouts and gradients of one pass,
+    and the gradients stay exact (gradcheck) when several chunks are involved."""
+    from hdtsil.nets import attention
+
+    query, keys, values, v, ids, mask = attention_inputs(11, 150, 5, 7, 6, 4)
+    d = torch.randn(150, 4, generator=torch.Generator().manual_seed(2))
+    inputs = (query, keys, values, v)
+    monkeypatch.setattr(attention, "QUERY_CHUNK", 1024)
+    one = additive_attention(query, keys, values, v, ids, mask)
+    one_grads = torch.autograd.grad(one, inputs, d)
+    monkeypatch.setattr(attention, "QUERY_CHUNK", chunk)
+    got = additive_attention(query, keys, values, v, ids, mask)
+    torch.testing.assert_close(got, one, atol=1e-6, rtol=1e-5)
+    for a, b in zip(torch.autograd.grad(got, inputs, d), one_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+    dq, dk, dv, dw, ids2, mask2 = attention_inputs(5, 8, 3, 4, 5, 3, torch.double)
+    assert torch.autograd.gradcheck(
+        lambda q, kk, vv, w: additive_attention(q, kk, vv, w, ids2, mask2), (dq, dk, dv, dw)
+    )
+
+
 # ----------------------------------------------------------------------------- heads
 
 
