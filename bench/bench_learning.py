@@ -49,8 +49,9 @@ attention computed in query chunks of 64, 128 (the default, ``attention.QUERY_CH
 and 1,024 rows (all of a minibatch at once, the tanh still recomputed in the backward pass),
 and with ``kept``: the implementation before the chunks, one pass that keeps the (N, M, A)
 tanh and the gathered (N, M, E) values for the backward pass; on the rollout above (every
-part distinct, ~120 per minibatch) and on one whose parts come from a pool of 24 (as many
-as an Apple-Gold minibatch held at 0.3M steps). Interleaved trials; writes
+part distinct, ~120 per minibatch), on one whose parts come from a pool of 24 (as many as an
+Apple-Gold minibatch holds early in training) and on the rollout of the ninth iteration of a
+DTSIL run on Apple-Gold (seed 0). Interleaved trials; writes
 ``bench/results/attention_chunks.json``.
 
     .venv/bin/python bench/bench_learning.py --mode attention [--trials 40]
@@ -333,6 +334,39 @@ class _KeptAttention(torch.autograd.Function):
         return d_query, d_keys, d_values, d_v, None, None
 
 
+def apple_gold_rollout(
+    iterations: int = 8,
+) -> tuple[TrajectoryPolicy, torch.optim.Optimizer, RolloutBatch]:
+    """The policy, optimiser and rollout of the ninth iteration of a DTSIL run on Apple-Gold
+    (seed 0, J = 1), as its PPO update receives them."""
+    import tasks
+    from hdtsil.agents import loop
+    from hdtsil.agents.flat import FlatDTSIL
+    from hdtsil.config import apply_overrides, default_config_for
+
+    overrides = ["sl.updates_below=1", "sl.min_demos=1", "seed=0", "torch_threads=1",
+                 "progress=false", "tensorboard=false"]  # fmt: skip
+    agent = FlatDTSIL(
+        "apple_gold",
+        apply_overrides(default_config_for(tasks.get("apple_gold"), "dtsil"), overrides),
+    )
+    for _ in range(iterations):
+        agent.iterate()
+    seen: list[RolloutBatch] = []
+    update = loop.ppo_update
+
+    def capture(*a: Any, **k: Any) -> Any:
+        seen.append(a[2])
+        return update(*a, **k)
+
+    loop.ppo_update = capture  # type: ignore[assignment]
+    try:
+        agent.iterate()
+    finally:
+        loop.ppo_update = update
+    return agent.policy, agent.optimizer, seen[0]
+
+
 def bench_attention(args: argparse.Namespace) -> None:
     """``--mode attention``: see the module docstring."""
     torch.set_num_threads(1)
@@ -342,13 +376,18 @@ def bench_attention(args: argparse.Namespace) -> None:
     opt = make_optimizer(pol, cfg)
     rng = np.random.default_rng(0)
     batches = {
-        "distinct": rollout(pol, np.random.default_rng(1)),
-        "pool_24": rollout(pol, np.random.default_rng(1), distinct_parts=24),
+        "distinct": (pol, opt, rollout(pol, np.random.default_rng(1))),
+        "pool_24": (pol, opt, rollout(pol, np.random.default_rng(1), distinct_parts=24)),
+        "apple_gold_run": apple_gold_rollout(),
     }
     default_fn, default_chunk = attention._AdditiveAttention, attention.QUERY_CHUNK
 
     def update(
-        fn: type[torch.autograd.Function], chunk: int, batch: RolloutBatch
+        fn: type[torch.autograd.Function],
+        chunk: int,
+        pol: TrajectoryPolicy,
+        opt: torch.optim.Optimizer,
+        batch: RolloutBatch,
     ) -> Callable[[], None]:
         def run() -> None:
             attention._AdditiveAttention, attention.QUERY_CHUNK = fn, chunk  # type: ignore[misc]
@@ -360,11 +399,11 @@ def bench_attention(args: argparse.Namespace) -> None:
         return run
 
     results = []
-    for parts, batch in batches.items():
-        ids = pol._unique_parts(batch.demo[:, : N // 4], batch.demo_mask[:, : N // 4])[2]
+    for parts, (p, o, batch) in batches.items():
+        ids = p._unique_parts(batch.demo[:, : N // 4], batch.demo_mask[:, : N // 4])[2]
         k = int(ids.max()) + 1
-        fns = {"kept": update(_KeptAttention, default_chunk, batch)}
-        fns.update({f"chunk_{c}": update(default_fn, c, batch) for c in (64, 128, 256, 1024)})
+        fns = {"kept": update(_KeptAttention, default_chunk, p, o, batch)}
+        fns.update({f"chunk_{c}": update(default_fn, c, p, o, batch) for c in (64, 128, 256, 1024)})
         secs = interleaved(fns, args.trials)
         base = float(np.median(secs["kept"]))
         for name, s in secs.items():
