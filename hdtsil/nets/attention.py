@@ -42,9 +42,8 @@ M = 11, A = 128) and its gradient stay in the 2-core machine's 4 MB per-core L2 
 chunks are computed in turn and nothing of size (N, M, A) or (N, M, E) is kept for the
 backward pass, which recomputes each chunk's slice: keeping the whole tensor (5.8 MB in a PPO
 minibatch) meant reading it back from memory, which cost more than the recomputation (a PPO
-update of the DTSIL policy took 2-4 % less time on the synthetic rollouts of
-``bench/bench_learning.py --mode attention``, 9 % on a rollout of a real run). Chunks of a
-multiple of 64 rows gave the same bits as the earlier single pass."""
+update of the DTSIL policy took 2-8 % less time, ``bench/bench_learning.py --mode
+attention``). Chunks of a multiple of 64 rows gave the same bits as the earlier single pass."""
 
 
 class _AdditiveAttention(torch.autograd.Function):
