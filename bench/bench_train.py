@@ -10,6 +10,9 @@ each phase is measured around the collector and the learner's parts (PPO, SL, SI
 - ``ppo``: the plain PPO baseline in the same loop (no demonstrations, no SL);
 - ``ppo_sil``, ``dtra``: with ``--all``.
 
+``--set PATH=VALUE`` (repeatable) adds a config override to every configuration, e.g.
+``--set net.cnn_dtype=float32`` against the Atari default bfloat16.
+
 ``--threads 1,2`` measures every configuration with each torch thread count, interleaved:
 ``--rounds`` rounds, each running every (configuration, threads) pair once with a fresh agent,
 so that load drifting over the invocation falls on all pairs alike; each result row gives the
@@ -61,9 +64,16 @@ class PhaseTimer:
 
 
 def bench(
-    name: str, iters: int, warmup: int, seed: int, threads: int, task: str = "apple_gold"
+    name: str,
+    iters: int,
+    warmup: int,
+    seed: int,
+    threads: int,
+    task: str = "apple_gold",
+    extra: tuple[str, ...] = (),
 ) -> dict[str, object]:
     algo, overrides = CONFIGS[name]
+    overrides = [*overrides, *extra]
     cfg = apply_overrides(
         default_config_for(tasks.get(task), algo),
         [
@@ -124,6 +134,13 @@ def main() -> int:
     p.add_argument("--task", default="apple_gold", help="task (its family's defaults)")
     p.add_argument("--configs", default="dtsil,dtsil_j1,ppo", help="comma-separated")
     p.add_argument("--all", action="store_true", help="every config")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="config override for every configuration (repeatable), e.g. net.cnn_dtype=float32",
+    )
     p.add_argument("--out", default="bench/results/train.json")
     args = p.parse_args()
     names = list(CONFIGS) if args.all else args.configs.split(",")
@@ -133,7 +150,7 @@ def main() -> int:
     for rnd in range(args.rounds):
         for name in names:
             for n in threads:
-                r = bench(name, args.iters, args.warmup, args.seed, n, args.task)
+                r = bench(name, args.iters, args.warmup, args.seed, n, args.task, tuple(args.set))
                 r["torch_threads"] = torch.get_num_threads()
                 r["round"] = rnd
                 print(json.dumps(r), flush=True)

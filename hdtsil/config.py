@@ -499,7 +499,9 @@ def _atari(algo: str, sticky: bool = False) -> AgentConfig:
     bootstrapped truncation at the 4,500-step limit, SL as Apple-Gold's. Observations (B.3:
     kept only for rarely visited cells) are kept while an entry's visit count n is below 100,
     where its exploration weight 1 / sqrt(n) has fallen to a tenth of a new cell's
-    (``bench/bench_atari_memory.py`` measures the memory this takes).
+    (``bench/bench_atari_memory.py`` measures the memory this takes). The CNN computes in
+    bfloat16 (``net.cnn_dtype``; parameters and features float32): 1.6x the training
+    throughput on the 2-core machine (docs/tasks.md, departures).
     """
     uses_demo = algo in ("dtsil", "dtra")
     base = _apple_gold(algo)
@@ -507,7 +509,7 @@ def _atari(algo: str, sticky: bool = False) -> AgentConfig:
     return replace(
         base,
         ppo=replace(base.ppo, lr=2.5e-4, bootstrap_truncated=True),
-        net=replace(base.net, encoder="cnn", use_demo=uses_demo),
+        net=replace(base.net, encoder="cnn", use_demo=uses_demo, cnn_dtype="bfloat16"),
         imitation=replace(base.imitation, part_len=20, lookahead=20, reward_fn="atari"),
         buffer=replace(base.buffer, top_k=10, schedule=schedule, obs_max_visits=100),
         exploration=replace(base.exploration, coef=1.0),

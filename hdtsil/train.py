@@ -8,7 +8,9 @@ Options:
   ``--eval_every STEPS`` (hierarchical agent: zero-shot evaluation on test6 at that interval),
   ``--seed``, ``--out`` run directory (default ``runs/<task>_<algo>_s<seed>``);
 - ``--resume``: continue the run in ``--out`` from its checkpoint (its saved config is used;
-  ``--steps`` may raise the total; anything else that would change the run is an error); a
+  ``--steps`` may raise the total, and ``--set`` may change how it runs: logging, checkpoint
+  cadence, threads, device, collector backend, ``net.cnn_dtype``; anything else that would
+  change the run is an error); a
   run stopped before its first checkpoint (config.json only) starts again from step 0 with
   its config, its metrics rewritten;
 - config fields: ``--set ppo.lr=1e-4`` (repeatable), or one flag per field, ``--ppo.lr 1e-4``
@@ -75,6 +77,7 @@ _RESUMABLE = {
     "device",
     "collector_backend",
     "ray_address",
+    "agent.net.cnn_dtype",
 }
 
 
@@ -271,8 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{out}: no checkpoint yet, starting again from step 0 with its config.json")
     try:
         if args.resume and not fresh:
-            agent = cls.resume(out)  # the checkpoint's task, its torch_threads; buffer file synced
-            agent.config = cfg
+            agent = cls.resume(out, config=cfg)  # built with cfg, then the checkpoint's state
             runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it
         else:
             agent = cls(registry.get(cfg.task), cfg)

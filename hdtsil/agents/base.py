@@ -128,8 +128,15 @@ class AgentBase:
         return cls._load(path, task)[0]
 
     @classmethod
-    def _load(cls: type[A], path: str | os.PathLike[str], task: Any = None) -> tuple[A, Any]:
-        """:meth:`load`, also returning the checkpoint it read."""
+    def _load(
+        cls: type[A],
+        path: str | os.PathLike[str],
+        task: Any = None,
+        config: RunConfig | None = None,
+    ) -> tuple[A, Any]:
+        """:meth:`load`, also returning the checkpoint it read. The agent is built with the
+        checkpoint's config; ``config`` (a resume's, which may change only how the run runs)
+        then replaces it, its ``net.cnn_dtype`` already at the build."""
         path = Path(path)
         if path.is_dir():
             path = path / driver.CHECKPOINT_FILE
@@ -138,9 +145,12 @@ class AgentBase:
             cfg = from_dict(RunConfig, ckpt.config)
         except ConfigError as exc:
             raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
+        if config is not None:
+            net = replace(cfg.agent.net, cnn_dtype=config.agent.net.cnn_dtype)
+            cfg = replace(cfg, agent=replace(cfg.agent, net=net))
         # The checkpoint holds the buffer: a seed dataset is not read again.
         agent = cls(cfg.task if task is None else task, _without_seed(cfg))  # type: ignore[call-arg]
-        agent.config = cfg
+        agent.config = cfg if config is None else config
         try:
             agent._restore(ckpt)
         except CheckpointError:
@@ -153,10 +163,19 @@ class AgentBase:
         return agent, ckpt
 
     @classmethod
-    def resume(cls: type[A], run_dir: str | os.PathLike[str], total_steps: int | None = None) -> A:
+    def resume(
+        cls: type[A],
+        run_dir: str | os.PathLike[str],
+        total_steps: int | None = None,
+        config: RunConfig | None = None,
+    ) -> A:
         """The agent of a run directory, ready to continue (optionally to a new total); the
-        directory's buffer file is made to agree with the checkpoint (:meth:`sync_run`)."""
-        agent, ckpt = cls._load(Path(run_dir) / driver.CHECKPOINT_FILE)
+        directory's buffer file is made to agree with the checkpoint (:meth:`sync_run`).
+        ``config``: the run's config from now on (the caller
+        checks that it changes only what a resume may change: ``python -m hdtsil.train
+        --resume`` allows the run's length, logging, threads, device, collector backend and
+        ``net.cnn_dtype``)."""
+        agent, ckpt = cls._load(Path(run_dir) / driver.CHECKPOINT_FILE, config=config)
         if total_steps is not None and total_steps != agent.config.total_steps:
             agent.config = replace(agent.config, total_steps=int(total_steps))
         agent.sync_run(run_dir, ckpt.state["buffer"]["data"])

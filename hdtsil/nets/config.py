@@ -9,6 +9,7 @@ ENCODERS = ("none", "mlp", "cnn")
 DEMO_ENCODERS = ("gru", "fc")
 GRU_BACKENDS = ("packed", "torch")
 CNN_TORSOS = ("auto", "nature", "small")
+CNN_DTYPES = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,11 @@ class NetConfig:
     """Output units of the CNN encoder's fully-connected layer after the three convolutions."""
     cnn_torso: Literal["auto", "nature", "small"] = "auto"
     """CNN convolutions: nature (frames >= 36x36), small (>= 7x7), auto: nature if it fits."""
+    cnn_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Arithmetic of the CNN encoder's layers: float32, or bfloat16 (CPU or CUDA autocast:
+    parameters, their gradients and the features handed on stay float32). bfloat16 is for
+    processors with native bfloat16 instructions (AVX512-BF16 / AMX, recent GPUs), where it
+    runs the Atari CNN about twice as fast; elsewhere it is emulated and slower."""
     init_log_std: float = 0.0
     """Initial log standard deviation of the Gaussian action head."""
     gru_backend: Literal["packed", "torch"] = "packed"
@@ -47,6 +53,8 @@ class NetConfig:
             )
         if self.cnn_torso not in CNN_TORSOS:
             raise ValueError(f"NetConfig.cnn_torso {self.cnn_torso!r} is not one of {CNN_TORSOS}")
+        if self.cnn_dtype not in CNN_DTYPES:
+            raise ValueError(f"NetConfig.cnn_dtype {self.cnn_dtype!r} is not one of {CNN_DTYPES}")
         if self.gru_backend not in GRU_BACKENDS:
             raise ValueError(
                 f"NetConfig.gru_backend {self.gru_backend!r} is not one of {GRU_BACKENDS}"

@@ -14,6 +14,12 @@ The CNN has two torsos (:data:`CNN_TORSOS`), each three ReLU convolutions before
 
 ``torso="auto"`` (``NetConfig.cnn_torso``) takes the Nature torso when the frame fits it and
 the small one otherwise; a frame under 7x7 fits neither and is refused with a ValueError.
+
+``dtype="bfloat16"`` (``NetConfig.cnn_dtype``) runs the CNN's convolutions and FC layer under
+autocast to bfloat16, the parameters and the returned features staying float32: on the 2-core
+machine (AVX512-BF16 / AMX) one forward + backward of the Nature torso on 256 Atari frames
+took 0.094 s against 0.193 s in float32, with parameter gradients within 0.6 % (relative
+norm) of float32's (``bench/bench_cnn.py``).
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from hdtsil.nets.config import NetConfig
+from hdtsil.nets.config import CNN_DTYPES, NetConfig
 
 
 class ObsEncoder(nn.Module):
@@ -113,11 +119,19 @@ class CNNEncoder(ObsEncoder):
     Takes ``(C, H, W)`` or ``(H, W, C)`` frames (channels-last when the last dimension is the
     smallest, e.g. 84x84x4 or Apple-Gold's 13x17x3); uint8 frames are scaled by 1/255.
     ``torso``: "nature", "small" or "auto" (the Nature torso when the frame fits it, 36x36
-    and up, else the small one, 7x7 and up); the chosen one is ``self.torso``.
+    and up, else the small one, 7x7 and up); the chosen one is ``self.torso``. ``dtype``:
+    "float32" or "bfloat16" (the layers' arithmetic; :meth:`set_dtype` changes it).
     """
 
-    def __init__(self, obs_shape: Sequence[int], units: int = 512, torso: str = "auto") -> None:
+    def __init__(
+        self,
+        obs_shape: Sequence[int],
+        units: int = 512,
+        torso: str = "auto",
+        dtype: str = "float32",
+    ) -> None:
         super().__init__()
+        self.set_dtype(dtype)
         self.obs_shape = tuple(int(s) for s in obs_shape)
         if len(self.obs_shape) != 3:
             raise ValueError(f"cnn encoder needs (C, H, W) or (H, W, C) frames, got {obs_shape}")
@@ -138,7 +152,20 @@ class CNNEncoder(ObsEncoder):
         self.fc = nn.Sequential(nn.Linear(flat, units), nn.ReLU())
         self.out_dim = units
 
+    def set_dtype(self, dtype: str) -> None:
+        """The layers' arithmetic from now on: "float32" or "bfloat16" (not part of the
+        parameters, so a checkpoint loads into either)."""
+        if dtype not in CNN_DTYPES:
+            raise ValueError(f"cnn encoder dtype {dtype!r} is not one of {CNN_DTYPES}")
+        self.compute_dtype = dtype
+
     def forward(self, obs: Tensor) -> Tensor:
+        if self.compute_dtype == "bfloat16":
+            with torch.autocast(obs.device.type, dtype=torch.bfloat16):
+                return self._features(obs).float()
+        return self._features(obs)
+
+    def _features(self, obs: Tensor) -> Tensor:
         x = obs.float() / 255.0 if obs.dtype == torch.uint8 else obs.float()
         if self.channels_last:
             x = x.permute(0, 3, 1, 2)
@@ -167,5 +194,5 @@ def make_encoder(
     if name == "mlp":
         return MLPEncoder(obs_shape, config.mlp_units)
     if name == "cnn":
-        return CNNEncoder(obs_shape, config.cnn_units, config.cnn_torso)
+        return CNNEncoder(obs_shape, config.cnn_units, config.cnn_torso, config.cnn_dtype)
     raise ValueError(f"unknown encoder {name!r}; expected one of 'none', 'mlp', 'cnn'")

@@ -113,3 +113,32 @@ def test_policy_with_cnn_on_apple_gold_rgb_observations():
     assert out.value.shape == (t, b)
     assert torch.isfinite(pol.encoder.convs[0].weight.grad).all()
     env.close()
+
+
+def test_cnn_bfloat16_features_and_gradients_stay_float32_and_near_float32s():
+    torch.manual_seed(0)
+    enc = CNNEncoder((84, 84, 4), units=16, torso="nature")
+    frames = torch.randint(0, 256, (32, 84, 84, 4), dtype=torch.uint8)
+
+    def run(dtype):
+        enc.set_dtype(dtype)
+        enc.zero_grad(set_to_none=True)
+        out = enc(frames)
+        (out * torch.linspace(-1, 1, 16)).sum().backward()
+        return out.detach(), [p.grad.clone() for p in enc.parameters()]
+
+    out32, g32 = run("float32")
+    out16, g16 = run("bfloat16")
+    assert out16.dtype == torch.float32 and all(g.dtype == torch.float32 for g in g16)
+    assert not torch.equal(out16, out32)  # the arithmetic did change
+    assert float((out16 - out32).norm() / out32.norm()) < 0.02
+    for a, b in zip(g32, g16, strict=True):
+        assert float((a - b).norm() / a.norm()) < 0.05
+    assert run("float32")[0].equal(out32)  # switching back restores the float32 path exactly
+    with pytest.raises(ValueError, match="float16"):
+        enc.set_dtype("float16")
+    with pytest.raises(ValueError, match="cnn_dtype"):
+        NetConfig(cnn_dtype="float16")
+    assert make_encoder("cnn", (84, 84, 4), NetConfig(cnn_dtype="bfloat16")).compute_dtype == (
+        "bfloat16"
+    )

@@ -4,6 +4,8 @@ a running game."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -175,6 +177,14 @@ def test_tasks_defaults_and_a_smoke_run_through_the_cli(tmp_path):
             "--set", "net.hidden_size=32", "--set", "net.attention_units=32",
             "--set", "net.cnn_units=32"]  # fmt: skip
     assert main(args) == 0
-    assert main(["--out", str(out), "--resume", "--steps", "96", "--no-progress"]) == 0
+    assert a.net.cnn_dtype == "bfloat16"
+    assert json.loads((out / "config.json").read_text())["agent"]["net"]["cnn_dtype"] == "bfloat16"
+    # A resume may change the CNN's arithmetic; the run's config.json records it.
+    resume = ["--out", str(out), "--resume", "--steps", "96", "--no-progress"]
+    assert main([*resume, "--set", "net.cnn_dtype=float32"]) == 0
+    assert json.loads((out / "config.json").read_text())["agent"]["net"]["cnn_dtype"] == "float32"
+    from hdtsil.agents.flat import FlatDTSIL
+
+    assert FlatDTSIL.resume(out).policy.encoder.compute_dtype == "float32"  # the checkpoint's
     header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["rooms_visited", "cells_per_room"]
