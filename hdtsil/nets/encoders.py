@@ -18,8 +18,8 @@ the small one otherwise; a frame under 7x7 fits neither and is refused with a Va
 ``dtype="bfloat16"`` (``NetConfig.cnn_dtype``) runs the CNN's convolutions and FC layer under
 autocast to bfloat16, the parameters and the returned features staying float32: on the 2-core
 machine (AVX512-BF16 / AMX) one forward + backward of the Nature torso on 256 Atari frames
-took 0.094 s against 0.193 s in float32, with parameter gradients within 0.6 % (relative
-norm) of float32's (``bench/bench_cnn.py``).
+took 0.090 s against 0.166 s in float32 (both channels-last), with parameter gradients within
+0.61 % (relative norm) of float32's (``bench/bench_cnn.py``, ``bench/results/cnn_encoder.json``).
 """
 
 from __future__ import annotations
