@@ -294,15 +294,10 @@ class _KeptAttention(torch.autograd.Function):
     """The additive attention before the query chunks (``--mode attention``'s baseline)."""
 
     @staticmethod
-    def forward(
-        ctx: Any, query: Tensor, keys: Tensor, values: Tensor, v: Tensor, ids: Tensor,
-        mask: Tensor,
-    ) -> Tensor:  # fmt: skip
-        n, a = query.shape
-        m = keys.shape[1]
-        # Parts are few: make them contiguous so that the gathers below (and the scatters of
-        # the backward pass) take the fast path; encodings arrive transposed from the GRU.
-        keys, values = keys.contiguous(), values.contiguous()
+    def forward(ctx: Any, *inputs: Tensor) -> Tensor:
+        query, keys, values, v, ids, mask = inputs
+        (n, a), m = query.shape, keys.shape[1]
+        keys, values = keys.contiguous(), values.contiguous()  # as the library's version
         th = keys.index_select(0, ids)  # (N, M, A)
         th.add_(query.unsqueeze(1)).tanh_()
         score = torch.mv(th.view(n * m, a), v).view(n, m)
