@@ -127,8 +127,10 @@ class ExplorationConfig:
 class HierConfig:
     """The hierarchical agent (``algo = "hdtsil"``, Appendix C.9; hdtsil.agents.hierarchical)."""
 
-    horizon: int = 5
-    """c: steps a sub-goal lasts at most; sub-goals are cells 1 to c steps from the agent."""
+    horizon: int = 3
+    """c: steps a sub-goal lasts at most; sub-goals are cells 1 to c steps from the agent. 3
+    from the ablation over c in {3, 5, 10} (bench/results/hierarchy/README.md): at 2.5M
+    steps, three seeds of c = 3 reach test6 normalised returns 0.54-0.63, c = 5 0.12-0.25."""
     iterations: int = 45
     """K: value-propagation rounds of the high-level network (>= the longest path planned)."""
     channels: int = 16

@@ -29,10 +29,12 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from hdtsil.config import HierConfig
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.two_level import GOLD_COLOR, visible_cells
 
 ENV_NAME = "hdtsil_hierarchy_v0"
+_AGENT = HierConfig()  # the hierarchical agent's defaults are this env's
 
 __all__ = ["ENV_NAME", "HierarchyParallelEnv", "make"]
 
@@ -45,10 +47,10 @@ class HierarchyParallelEnv(ParallelEnv):
     def __init__(
         self,
         task: Any = "train12",
-        horizon: int = 5,
-        goal_bonus: float = 1.0,
-        reach_reward: float = 1.0,
-        env_reward_scale: float = 0.1,
+        horizon: int = _AGENT.horizon,
+        goal_bonus: float = _AGENT.goal_bonus,
+        reach_reward: float = _AGENT.reach_reward,
+        env_reward_scale: float = _AGENT.env_reward_scale,
         task_options: dict[str, Any] | None = None,
         render_mode: str | None = None,
     ) -> None:
