@@ -37,7 +37,7 @@ GUARDED = {
     ): "test_torch_gru_packed_overload_positional",
     (
         "hdtsil/nets/attention.py",
-        "torch.ops.aten.tanh_backward(d_score.unsqueeze(2).expand(n, m, a), th)",
+        "torch.ops.aten.tanh_backward(d_score.unsqueeze(2).expand(e - s, m, a), th)",
     ): "test_aten_tanh_backward_positional",
 }
 
