@@ -24,15 +24,17 @@ from hdtsil.nets.encoders import CNNEncoder
 
 
 def step(enc: CNNEncoder, frames: torch.Tensor, channels_last: bool, bf16: bool = False) -> float:
-    """Seconds of one forward + backward (parameters' gradients) of the encoder's layers."""
+    """Seconds of one forward + backward (parameters' gradients) of the encoder's layers:
+    channels-last is the encoder's own forward (in ``bf16``'s arithmetic, ``set_dtype``),
+    NCHW the same layers fed the frames as they are."""
     enc.zero_grad(set_to_none=True)
+    enc.set_dtype("bfloat16" if bf16 else "float32")
     t = time.perf_counter()
-    x = frames.float() / 255.0
     if channels_last:
-        x = x.contiguous(memory_format=torch.channels_last)
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        out = enc.fc(enc.convs(x))
-    out.float().sum().backward()
+        out = enc(frames)
+    else:
+        out = enc.fc(enc.convs(frames.float() / 255.0))
+    out.sum().backward()
     return time.perf_counter() - t
 
 
