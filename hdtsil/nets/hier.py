@@ -199,6 +199,10 @@ class _Propagate(torch.autograd.Function):
             a_m = m_ud >= m_lr
             m = torch.maximum(m_ud, m_lr)
             a_self = u >= m
+            if bool(a_self.all()):
+                # a fixed point: every later round keeps u and routes every gradient to the
+                # cell itself, so stopping here changes neither the result nor the backward
+                break
             u = torch.maximum(u, m)
             saved.append(torch.stack([a_self, a_m, a_ud, a_lr]))
         ctx.save_for_backward(torch.stack(saved) if saved else u0.new_zeros(0, dtype=torch.bool))
@@ -231,9 +235,35 @@ class _Propagate(torch.autograd.Function):
         return g.permute(2, 0, 1), g_log_p.permute(2, 0, 1), None
 
 
+def _propagate_numpy(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:
+    """The forward of :class:`_Propagate` in numpy, for calls that need no gradient.
+
+    The same float additions and maxima, so the same bits; numpy's per-operation cost on
+    these small maps is a fraction of torch's, which dominates while acting (a few worlds
+    whose map changed, every step)."""
+    b, h, w = u0.shape
+    u = u0.detach().permute(1, 2, 0).numpy().copy()
+    lp = log_p.detach().permute(1, 2, 0).numpy()
+    s = np.full((h + 2, w + 2, b), _FAR, dtype=u.dtype)
+    inner = s[1:-1, 1:-1]
+    m = np.empty_like(u)
+    for _ in range(iterations):
+        np.add(u, lp, out=inner)
+        np.maximum(s[:-2, 1:-1], s[2:, 1:-1], out=m)
+        np.maximum(m, s[1:-1, :-2], out=m)
+        np.maximum(m, s[1:-1, 2:], out=m)
+        if (m <= u).all():
+            break
+        np.maximum(u, m, out=u)
+    return torch.from_numpy(np.ascontiguousarray(u.transpose(2, 0, 1)))
+
+
 def propagate(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:
     """``iterations`` rounds of ``u <- max(u, max over 4 neighbours of (u + log p))`` on
     (B, H, W) maps (outside the map counts as unreachable)."""
+    needs_grad = torch.is_grad_enabled() and (u0.requires_grad or log_p.requires_grad)
+    if not needs_grad and u0.device.type == "cpu" and u0.dtype == log_p.dtype:
+        return _propagate_numpy(u0, log_p, int(iterations))
     return _Propagate.apply(u0, log_p, int(iterations))
 
 
@@ -243,6 +273,29 @@ def propagate_reference(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:
     for _ in range(int(iterations)):
         u = _candidates(u, log_p).amax(dim=0)
     return u
+
+
+def unique_rows(x: Tensor) -> tuple[Tensor, Tensor]:
+    """The distinct rows of a (B, D) tensor and, per row, the index of its distinct row.
+
+    Rows are kept in order of first appearance. On the CPU the rows' bytes are hashed (about
+    ten times faster than the sort of ``torch.unique(dim=0)`` for a few hundred map-sized
+    rows); elsewhere ``torch.unique`` does it. Rows are compared bit for bit.
+    """
+    if x.device.type != "cpu":
+        return torch.unique(x, dim=0, return_inverse=True)
+    first: dict[bytes, int] = {}
+    keep: list[int] = []
+    inverse: list[int] = []
+    for i, row in enumerate(x.detach().contiguous().numpy()):
+        j = first.setdefault(row.tobytes(), len(keep))
+        if j == len(keep):
+            keep.append(i)
+        inverse.append(j)
+    inv = torch.as_tensor(inverse, dtype=torch.long)
+    if len(keep) == len(inverse):
+        return x, inv
+    return x[torch.as_tensor(keep, dtype=torch.long)], inv
 
 
 def _init(module: nn.Module, gen: torch.Generator) -> None:
@@ -308,8 +361,9 @@ class SubgoalNet(_Level):
 
     @contextlib.contextmanager
     def demo_cache(self) -> Iterator[None]:
-        """Within this context (a rollout, when the weights do not change) propagations
-        without gradients are remembered per planning map and goal; emptied on entry and exit.
+        """Within this context (a rollout, when the weights do not change) the per-map
+        results without gradients (:meth:`_per_map`) are remembered per planning map and goal;
+        emptied on entry and exit.
         """
         self._cache = {}
         self._caching = True
@@ -319,8 +373,18 @@ class SubgoalNet(_Level):
             self._caching = False
             self._cache = {}
 
-    def _cached_propagate(self, maps: Tensor, u0: Tensor, log_p: Tensor) -> Tensor:
-        """:meth:`propagate` without gradients, remembering the result per planning map.
+    def _per_map(self, maps: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """For (M, H*W*4) distinct planning maps: the propagated values u (M, H, W), the
+        local logit term (M, H, W) and the mean cell features (M, ch)."""
+        h, w = self.height, self.width
+        x = maps.view(-1, h, w, 4)
+        f = F.relu(self.conv2(F.relu(self.conv1(x))))
+        u0 = F.logsigmoid(self.reward(f).squeeze(-1) + self.goal_weight * x[..., 3])
+        log_p = (-F.softplus(self.cost(f))).squeeze(-1).clamp(min=-20.0)
+        return self.propagate(u0, log_p), self.local(f).squeeze(-1), f.mean(dim=(1, 2))
+
+    def _cached_per_map(self, maps: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`_per_map` without gradients, remembering the result per planning map.
 
         While acting, a world shows the same planning map (the agent left out) and goal at
         every decision of an episode until an apple is eaten, so most decisions find their
@@ -330,14 +394,14 @@ class SubgoalNet(_Level):
         if version != self._cache_version or len(self._cache) > 4096:
             self._cache = {}
             self._cache_version = version
-        keys = [m.numpy().tobytes() for m in maps.cpu()]
+        keys = [m.tobytes() for m in maps.numpy()]
         todo = [i for i, k in enumerate(keys) if k not in self._cache]
         if todo:
-            idx = torch.as_tensor(todo, device=u0.device)
-            fresh = self.propagate(u0[idx], log_p[idx])
+            fresh = self._per_map(maps[torch.as_tensor(todo)])
             for j, i in enumerate(todo):
-                self._cache[keys[i]] = fresh[j]
-        return torch.stack([self._cache[k] for k in keys])
+                self._cache[keys[i]] = tuple(t[j] for t in fresh)
+        got = [self._cache[k] for k in keys]
+        return tuple(torch.stack(parts) for parts in zip(*got, strict=True))  # type: ignore[return-value]
 
     def _window(self, x: Tensor, rows: Tensor, cols: Tensor, fill: float) -> Tensor:
         """(B, W2) values of the (B, H, W) map ``x`` in the window around (rows, cols)."""
@@ -362,20 +426,15 @@ class SubgoalNet(_Level):
         has = cond[:, 4] > 0.5
         goal = _plane(cond[:, 2].long(), cond[:, 3].long(), has, h, w).permute(0, 2, 3, 1)
         maps = torch.cat([x, goal], dim=-1)
-        uniq, inverse = torch.unique(maps.reshape(b, -1), dim=0, return_inverse=True)
-        f_u = F.relu(self.conv2(F.relu(self.conv1(uniq.view(-1, h, w, 4)))))
-        u0 = F.logsigmoid(
-            self.reward(f_u).squeeze(-1) + self.goal_weight * uniq.view(-1, h, w, 4)[..., 3]
-        )
-        log_p = (-F.softplus(self.cost(f_u))).squeeze(-1).clamp(min=-20.0)
-        if torch.is_grad_enabled() or not self._caching:
-            u_u = self.propagate(u0, log_p)
+        uniq, inverse = unique_rows(maps.reshape(b, -1))
+        if torch.is_grad_enabled() or not self._caching or uniq.device.type != "cpu":
+            u_u, l_u, m_u = self._per_map(uniq)
         else:
-            u_u = self._cached_propagate(uniq, u0, log_p)
+            u_u, l_u, m_u = self._cached_per_map(uniq)
+        # per-map quantities are computed once per distinct map, then spread to the batch
         u = u_u[inverse]
-        f = f_u[inverse]
         win_u = self._window(u, ar, ac, _FAR)
-        win_l = self._window(self.local(f).squeeze(-1), ar, ac, 0.0)
+        win_l = self._window(l_u[inverse], ar, ac, 0.0)
         logits = self.log_scale.exp() * win_u + win_l
         if mask is not None:
             logits = logits.masked_fill(~mask.bool(), _MASKED)
@@ -384,7 +443,7 @@ class SubgoalNet(_Level):
             best = win_u.amax(dim=1)
         here = u[rows, ar, ac]
         feats = torch.cat(
-            [f.mean(dim=(1, 2)), here[:, None], best[:, None], (best - here)[:, None],
+            [m_u[inverse], here[:, None], best[:, None], (best - here)[:, None],
              has.float()[:, None]],
             dim=1,
         )  # fmt: skip

@@ -18,7 +18,13 @@ from hdtsil import HierarchicalDTSIL
 from hdtsil.buffer import BufferConfig, Demo, Episode, TrajectoryBuffer
 from hdtsil.config import ConfigError, apply_overrides, default_config
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.nets.hier import ReachNet, SubgoalNet, propagate, propagate_reference
+from hdtsil.nets.hier import (
+    ReachNet,
+    SubgoalNet,
+    propagate,
+    propagate_reference,
+    unique_rows,
+)
 from hdtsil.scoring import score_episodes
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.two_level import decision_gae, visible_cells
@@ -155,6 +161,50 @@ def test_propagation_matches_autograd_reference():
         torch.autograd.grad(a, (u0, lp), g), torch.autograd.grad(b, (u0, lp), g), strict=True
     ):
         torch.testing.assert_close(x, y)
+
+
+def test_propagation_stops_at_its_fixed_point_with_the_same_gradients():
+    # 40 rounds on a 4x5 map: the fixed point comes after at most 7, the rest are skipped
+    gen = torch.Generator().manual_seed(1)
+    u0 = torch.randn(2, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    lp = (-torch.rand(2, 4, 5, generator=gen, dtype=torch.float64)).requires_grad_()
+    a, b = propagate(u0, lp, 40), propagate_reference(u0, lp, 40)
+    assert torch.equal(a, b)
+    assert torch.equal(a, propagate_reference(u0, lp, 7))
+    g = torch.randn(a.shape, generator=gen, dtype=torch.float64)
+    for x, y in zip(
+        torch.autograd.grad(a, (u0, lp), g), torch.autograd.grad(b, (u0, lp), g), strict=True
+    ):
+        torch.testing.assert_close(x, y)
+
+
+def test_unique_rows_in_order_of_first_appearance():
+    x = torch.tensor([[1.0, 2.0], [0.0, 0.0], [1.0, 2.0], [3.0, 1.0], [0.0, 0.0]])
+    uniq, inv = unique_rows(x)
+    assert torch.equal(uniq, torch.tensor([[1.0, 2.0], [0.0, 0.0], [3.0, 1.0]]))
+    assert inv.tolist() == [0, 1, 0, 2, 1]
+    assert torch.equal(uniq[inv], x)
+    rows = torch.randint(0, 3, (200, 4)).float()
+    uniq, inv = unique_rows(rows)
+    assert torch.equal(uniq[inv], rows)
+    assert len(uniq) == len(torch.unique(rows, dim=0))
+    same = torch.eye(3)
+    assert unique_rows(same)[0] is same
+
+
+def test_subgoal_net_shares_distinct_maps_exactly():
+    # a batch with repeated maps gives every row what the row alone gives
+    gen = torch.Generator().manual_seed(2)
+    obs = torch.randint(0, 256, (3, 7, 9, 3), dtype=torch.uint8, generator=gen)
+    obs = obs[torch.tensor([0, 1, 0, 2, 1, 0])]
+    cond = torch.tensor([[2.0, 2.0, 5.0, 6.0, 1.0]]).repeat(6, 1)
+    cond[3, :2] = torch.tensor([4.0, 1.0])
+    net = SubgoalNet(7, 9, 2, iterations=12)
+    logits, value = net.logits_value(obs, cond, None)
+    for i in range(6):
+        lo, v = net.logits_value(obs[i : i + 1], cond[i : i + 1], None)
+        torch.testing.assert_close(logits[i : i + 1], lo)
+        torch.testing.assert_close(value[i : i + 1], v)
 
 
 def test_propagation_is_shortest_path_with_costs():
