@@ -697,6 +697,39 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return json.loads(json.dumps(_plain(cfg)))
 
 
+RESUMABLE = frozenset(
+    {
+        "total_steps",
+        "checkpoint_every",
+        "log_every",
+        "tensorboard",
+        "progress",
+        "torch_threads",
+        "tune_allocator",
+        "device",
+        "collector_backend",
+        "ray_address",
+        "agent.net.cnn_dtype",
+    }
+)
+"""Dotted :class:`RunConfig` fields a resume may change: how the run runs, not what it learns."""
+
+
+def changed_fields(a: Any, b: Any) -> set[str]:
+    """Dotted names of the leaf fields where two configs of the same type differ."""
+    da, db = to_dict(a), to_dict(b)
+
+    def walk(x: object, y: object, prefix: str) -> set[str]:
+        if isinstance(x, dict) and isinstance(y, dict):
+            out: set[str] = set()
+            for k in x.keys() | y.keys():
+                out |= walk(x.get(k), y.get(k), f"{prefix}{k}.")
+            return out
+        return set() if x == y else {prefix.rstrip(".")}
+
+    return walk(da, db, "")
+
+
 def _plain(value: Any) -> Any:
     if is_dataclass(value) and not isinstance(value, type):
         custom = getattr(value, "to_dict", None)

@@ -47,37 +47,25 @@ from typing import NoReturn
 
 from hdtsil.config import (
     ALGOS,
+    RESUMABLE,
     ConfigError,
     RunConfig,
     apply_overrides,
+    changed_fields,
     default_config_for,
     leaf_fields,
     load_json,
-    to_dict,
 )
 
 EXIT_USAGE = 2
 
-# RunConfig fields that have their own named flag, and fields a resume may change.
+# RunConfig fields that have their own named flag.
 _NAMED = {
     "task": "--tasks",
     "total_steps": "--steps",
     "seed": "--seed",
     "agent.algo": "--algo",
     "task_options": "--set task.NAME=VALUE",
-}
-_RESUMABLE = {
-    "total_steps",
-    "checkpoint_every",
-    "log_every",
-    "tensorboard",
-    "progress",
-    "torch_threads",
-    "tune_allocator",
-    "device",
-    "collector_backend",
-    "ray_address",
-    "agent.net.cnn_dtype",
 }
 
 
@@ -197,11 +185,11 @@ def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
                 f"--resume: the run's algo is {saved.agent.algo!r}, not {args.algo!r}"
             )
         cfg = apply_overrides(saved, overrides)
-        changed = _changed_fields(saved, cfg) - _RESUMABLE
+        changed = changed_fields(saved, cfg) - RESUMABLE
         if changed:
             raise ConfigError(
                 f"--resume cannot change {', '.join(sorted(changed))} of the saved run "
-                f"(only {', '.join(sorted(_RESUMABLE))})"
+                f"(only {', '.join(sorted(RESUMABLE))})"
             )
     else:
         task = args.tasks or "apple_gold"
@@ -230,20 +218,6 @@ def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
     except registry.TaskOptionError as exc:
         raise ConfigError(str(exc)) from None
     return replace(cfg, task_options=options), out
-
-
-def _changed_fields(a: RunConfig, b: RunConfig) -> set[str]:
-    da, db = to_dict(a), to_dict(b)
-
-    def walk(x: object, y: object, prefix: str) -> set[str]:
-        if isinstance(x, dict) and isinstance(y, dict):
-            out: set[str] = set()
-            for k in x:
-                out |= walk(x[k], y.get(k), f"{prefix}{k}.")
-            return out
-        return set() if x == y else {prefix.rstrip(".")}
-
-    return walk(da, db, "")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 
 from hdtsil import driver
 from hdtsil.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from hdtsil.config import ConfigError, RunConfig, from_dict
+from hdtsil.config import RESUMABLE, ConfigError, RunConfig, changed_fields, from_dict
 from hdtsil.fileio import atomic_write_bytes
 from hdtsil.log import Metrics
 
@@ -134,9 +134,10 @@ class AgentBase:
         task: Any = None,
         config: RunConfig | None = None,
     ) -> tuple[A, Any]:
-        """:meth:`load`, also returning the checkpoint it read. The agent is built with the
-        checkpoint's config; ``config`` (a resume's, which may change only how the run runs)
-        then replaces it, its ``net.cnn_dtype`` already at the build."""
+        """:meth:`load`, also returning the checkpoint it read. The agent is built with
+        ``config`` (a resume's, which may change only how the run runs: device, threads,
+        collector backend, ``net.cnn_dtype``, ...) or else the checkpoint's, then takes the
+        checkpoint's state."""
         path = Path(path)
         if path.is_dir():
             path = path / driver.CHECKPOINT_FILE
@@ -146,11 +147,16 @@ class AgentBase:
         except ConfigError as exc:
             raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
         if config is not None:
-            net = replace(cfg.agent.net, cnn_dtype=config.agent.net.cnn_dtype)
-            cfg = replace(cfg, agent=replace(cfg.agent, net=net))
+            changed = changed_fields(cfg, config) - RESUMABLE
+            if changed:
+                raise CheckpointError(
+                    f"{path}: its config differs from the run's in {', '.join(sorted(changed))} "
+                    f"(a resume may change only {', '.join(sorted(RESUMABLE))})"
+                )
+            cfg = config
         # The checkpoint holds the buffer: a seed dataset is not read again.
         agent = cls(cfg.task if task is None else task, _without_seed(cfg))  # type: ignore[call-arg]
-        agent.config = cfg if config is None else config
+        agent.config = cfg
         try:
             agent._restore(ckpt)
         except CheckpointError:

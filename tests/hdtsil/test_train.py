@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -260,7 +261,7 @@ def _damage(kind: str, path: Path) -> None:
             "refused: it holds objects other than plain values, arrays and tensors (nothing "
             "in it was run): Unsupported global",
         ),
-        ("task", "unknown task 'task_removed_since'"),
+        ("task", "its config differs from the run's in task"),
     ],
 )
 def test_cli_resume_from_a_bad_checkpoint_exits_2_naming_the_file(tmp_path, capsys, kind, message):
@@ -351,6 +352,17 @@ def test_resume_applies_a_new_torch_threads(tmp_path):
         assert load_json((run / "config.json").read_text()).torch_threads == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_resume_builds_the_agent_with_the_new_config(tmp_path):
+    # a field a resume may change takes effect in the rebuilt agent itself (here the device,
+    # which places the networks when they are built), not only in its recorded config
+    run = tmp_path / "run"
+    assert main(["--out", str(run), "--steps", "64", *SMALL]) == 0
+    cfg = replace(load_json((run / "config.json").read_text()), device="cpu:0", total_steps=128)
+    agent = FlatDTSIL.resume(run, config=cfg)
+    assert agent.device == torch.device("cpu:0") and agent.config.device == "cpu:0"
+    assert agent.env_steps == 64
 
 
 def test_resume_can_extend_the_run(tmp_path):
