@@ -8,7 +8,10 @@ each phase is measured around the collector and the learner's parts (PPO, SL, SI
 - ``dtsil``: as it trains early on, SL accuracy below 0.75, so J = 10 SL updates per iteration;
 - ``dtsil_j1``: the steady state once SL accuracy >= 0.75 (J = 1), forced from the start;
 - ``ppo``: the plain PPO baseline in the same loop (no demonstrations, no SL);
-- ``ppo_sil``, ``dtra``: with ``--all``.
+- ``ppo_sil``, ``dtra``: with ``--all``;
+- ``hdtsil``: the hierarchical agent (:class:`hdtsil.HierarchicalDTSIL`, ``--task train12``),
+  its phases the two-level collector, the low and the high level's PPO and the supervised
+  updates of both levels.
 
 ``--set PATH=VALUE`` (repeatable) adds a config override to every configuration, e.g.
 ``--set net.cnn_dtype=float32`` against the Atari default bfloat16.
@@ -37,7 +40,8 @@ from _common import write_record
 
 import tasks
 from hdtsil.agents.flat import FlatDTSIL
-from hdtsil.config import apply_overrides, default_config_for
+from hdtsil.agents.hierarchical import HierarchicalDTSIL
+from hdtsil.config import RunConfig, apply_overrides, default_config_for
 
 CONFIGS = {
     "dtsil": ("dtsil", []),
@@ -45,6 +49,7 @@ CONFIGS = {
     "ppo": ("ppo", []),
     "ppo_sil": ("ppo_sil", []),
     "dtra": ("dtra", []),
+    "hdtsil": ("hdtsil", []),
 }
 
 
@@ -85,6 +90,8 @@ def bench(
             "tensorboard=false",
         ],
     )
+    if algo == "hdtsil":
+        return _bench_hierarchical(name, overrides, cfg, iters, warmup)
     agent = FlatDTSIL(task, cfg)
     for _ in range(warmup):
         agent.iterate()
@@ -113,6 +120,46 @@ def bench(
     return {
         "config": name,
         "algo": algo,
+        "overrides": overrides,
+        "iterations": iters,
+        "env_steps": steps,
+        "seconds": round(wall, 3),
+        "steps_per_s": round(steps / wall, 1),
+        "seconds_per_iteration": phases,
+        "sl_updates_per_iteration": sl_updates / iters,
+        "num_cells_at_end": agent.buffer.stats().num_cells,
+    }
+
+
+def _bench_hierarchical(
+    name: str, overrides: list[str], cfg: RunConfig, iters: int, warmup: int
+) -> dict[str, object]:
+    agent = HierarchicalDTSIL(cfg.task, cfg)
+    for _ in range(warmup):
+        agent.iterate()
+    timers = {
+        "collect": PhaseTimer(agent.collector.collect),
+        "ppo_low": PhaseTimer(agent._ppo_low),
+        "ppo_high": PhaseTimer(agent._ppo_high),
+        "sl": PhaseTimer(agent._sl),
+    }
+    agent.collector.collect = timers["collect"]  # type: ignore[method-assign]
+    agent._ppo_low, agent._ppo_high, agent._sl = (  # type: ignore[method-assign]
+        timers["ppo_low"],
+        timers["ppo_high"],
+        timers["sl"],
+    )
+    sl_updates = 0
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        sl_updates += agent.iterate().sl_updates
+    wall = time.perf_counter() - t0
+    steps = iters * cfg.agent.batch_size
+    phases = {k: round(t.seconds / iters, 4) for k, t in timers.items()}
+    phases["other"] = round(wall / iters - sum(phases.values()), 4)
+    return {
+        "config": name,
+        "algo": "hdtsil",
         "overrides": overrides,
         "iterations": iters,
         "env_steps": steps,
