@@ -107,14 +107,36 @@ def bench(
     saved = loop.ppo_update, loop.sl_update, loop.sil_update
     loop.ppo_update, loop.sl_update, loop.sil_update = timers["ppo"], timers["sl"], timers["sil"]
     try:
-        sl_updates = 0
-        t0 = time.perf_counter()
-        for _ in range(iters):
-            sl_updates += agent.iterate().sl_updates
-        wall = time.perf_counter() - t0
+        wall, sl_updates = _timed(agent, iters)
     finally:
         loop.ppo_update, loop.sl_update, loop.sil_update = saved
-    steps = iters * cfg.agent.batch_size
+    return _record(
+        name, algo, overrides, iters, cfg.agent.batch_size, wall, timers, sl_updates, agent
+    )
+
+
+def _timed(agent: FlatDTSIL | HierarchicalDTSIL, iters: int) -> tuple[float, int]:
+    """Seconds for ``iters`` iterations, and the supervised updates they made."""
+    sl_updates = 0
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        sl_updates += agent.iterate().sl_updates
+    return time.perf_counter() - t0, sl_updates
+
+
+def _record(
+    name: str,
+    algo: str,
+    overrides: list[str],
+    iters: int,
+    batch: int,
+    wall: float,
+    timers: dict[str, PhaseTimer],
+    sl_updates: int,
+    agent: FlatDTSIL | HierarchicalDTSIL,
+) -> dict[str, object]:
+    """One configuration's result row: steps/s and the seconds per iteration of each phase."""
+    steps = iters * batch
     phases = {k: round(t.seconds / iters, 4) for k, t in timers.items()}
     phases["other"] = round(wall / iters - sum(phases.values()), 4)
     return {
@@ -137,38 +159,15 @@ def _bench_hierarchical(
     agent = HierarchicalDTSIL(cfg.task, cfg)
     for _ in range(warmup):
         agent.iterate()
-    timers = {
-        "collect": PhaseTimer(agent.collector.collect),
-        "ppo_low": PhaseTimer(agent._ppo_low),
-        "ppo_high": PhaseTimer(agent._ppo_high),
-        "sl": PhaseTimer(agent._sl),
-    }
+    timers = {"collect": PhaseTimer(agent.collector.collect)}
     agent.collector.collect = timers["collect"]  # type: ignore[method-assign]
-    agent._ppo_low, agent._ppo_high, agent._sl = (  # type: ignore[method-assign]
-        timers["ppo_low"],
-        timers["ppo_high"],
-        timers["sl"],
+    for phase in ("ppo_low", "ppo_high", "sl"):
+        timers[phase] = PhaseTimer(getattr(agent, f"_{phase}"))
+        setattr(agent, f"_{phase}", timers[phase])
+    wall, sl_updates = _timed(agent, iters)
+    return _record(
+        name, "hdtsil", overrides, iters, cfg.agent.batch_size, wall, timers, sl_updates, agent
     )
-    sl_updates = 0
-    t0 = time.perf_counter()
-    for _ in range(iters):
-        sl_updates += agent.iterate().sl_updates
-    wall = time.perf_counter() - t0
-    steps = iters * cfg.agent.batch_size
-    phases = {k: round(t.seconds / iters, 4) for k, t in timers.items()}
-    phases["other"] = round(wall / iters - sum(phases.values()), 4)
-    return {
-        "config": name,
-        "algo": "hdtsil",
-        "overrides": overrides,
-        "iterations": iters,
-        "env_steps": steps,
-        "seconds": round(wall, 3),
-        "steps_per_s": round(steps / wall, 1),
-        "seconds_per_iteration": phases,
-        "sl_updates_per_iteration": sl_updates / iters,
-        "num_cells_at_end": agent.buffer.stats().num_cells,
-    }
 
 
 def main() -> int:
