@@ -65,7 +65,15 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--episodes", type=int, default=100, help="episodes in all (default 100)")
     g.add_argument("--mazes", default=None, help="evaluate on every *.txt structure of a dir")
     g.add_argument("--seed", type=int, default=1_000_003, help="seed of the evaluation envs")
-    g.add_argument("--greedy", action="store_true", help="most probable actions")
+    g.add_argument(
+        "--greedy",
+        nargs="?",
+        const="both",
+        default=False,
+        choices=("both", "low", "high"),
+        help="most probable actions instead of sampled ones: of both levels (the default when "
+        "given alone), or of the low or the high level only",
+    )
     return p
 
 

@@ -10,7 +10,10 @@ read nor written (no entry of the evaluated structures ever exists). A flat agen
 PPO+EXP, flat DTSIL trained on train12) runs its own evaluation: the policy as trained, flat
 DTSIL following exploitation demonstrations from a copy of its training buffer (there is
 nothing of the unseen structures in it). The networks are not updated, the buffer is
-unchanged (checked), and actions are sampled as in training (``--greedy``: most probable ones).
+unchanged (checked), and actions are sampled as in training (``--greedy``: the most probable ones
+of both levels; ``--greedy low`` / ``--greedy high``: of that level only, the other sampling).
+Each mode writes its own files: ``generalization_<task>.json`` for sampled actions,
+``generalization_<task>_greedy.json``, ``..._greedy_low.json``, ``..._greedy_high.json``.
 
 Per structure and overall: mean return, gold-reached rate, apple-trap rate (episodes that did
 not reach the gold and ended at or below the myopic return of their start and gold: the
@@ -84,7 +87,7 @@ def evaluate_run(
     episodes: int = 100,
     mazes: str | os.PathLike[str] | None = None,
     seed: int = 1_000_003,
-    greedy: bool = False,
+    greedy: bool | str = False,
     command: str = "",
 ) -> dict[str, Any]:
     """Evaluate the agent of ``run_dir`` zero-shot; writes the JSON and CSV files and returns
@@ -101,6 +104,7 @@ def evaluate_run(
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     spec = load_maze_dir(mazes) if mazes is not None else resolve_task(task)
     algo = load_json((run / "config.json").read_text(), str(run / "config.json")).agent.algo
+    mode = _greedy_mode(greedy, algo)
     if algo == "hdtsil":
         agent: Any = HierarchicalDTSIL.load(run)
         before = agent.buffer.to_bytes()
@@ -108,7 +112,7 @@ def evaluate_run(
     else:  # a flat agent: its own evaluation (exploitation demos from its training buffer)
         agent = FlatDTSIL.load(run)
         before = agent.buffer.to_bytes()
-        res = agent.evaluate(episodes, exploit=True, seed=seed, task=spec, greedy=greedy)
+        res = agent.evaluate(episodes, exploit=True, seed=seed, task=spec, greedy=mode == "both")
         if res.gold_cells is None:
             raise ValueError(f"{run}: the task's envs do not report gold cells")
     if agent.buffer.to_bytes() != before:  # the protocol
@@ -128,7 +132,7 @@ def evaluate_run(
         "task": spec.name,
         "episodes": int(episodes),
         "seed": int(seed),
-        "greedy": bool(greedy),
+        "greedy": mode,
         "env_steps_trained": int(agent.env_steps),
         "command": command,
         **_commit(),
@@ -136,6 +140,8 @@ def evaluate_run(
         "per_structure": per,
     }
     name = spec.name.replace(":", "_").replace("/", "_")
+    if mode != "none":  # sampled actions keep the plain name; each greedy mode its own file
+        name += "_greedy" if mode == "both" else f"_greedy_{mode}"
     atomic_write_text(run / f"generalization_{name}.json", json.dumps(doc, indent=2) + "\n")
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -148,10 +154,29 @@ def evaluate_run(
     return doc
 
 
+def _greedy_mode(greedy: bool | str, algo: str) -> str:
+    """ "none" (sampled actions), "both", "low" or "high"; one level only for the hierarchy."""
+    from hdtsil.two_level import greedy_levels
+
+    high, low = greedy_levels(greedy)
+    mode = {(False, False): "none", (True, True): "both", (False, True): "low"}.get(
+        (high, low), "high"
+    )
+    if algo != "hdtsil" and mode in ("low", "high"):
+        raise ValueError(f"--greedy {mode}: a {algo} agent has one level (use --greedy)")
+    return mode
+
+
 def format_table(doc: dict[str, Any]) -> str:
     """The per-structure table of :func:`evaluate_run`'s document."""
     head = f"{'structure':<16}{'episodes':>9}{'return':>9}{'gold':>7}{'trap':>7}{'norm':>7}"
-    lines = [f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps)", head]
+    mode = {False: "none", True: "both"}.get(doc.get("greedy"), doc.get("greedy"))  # type: ignore[call-overload]
+    acting = {"none": "sampled actions", "both": "greedy", "low": "greedy low level",
+              "high": "greedy high level"}.get(str(mode), str(mode))  # fmt: skip
+    lines = [
+        f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps, {acting})",
+        head,
+    ]
     for row in [*doc["per_structure"], {"structure": "overall", **doc["overall"]}]:
         lines.append(
             f"{row['structure']:<16}{row['episodes']:>9}{row['mean_return']:>9.2f}"

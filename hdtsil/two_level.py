@@ -268,6 +268,20 @@ class _Decisions:
         self.rows = rows
 
 
+GREEDY_CHOICES = ("both", "low", "high")
+"""Which levels act greedily in an evaluation (``--greedy [both|low|high]``)."""
+
+
+def greedy_levels(greedy: bool | str) -> tuple[bool, bool]:
+    """(high greedy, low greedy) of ``False`` (both sample), ``True`` / ``"both"``, ``"low"``
+    (sub-goals sampled, atomic actions greedy) or ``"high"``."""
+    if isinstance(greedy, bool):
+        return greedy, greedy
+    if greedy not in GREEDY_CHOICES:
+        raise ValueError(f"greedy must be a bool or one of {GREEDY_CHOICES}, got {greedy!r}")
+    return greedy in ("both", "high"), greedy in ("both", "low")
+
+
 class TwoLevelCollector:
     """Steps a maze vector env with the two-level policy (module docstring).
 
@@ -283,7 +297,8 @@ class TwoLevelCollector:
         record_obs: keep observations in the finished episodes (the buffer's SL needs them).
         learn: record the rollouts (False for evaluation).
         seed: env i is reset with seed + i; the samplers use seed + 1 (torch) and seed + 2.
-        deterministic: both levels take their most probable action.
+        deterministic: the levels that take their most probable action instead of sampling:
+            ``True`` or ``"both"``, ``"low"`` or ``"high"`` (:func:`greedy_levels`).
         gamma, lam: discount and GAE lambda per environment step (the high level's decisions
             are discounted by their duration).
     """
@@ -302,7 +317,7 @@ class TwoLevelCollector:
         record_obs: bool = True,
         learn: bool = True,
         seed: int = 0,
-        deterministic: bool = False,
+        deterministic: bool | str = False,
         gamma: float = 0.99,
         lam: float = 0.95,
     ) -> None:
@@ -318,7 +333,7 @@ class TwoLevelCollector:
         self.num_envs = n = int(env.num_envs)
         self.num_steps = int(num_steps)
         self.learn = bool(learn)
-        self.deterministic = bool(deterministic)
+        self.greedy_high, self.greedy_low = greedy_levels(deterministic)
         self.height, self.width = geometry.height, geometry.width
         self.gen = torch.Generator().manual_seed(int(seed) + 1)
         self.rng = np.random.default_rng(int(seed) + 2)
@@ -386,7 +401,7 @@ class TwoLevelCollector:
         if by_policy.any():
             pol = ids[by_policy]
             cond = self._cond(self.mech.goal, np.ones(self.num_envs))[pol]
-            out = self.high.act(self.obs[pol], cond, masks[by_policy], self.gen, self.deterministic)
+            out = self.high.act(self.obs[pol], cond, masks[by_policy], self.gen, self.greedy_high)
             a = out.action.numpy()
             actions[by_policy] = a
             if self.learn:
@@ -422,7 +437,7 @@ class TwoLevelCollector:
         for t in range(T):
             self._propose()
             cond = self._cond(self.mech.subgoal, np.ones(n))
-            out = self.low.act(self.obs, cond, None, self.gen, self.deterministic)
+            out = self.low.act(self.obs, cond, None, self.gen, self.greedy_low)
             actions = out.action.numpy()
             if learn:
                 obs_buf[t] = self.obs

@@ -221,7 +221,7 @@ class HierarchicalDTSIL(AgentBase):
         seed: int,
         learn: bool,
         geometry: SubgoalGeometry | None = None,
-        deterministic: bool = False,
+        deterministic: bool | str = False,
     ) -> TwoLevelCollector:
         a = self.config.agent
         h = a.hier
@@ -516,7 +516,7 @@ class HierarchicalDTSIL(AgentBase):
         num_episodes: int = 60,
         task: Any = None,
         seed: int = 1_000_003,
-        greedy: bool = False,
+        greedy: bool | str = False,
         structures: Sequence[Any] | None = None,
     ) -> ZeroShotResult:
         """Zero-shot episodes: the long-term goal is the gold the observation shows, the buffer
@@ -524,7 +524,8 @@ class HierarchicalDTSIL(AgentBase):
 
         ``task``: default ``hier.eval_task`` (test6); any maze task with the same map size and
         actions (``train12`` too). Every env runs the same number of episodes. ``greedy``:
-        both levels take their most probable action (training samples).
+        ``True`` / ``"both"``: both levels take their most probable action (training samples);
+        ``"low"`` / ``"high"``: only that level does.
         """
         if num_episodes < 1:
             raise ValueError(f"evaluate: num_episodes must be >= 1, got {num_episodes}")

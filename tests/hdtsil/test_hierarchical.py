@@ -27,7 +27,7 @@ from hdtsil.nets.hier import (
 )
 from hdtsil.scoring import score_episodes
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.two_level import decision_gae, visible_cells
+from hdtsil.two_level import decision_gae, greedy_levels, visible_cells
 from maze_generator.io import loads
 from maze_generator.planner import optimal_return
 
@@ -338,6 +338,30 @@ def test_zero_shot_protocol_keeps_test_structures_out(agent):
         assert res.gold[i] == (res.returns[i] >= 9.0)
 
 
+def test_greedy_levels():
+    assert greedy_levels(False) == (False, False)
+    assert greedy_levels(True) == greedy_levels("both") == (True, True)
+    assert greedy_levels("low") == (False, True) and greedy_levels("high") == (True, False)
+    with pytest.raises(ValueError, match="greedy must be"):
+        greedy_levels("mid")
+
+
+@pytest.mark.parametrize(("greedy", "want"), [("low", (False, True)), ("high", (True, False))])
+def test_evaluation_makes_only_the_chosen_level_greedy(agent, monkeypatch, greedy, want):
+    seen: dict[str, set[bool]] = {"high": set(), "low": set()}
+    for level in ("high", "low"):
+        net = getattr(agent, level).net
+        act = net.act
+
+        def spy(*args, _act=act, _level=level, **kwargs):
+            seen[_level].add(bool(args[4]))  # (obs, cond, mask, generator, deterministic)
+            return _act(*args, **kwargs)
+
+        monkeypatch.setattr(net, "act", spy)
+    agent.evaluate(4, task="test6", greedy=greedy)
+    assert seen["high"] == {want[0]} and seen["low"] == {want[1]}
+
+
 def test_scores_against_the_planner():
     s = tasks.get("test6").structures[0]
     start, gold = s.start_cells[0], s.gold_cells[0]
@@ -461,6 +485,13 @@ def test_cli_train_and_generalization(tmp_path):
     doc = json.loads((run / "generalization_test6.json").read_text())
     assert doc["overall"]["episodes"] == 6
     assert (run / "generalization_test6.csv").read_text().splitlines()[-1].startswith("overall")
+    p = subprocess.run([*ev, "--greedy", "low"], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "greedy low level" in p.stdout
+    assert json.loads((run / "generalization_test6_greedy_low.json").read_text())["greedy"] == "low"
+    assert json.loads((run / "generalization_test6.json").read_text())["greedy"] == "none"
+    p = subprocess.run([*ev, "--greedy", "mid"], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 2 and "--greedy" in p.stderr
     bad = tmp_path / "mazes"
     bad.mkdir()
     (bad / "broken.txt").write_text("name: x\n###\n#S.\n###\n")
