@@ -56,21 +56,21 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _git_commit() -> str:
+def _git_commit(root: Path = ROOT) -> str:
     try:
         return subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
 
-def _git_changes() -> list[str] | None:
+def _git_changes(root: Path = ROOT) -> list[str] | None:
     """Paths with uncommitted changes (``git status --porcelain`` lines, untracked files
     included); None when git cannot say."""
     try:
         out = subprocess.run(
-            ["git", "status", "--porcelain"], cwd=ROOT, capture_output=True, text=True, check=True
+            ["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True
         ).stdout
     except (OSError, subprocess.CalledProcessError):
         return None
@@ -82,6 +82,9 @@ def machine_info(**extra: Any) -> dict[str, Any]:
 
     ``git_clean`` says whether the working tree matched ``git_commit`` (None: unknown), and
     ``git_changes`` lists the changed paths as ``git status --porcelain`` does (at most 50).
+    When the imported ``hdtsil`` package lies in another checkout than the script (a benchmark
+    run with ``PYTHONPATH=<other worktree>`` to measure other code), ``code_root``,
+    ``code_commit`` and ``code_clean`` say which code was measured.
 
     Torch's version and thread count are included only when the benchmark has imported torch
     (the numpy-only ones do not). The load averages (1, 5, 15 min) say how shared the machine
@@ -104,6 +107,13 @@ def machine_info(**extra: Any) -> dict[str, Any]:
     info["git_clean"] = None if changes is None else not changes
     if changes:
         info["git_changes"] = changes[:50]
+    hd = sys.modules.get("hdtsil")
+    code_root = Path(hd.__file__).resolve().parents[1] if hd and hd.__file__ else ROOT
+    if code_root != ROOT:
+        code_changes = _git_changes(code_root)
+        info["code_root"] = str(code_root)
+        info["code_commit"] = _git_commit(code_root)
+        info["code_clean"] = None if code_changes is None else not code_changes
     info.update(extra)
     return info
 
