@@ -14,7 +14,8 @@ with J = 10 SL updates against those with J = 1 (``sl_updates``). Results go to
     python bench/bench_run_throughput.py --tasks train12 --algos hdtsil --steps 1e6 \
         --out bench/results/hierarchy/throughput.json
 
-``--summarise DIR [DIR ...]`` reads finished run directories instead of training.
+``--summarise DIR [DIR ...]`` reads finished run directories instead of training; ``--after
+STEP`` with it rates only the part of each run after that step.
 """
 
 from __future__ import annotations
@@ -33,10 +34,20 @@ from _common import ROOT, write_record
 import tasks
 
 
-def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
-    """Rates of one run directory from its metrics.csv (and the process wall time if known)."""
+def summarise(run_dir: Path, wall_s: float | None = None, after: float = 0.0) -> dict[str, object]:
+    """Rates of one run directory from its metrics.csv (and the process wall time if known).
+
+    ``after``: only the part of the run after its last logged row at or below this step (the
+    steps and training time from there on), e.g. once the run had the machine to itself."""
     with open(run_dir / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
+    base_steps = base_time = 0.0
+    if after > 0:
+        before = [r for r in rows if float(r["env_steps"]) <= after]
+        if before:
+            base_steps, base_time = float(before[-1]["env_steps"]), float(before[-1]["time_s"])
+        rows = [r for r in rows if float(r["env_steps"]) > after]
+        wall_s = None  # the process's wall time covers the whole run
     if not rows:
         raise ValueError(
             f"{run_dir / 'metrics.csv'}: no rows (runs here log every 2 iterations: --steps must "
@@ -45,14 +56,14 @@ def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
     steps = np.array([float(r["env_steps"]) for r in rows])
     times = np.array([float(r["time_s"]) for r in rows])
     sl = np.array([float(r["sl_updates"] or 0) for r in rows])
-    d_steps = np.diff(steps, prepend=0.0)
-    d_time = np.diff(times, prepend=0.0)
+    d_steps = np.diff(steps, prepend=base_steps)
+    d_time = np.diff(times, prepend=base_time)
     rate = d_steps / np.maximum(d_time, 1e-9)
     out: dict[str, object] = {
         "run": str(run_dir.relative_to(ROOT)) if run_dir.is_relative_to(ROOT) else str(run_dir),
         "env_steps": int(steps[-1]),
-        "train_time_s": round(float(times[-1]), 1),
-        "steps_per_s": round(float(steps[-1] / times[-1]), 1),
+        "train_time_s": round(float(times[-1] - base_time), 1),
+        "steps_per_s": round(float((steps[-1] - base_steps) / (times[-1] - base_time)), 1),
         "interval_steps_per_s": {
             q: round(float(np.percentile(rate, p)), 1)
             for q, p in (("p5", 5), ("median", 50), ("p95", 95))
@@ -63,6 +74,8 @@ def summarise(run_dir: Path, wall_s: float | None = None) -> dict[str, object]:
         if sel.any():
             out[f"steps_per_s_{name}"] = round(float(d_steps[sel].sum() / d_time[sel].sum()), 1)
             out[f"steps_{name}"] = int(d_steps[sel].sum())
+    if after > 0:
+        out["after_step"] = int(base_steps)
     if wall_s is not None:
         out["process_wall_s"] = round(wall_s, 1)
         out["process_steps_per_s"] = round(float(steps[-1] / wall_s), 1)
@@ -80,12 +93,18 @@ def main() -> int:
     p.add_argument("--set", action="append", default=[], help="config override of every run")
     p.add_argument("--tag", default="", help="suffix of the run directories' names")
     p.add_argument("--summarise", nargs="+", metavar="DIR", help="only read these run dirs")
+    p.add_argument(
+        "--after",
+        type=float,
+        default=0.0,
+        help="with --summarise: only the part of each run after this step",
+    )
     p.add_argument("--out", default="bench/results/train_run.json")
     args = p.parse_args()
     results = []
     load_before = os.getloadavg()
     if args.summarise:
-        results = [summarise(Path(d)) for d in args.summarise]
+        results = [summarise(Path(d), after=args.after) for d in args.summarise]
     else:
         atari = tasks.get(args.tasks).family.startswith("atari")  # frames = 4 a step
         if atari:
