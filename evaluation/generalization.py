@@ -156,12 +156,9 @@ def evaluate_run(
 
 def _greedy_mode(greedy: bool | str, algo: str) -> str:
     """ "none" (sampled actions), "both", "low" or "high"; one level only for the hierarchy."""
-    from hdtsil.two_level import greedy_levels
+    from hdtsil.two_level import greedy_mode
 
-    high, low = greedy_levels(greedy)
-    mode = {(False, False): "none", (True, True): "both", (False, True): "low"}.get(
-        (high, low), "high"
-    )
+    mode = greedy_mode(greedy)
     if algo != "hdtsil" and mode in ("low", "high"):
         raise ValueError(f"--greedy {mode}: a {algo} agent has one level (use --greedy)")
     return mode
@@ -170,9 +167,10 @@ def _greedy_mode(greedy: bool | str, algo: str) -> str:
 def format_table(doc: dict[str, Any]) -> str:
     """The per-structure table of :func:`evaluate_run`'s document."""
     head = f"{'structure':<16}{'episodes':>9}{'return':>9}{'gold':>7}{'trap':>7}{'norm':>7}"
-    mode = {False: "none", True: "both"}.get(doc.get("greedy"), doc.get("greedy"))  # type: ignore[call-overload]
+    from hdtsil.two_level import greedy_mode
+
     acting = {"none": "sampled actions", "both": "greedy", "low": "greedy low level",
-              "high": "greedy high level"}.get(str(mode), str(mode))  # fmt: skip
+              "high": "greedy high level"}[greedy_mode(doc.get("greedy", False))]  # fmt: skip
     lines = [
         f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps, {acting})",
         head,

@@ -272,14 +272,20 @@ GREEDY_CHOICES = ("both", "low", "high")
 """Which levels act greedily in an evaluation (``--greedy [both|low|high]``)."""
 
 
-def greedy_levels(greedy: bool | str) -> tuple[bool, bool]:
-    """(high greedy, low greedy) of ``False`` (both sample), ``True`` / ``"both"``, ``"low"``
-    (sub-goals sampled, atomic actions greedy) or ``"high"``."""
+def greedy_mode(greedy: bool | str) -> str:
+    """The name of a greedy setting: ``"none"`` (both levels sample; ``False``), ``"both"``
+    (``True``), ``"low"`` (sub-goals sampled, atomic actions greedy) or ``"high"``."""
     if isinstance(greedy, bool):
-        return greedy, greedy
-    if greedy not in GREEDY_CHOICES:
+        return "both" if greedy else "none"
+    if greedy != "none" and greedy not in GREEDY_CHOICES:
         raise ValueError(f"greedy must be a bool or one of {GREEDY_CHOICES}, got {greedy!r}")
-    return greedy in ("both", "high"), greedy in ("both", "low")
+    return greedy
+
+
+def greedy_levels(greedy: bool | str) -> tuple[bool, bool]:
+    """(high greedy, low greedy) of a greedy setting (:func:`greedy_mode`)."""
+    mode = greedy_mode(greedy)
+    return mode in ("both", "high"), mode in ("both", "low")
 
 
 class TwoLevelCollector:

@@ -394,10 +394,10 @@ class SubgoalNet(_Level):
         if version != self._cache_version or len(self._cache) > 4096:
             self._cache = {}
             self._cache_version = version
-        keys = [m.tobytes() for m in maps.numpy()]
+        keys = [m.tobytes() for m in maps.cpu().numpy()]
         todo = [i for i, k in enumerate(keys) if k not in self._cache]
         if todo:
-            fresh = self._per_map(maps[torch.as_tensor(todo)])
+            fresh = self._per_map(maps[torch.as_tensor(todo, device=maps.device)])
             for j, i in enumerate(todo):
                 self._cache[keys[i]] = tuple(t[j] for t in fresh)
         got = [self._cache[k] for k in keys]
@@ -427,7 +427,7 @@ class SubgoalNet(_Level):
         goal = _plane(cond[:, 2].long(), cond[:, 3].long(), has, h, w).permute(0, 2, 3, 1)
         maps = torch.cat([x, goal], dim=-1)
         uniq, inverse = unique_rows(maps.reshape(b, -1))
-        if torch.is_grad_enabled() or not self._caching or uniq.device.type != "cpu":
+        if torch.is_grad_enabled() or not self._caching:
             u_u, l_u, m_u = self._per_map(uniq)
         else:
             u_u, l_u, m_u = self._cached_per_map(uniq)

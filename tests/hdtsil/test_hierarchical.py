@@ -27,7 +27,7 @@ from hdtsil.nets.hier import (
 )
 from hdtsil.scoring import score_episodes
 from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.two_level import decision_gae, greedy_levels, visible_cells
+from hdtsil.two_level import decision_gae, greedy_levels, greedy_mode, visible_cells
 from maze_generator.io import loads
 from maze_generator.planner import optimal_return
 
@@ -344,6 +344,9 @@ def test_greedy_levels():
     assert greedy_levels("low") == (False, True) and greedy_levels("high") == (True, False)
     with pytest.raises(ValueError, match="greedy must be"):
         greedy_levels("mid")
+    assert [greedy_mode(g) for g in (False, True, "none", "low", "high")] == [
+        "none", "both", "none", "low", "high"
+    ]  # fmt: skip
 
 
 @pytest.mark.parametrize(("greedy", "want"), [("low", (False, True)), ("high", (True, False))])
