@@ -13,6 +13,11 @@ each phase is measured around the collector and the learner's parts (PPO, SL, SI
   its phases the two-level collector, the low and the high level's PPO and the supervised
   updates of both levels.
 
+``--from RUN_DIR`` (hierarchical agent) times iterations of the agent of a run's checkpoint
+instead of a fresh one: the state late in a run (a full buffer, exploitation, more high-level
+decisions per iteration), which a fresh agent's first iterations do not show; the run
+directory is only read.
+
 ``--set PATH=VALUE`` (repeatable) adds a config override to every configuration, e.g.
 ``--set net.cnn_dtype=float32`` against the Atari default bfloat16.
 
@@ -31,10 +36,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
 
+import numpy as np
 import torch
 from _common import write_record
 
@@ -76,6 +83,7 @@ def bench(
     threads: int,
     task: str = "apple_gold",
     extra: tuple[str, ...] = (),
+    from_run: str | None = None,
 ) -> dict[str, object]:
     algo, overrides = CONFIGS[name]
     overrides = [*overrides, *extra]
@@ -91,7 +99,9 @@ def bench(
         ],
     )
     if algo == "hdtsil":
-        return _bench_hierarchical(name, overrides, cfg, iters, warmup)
+        return _bench_hierarchical(name, overrides, cfg, iters, warmup, from_run)
+    if from_run is not None:
+        raise SystemExit("bench_train: --from works with the hierarchical agent (--configs hdtsil)")
     agent = FlatDTSIL(task, cfg)
     for _ in range(warmup):
         agent.iterate()
@@ -154,9 +164,21 @@ def _record(
 
 
 def _bench_hierarchical(
-    name: str, overrides: list[str], cfg: RunConfig, iters: int, warmup: int
+    name: str,
+    overrides: list[str],
+    cfg: RunConfig,
+    iters: int,
+    warmup: int,
+    from_run: str | None = None,
 ) -> dict[str, object]:
-    agent = HierarchicalDTSIL(cfg.task, cfg)
+    if from_run is None:
+        agent = HierarchicalDTSIL(cfg.task, cfg)
+    else:  # the run's own state and config, with this invocation's threads
+        agent = HierarchicalDTSIL.load(from_run)
+        torch.set_num_threads(cfg.torch_threads)
+        if overrides:
+            raise SystemExit("bench_train: --from takes the run's config; no --set with it")
+        agent.next_eval = math.inf  # no periodic test evaluation inside the timed iterations
     for _ in range(warmup):
         agent.iterate()
     timers = {"collect": PhaseTimer(agent.collector.collect)}
@@ -164,10 +186,19 @@ def _bench_hierarchical(
     for phase in ("ppo_low", "ppo_high", "sl"):
         timers[phase] = PhaseTimer(getattr(agent, f"_{phase}"))
         setattr(agent, f"_{phase}", timers[phase])
+    steps0 = agent.env_steps
     wall, sl_updates = _timed(agent, iters)
-    return _record(
-        name, "hdtsil", overrides, iters, cfg.agent.batch_size, wall, timers, sl_updates, agent
-    )
+    row = _record(
+        name, "hdtsil", overrides, iters, agent.config.agent.batch_size, wall, timers,
+        sl_updates, agent,
+    )  # fmt: skip
+    if from_run is not None:
+        row["from_run"] = from_run
+        row["from_env_steps"] = int(steps0)
+        row["high_decisions_per_iteration"] = float(
+            np.mean([m.extra["high_decisions"] for m in agent.history[-iters:]])
+        )
+    return row
 
 
 def main() -> int:
@@ -187,6 +218,13 @@ def main() -> int:
         metavar="PATH=VALUE",
         help="config override for every configuration (repeatable), e.g. net.cnn_dtype=float32",
     )
+    p.add_argument(
+        "--from",
+        dest="from_run",
+        default=None,
+        metavar="RUN_DIR",
+        help="time the hierarchical agent of this run's checkpoint (only read)",
+    )
     p.add_argument("--out", default="bench/results/train.json")
     args = p.parse_args()
     names = list(CONFIGS) if args.all else args.configs.split(",")
@@ -196,7 +234,10 @@ def main() -> int:
     for rnd in range(args.rounds):
         for name in names:
             for n in threads:
-                r = bench(name, args.iters, args.warmup, args.seed, n, args.task, tuple(args.set))
+                r = bench(
+                    name, args.iters, args.warmup, args.seed, n, args.task, tuple(args.set),
+                    args.from_run,
+                )  # fmt: skip
                 r["torch_threads"] = torch.get_num_threads()
                 r["round"] = rnd
                 print(json.dumps(r), flush=True)

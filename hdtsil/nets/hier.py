@@ -235,36 +235,107 @@ class _Propagate(torch.autograd.Function):
         return g.permute(2, 0, 1), g_log_p.permute(2, 0, 1), None
 
 
-def _propagate_numpy(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:
-    """The forward of :class:`_Propagate` in numpy, for calls that need no gradient.
+def _forward_numpy(
+    u0: Tensor, log_p: Tensor, iterations: int, keep: bool
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The forward of :class:`_Propagate` in numpy: the propagated u in (H, W, B) layout and,
+    with ``keep``, the four comparisons of every round, (rounds, 4, H, W, B) bool.
 
-    The same float additions and maxima, so the same bits; numpy's per-operation cost on
-    these small maps is a fraction of torch's, which dominates while acting (a few worlds
-    whose map changed, every step)."""
+    The same float additions and maxima as the torch ops, so the same bits. On these small
+    maps numpy's cost per operation is a fraction of torch's, and every operation writes into
+    a buffer allocated once (torch allocates each result and stacks the comparisons)."""
     b, h, w = u0.shape
     u = u0.detach().permute(1, 2, 0).numpy().copy()
     lp = log_p.detach().permute(1, 2, 0).numpy()
-    s = np.full((h + 2, w + 2, b), _FAR, dtype=u.dtype)
+    s = np.full((h + 2, w + 2, b), _FAR, dtype=u.dtype)  # u + log p, unreachable outside
     inner = s[1:-1, 1:-1]
-    m = np.empty_like(u)
-    for _ in range(iterations):
+    up, down, left, right = s[:-2, 1:-1], s[2:, 1:-1], s[1:-1, :-2], s[1:-1, 2:]
+    m_ud, m_lr = np.empty_like(u), np.empty_like(u)
+    saved = np.empty((iterations, 4, h, w, b), dtype=bool) if keep else None
+    cmp = np.empty((4, h, w, b), dtype=bool)
+    rounds = 0
+    for k in range(iterations):
         np.add(u, lp, out=inner)
-        np.maximum(s[:-2, 1:-1], s[2:, 1:-1], out=m)
-        np.maximum(m, s[1:-1, :-2], out=m)
-        np.maximum(m, s[1:-1, 2:], out=m)
-        if (m <= u).all():
+        a = cmp if saved is None else saved[k]  # [a_self, a_m, a_ud, a_lr] as in _Propagate
+        np.greater_equal(up, down, out=a[2])
+        np.greater_equal(left, right, out=a[3])
+        np.maximum(up, down, out=m_ud)
+        np.maximum(left, right, out=m_lr)
+        np.greater_equal(m_ud, m_lr, out=a[1])
+        np.maximum(m_ud, m_lr, out=m_ud)
+        np.greater_equal(u, m_ud, out=a[0])
+        if a[0].all():  # the fixed point (see _Propagate.forward)
             break
-        np.maximum(u, m, out=u)
-    return torch.from_numpy(np.ascontiguousarray(u.transpose(2, 0, 1)))
+        np.maximum(u, m_ud, out=u)
+        rounds = k + 1
+    return u, None if saved is None else saved[:rounds]
+
+
+def _backward_numpy(saved: np.ndarray, grad: Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The backward of :class:`_Propagate` in numpy from the kept comparisons: the gradients
+    of u0 and log p in (H, W, B) layout, the same float operations in the same order."""
+    g = grad.detach().permute(1, 2, 0).numpy().copy()
+    h, w, b = g.shape
+    g_log_p = np.zeros_like(g)
+    # each direction's share in its own zero-bordered map, shifted onto the cell it came from
+    pads = np.zeros((4, h + 2, w + 2, b), dtype=g.dtype)
+    g_up, g_down, g_left, g_right = (p[1:-1, 1:-1] for p in pads)
+    from_up, from_down = pads[0, 2:, 1:-1], pads[1, :-2, 1:-1]
+    from_left, from_right = pads[2, 1:-1, 2:], pads[3, 1:-1, :-2]
+    g_self, g_n, g_ud, g_lr, inner = (np.empty_like(g) for _ in range(5))
+    for k in range(saved.shape[0] - 1, -1, -1):
+        a_self, a_m, a_ud, a_lr = saved[k]
+        np.multiply(g, a_self, out=g_self)
+        np.subtract(g, g_self, out=g_n)
+        np.multiply(g_n, a_m, out=g_ud)
+        np.subtract(g_n, g_ud, out=g_lr)
+        np.multiply(g_ud, a_ud, out=g_up)
+        np.subtract(g_ud, g_up, out=g_down)
+        np.multiply(g_lr, a_lr, out=g_left)
+        np.subtract(g_lr, g_left, out=g_right)
+        np.add(from_up, from_down, out=inner)  # the order of _Propagate's sums: 0 + up +
+        np.add(inner, from_left, out=inner)  # down + left + right
+        np.add(inner, from_right, out=inner)
+        np.add(g_log_p, inner, out=g_log_p)
+        np.add(g_self, inner, out=g)
+    return g, g_log_p
+
+
+def _to_torch(x: np.ndarray) -> Tensor:
+    """(B, H, W) tensor from an (H, W, B) array."""
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+
+
+class _PropagateNumpy(torch.autograd.Function):
+    """:class:`_Propagate` computed in numpy on the CPU: the same values and gradients bit
+    for bit (tested), forward and backward about three times faster on the agent's maps."""
+
+    @staticmethod
+    def forward(ctx, u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:  # type: ignore[override]
+        u, saved = _forward_numpy(u0, log_p, iterations, keep=True)
+        ctx.saved_rounds = saved
+        return _to_torch(u)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, Tensor, None]:  # type: ignore[override]
+        saved = ctx.saved_rounds
+        ctx.saved_rounds = None
+        g, g_log_p = _backward_numpy(saved, grad.contiguous())
+        return _to_torch(g), _to_torch(g_log_p), None
 
 
 def propagate(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:
     """``iterations`` rounds of ``u <- max(u, max over 4 neighbours of (u + log p))`` on
-    (B, H, W) maps (outside the map counts as unreachable)."""
+    (B, H, W) maps (outside the map counts as unreachable). On the CPU in numpy (with the
+    backward of :class:`_Propagate` when a gradient is needed), elsewhere in torch."""
+    iterations = int(iterations)
+    numpy_ok = u0.device.type == "cpu" and log_p.device == u0.device and u0.dtype == log_p.dtype
     needs_grad = torch.is_grad_enabled() and (u0.requires_grad or log_p.requires_grad)
-    if not needs_grad and u0.device.type == "cpu" and u0.dtype == log_p.dtype:
-        return _propagate_numpy(u0, log_p, int(iterations))
-    return _Propagate.apply(u0, log_p, int(iterations))
+    if numpy_ok and not needs_grad:
+        return _to_torch(_forward_numpy(u0, log_p, iterations, keep=False)[0])
+    if numpy_ok:
+        return _PropagateNumpy.apply(u0, log_p, iterations)
+    return _Propagate.apply(u0, log_p, iterations)
 
 
 def propagate_reference(u0: Tensor, log_p: Tensor, iterations: int) -> Tensor:

@@ -21,6 +21,8 @@ from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets.hier import (
     ReachNet,
     SubgoalNet,
+    _Propagate,
+    _PropagateNumpy,
     propagate,
     propagate_reference,
     unique_rows,
@@ -176,6 +178,28 @@ def test_propagation_stops_at_its_fixed_point_with_the_same_gradients():
         torch.autograd.grad(a, (u0, lp), g), torch.autograd.grad(b, (u0, lp), g), strict=True
     ):
         torch.testing.assert_close(x, y)
+
+
+@pytest.mark.parametrize("iterations", [0, 3, 40])
+def test_numpy_propagation_is_the_torch_one_bit_for_bit(iterations):
+    # float32 maps with many ties (small integers), on the CPU: the numpy forward and backward
+    # give exactly the values and gradients of the torch implementation (the one other
+    # devices run), with or without reaching the fixed point
+    gen = torch.Generator().manual_seed(3)
+    u0 = torch.randint(-6, 1, (5, 6, 7), generator=gen).float().requires_grad_()
+    lp = (-torch.randint(0, 3, (5, 6, 7), generator=gen).float()).requires_grad_()
+    g = torch.randn(5, 6, 7, generator=gen)
+    g[:, :2] = 0.0  # a gradient on part of the map, as the window gives
+    a = _Propagate.apply(u0, lp, iterations)
+    b = _PropagateNumpy.apply(u0, lp, iterations)
+    assert torch.equal(a, b)
+    with torch.no_grad():
+        assert torch.equal(propagate(u0, lp, iterations), a)  # the no-gradient path too
+    ga = torch.autograd.grad(a, (u0, lp), g)
+    gb = torch.autograd.grad(b, (u0, lp), g)
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.equal(x, y)
+    assert torch.equal(ga[0], torch.autograd.grad(propagate(u0, lp, iterations), u0, g)[0])
 
 
 def test_unique_rows_in_order_of_first_appearance():
