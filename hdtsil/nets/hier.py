@@ -318,9 +318,7 @@ class _PropagateNumpy(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor, Tensor, None]:  # type: ignore[override]
-        saved = ctx.saved_rounds
-        ctx.saved_rounds = None
-        g, g_log_p = _backward_numpy(saved, grad.contiguous())
+        g, g_log_p = _backward_numpy(ctx.saved_rounds, grad.contiguous())
         return _to_torch(g), _to_torch(g_log_p), None
 
 
