@@ -1,0 +1,104 @@
+"""Methods side by side on train12 / test6: the zero-shot evaluations of each run directory.
+
+For every run directory, reads config.json (method, seed, exploration coefficient), the last
+row of metrics.csv (steps trained, training average and best reward) and the overall numbers
+of every ``generalization_<task>[_greedy...].json`` written by ``python -m evaluation
+generalization``; prints a markdown table and writes one JSON record (command, commit, clean
+tree, machine)::
+
+    python bench/hierarchy_compare.py runs/c3_10m_s0 runs/dtsil_flat_10m_s0 runs/ppo_exp_* \\
+        --out bench/results/hierarchy/compare.json
+
+A run without evaluation files is listed with its training numbers only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from pathlib import Path
+
+from _common import write_record
+
+METRICS = ("normalized_return", "gold_rate", "trap_rate", "mean_return")
+
+
+def describe(run: Path) -> dict[str, object]:
+    """One run's row: method, seed, steps, training numbers, every evaluation's overall."""
+    cfg_path = run / "config.json"
+    if not cfg_path.is_file():
+        raise SystemExit(f"hierarchy_compare: {run} has no config.json (not a run directory)")
+    cfg = json.loads(cfg_path.read_text())
+    agent = cfg["agent"]
+    algo = agent["algo"]
+    with open(run / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise SystemExit(f"hierarchy_compare: {run}/metrics.csv has no rows")
+    last = rows[-1]
+    out: dict[str, object] = {
+        "run": str(run),
+        "algo": algo,
+        "seed": cfg["seed"],
+        "env_steps": int(float(last["env_steps"])),
+        "train_avg_reward_at_end": round(float(last["avg_reward"]), 3),
+        "train_best_reward": max(float(r["best_reward"]) for r in rows),
+    }
+    if algo == "ppo_exp":
+        out["exploration_coef"] = agent["exploration"]["coef"]
+    if algo == "hdtsil":
+        out["c"] = agent["hier"]["horizon"]
+    evals = {}
+    for path in sorted(run.glob("generalization_*.json")):
+        doc = json.loads(path.read_text())
+        evals[path.stem.removeprefix("generalization_")] = {
+            "episodes": doc["episodes"],
+            "env_steps_trained": doc["env_steps_trained"],
+            **{k: round(float(doc["overall"][k]), 3) for k in METRICS},
+        }
+    out["evaluations"] = evals
+    return out
+
+
+def table(rows: list[dict[str, object]]) -> str:
+    """Markdown: one line per run and evaluation."""
+    lines = [
+        "| run | method | seed | steps | evaluation | episodes | norm | gold | trap |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        method = str(r["algo"])
+        if "exploration_coef" in r:
+            method += f" (λ = {r['exploration_coef']:g})"
+        evals: dict = r["evaluations"]  # type: ignore[assignment]
+        if not evals:
+            lines.append(
+                f"| {Path(str(r['run'])).name} | {method} | {r['seed']} | {r['env_steps']:,} "
+                "| - | - | - | - | - |"
+            )
+        for name, e in evals.items():
+            lines.append(
+                f"| {Path(str(r['run'])).name} | {method} | {r['seed']} "
+                f"| {e['env_steps_trained']:,} | {name} | {e['episodes']} "
+                f"| {e['normalized_return']:.3f} | {e['gold_rate']:.2f} | {e['trap_rate']:.2f} |"
+            )
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--out", required=True, help="JSON record to write")
+    args = p.parse_args()
+    load = os.getloadavg()
+    rows = [describe(Path(r)) for r in args.runs]
+    print(table(rows))
+    write_record(args.out, "methods on train12, zero-shot on test6", rows, load)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
