@@ -251,12 +251,25 @@ def _forward_numpy(
     inner = s[1:-1, 1:-1]
     up, down, left, right = s[:-2, 1:-1], s[2:, 1:-1], s[1:-1, :-2], s[1:-1, 2:]
     m_ud, m_lr = np.empty_like(u), np.empty_like(u)
-    saved = np.empty((iterations, 4, h, w, b), dtype=bool) if keep else None
-    cmp = np.empty((4, h, w, b), dtype=bool)
+    if not keep:  # values only: the maxima, no comparisons kept
+        at_fixed = np.empty((h, w, b), dtype=bool)
+        for k in range(iterations):
+            np.add(u, lp, out=inner)
+            np.maximum(up, down, out=m_ud)
+            np.maximum(m_ud, left, out=m_ud)
+            np.maximum(m_ud, right, out=m_ud)
+            # rounds past the fixed point leave u as it is: enough to test now and then
+            if k % 4 == 3:
+                np.greater_equal(u, m_ud, out=at_fixed)
+                if at_fixed.all():
+                    break
+            np.maximum(u, m_ud, out=u)
+        return u, None
+    saved = np.empty((iterations, 4, h, w, b), dtype=bool)
     rounds = 0
     for k in range(iterations):
         np.add(u, lp, out=inner)
-        a = cmp if saved is None else saved[k]  # [a_self, a_m, a_ud, a_lr] as in _Propagate
+        a = saved[k]  # [a_self, a_m, a_ud, a_lr] as in _Propagate
         np.greater_equal(up, down, out=a[2])
         np.greater_equal(left, right, out=a[3])
         np.maximum(up, down, out=m_ud)
@@ -268,7 +281,7 @@ def _forward_numpy(
             break
         np.maximum(u, m_ud, out=u)
         rounds = k + 1
-    return u, None if saved is None else saved[:rounds]
+    return u, saved[:rounds]
 
 
 def _backward_numpy(saved: np.ndarray, grad: Tensor) -> tuple[np.ndarray, np.ndarray]:
