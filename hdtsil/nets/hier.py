@@ -250,7 +250,7 @@ def _forward_numpy(
     s = np.full((h + 2, w + 2, b), _FAR, dtype=u.dtype)  # u + log p, unreachable outside
     inner = s[1:-1, 1:-1]
     up, down, left, right = s[:-2, 1:-1], s[2:, 1:-1], s[1:-1, :-2], s[1:-1, 2:]
-    m_ud, m_lr = np.empty_like(u), np.empty_like(u)
+    m_ud = np.empty_like(u)
     if not keep:  # values only: the maxima, no comparisons kept
         at_fixed = np.empty((h, w, b), dtype=bool)
         for k in range(iterations):
@@ -265,6 +265,7 @@ def _forward_numpy(
                     break
             np.maximum(u, m_ud, out=u)
         return u, None
+    m_lr = np.empty_like(u)
     saved = np.empty((iterations, 4, h, w, b), dtype=bool)
     rounds = 0
     for k in range(iterations):
