@@ -15,42 +15,41 @@ A run without evaluation files is listed with its training numbers only.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
 from pathlib import Path
 
+import numpy as np
 from _common import write_record
+
+from evaluation.curves import config_value, load_run
 
 METRICS = ("normalized_return", "gold_rate", "trap_rate", "mean_return")
 
 
 def describe(run: Path) -> dict[str, object]:
     """One run's row: method, seed, steps, training numbers, every evaluation's overall."""
-    cfg_path = run / "config.json"
-    if not cfg_path.is_file():
-        raise SystemExit(f"hierarchy_compare: {run} has no config.json (not a run directory)")
-    cfg = json.loads(cfg_path.read_text())
-    agent = cfg["agent"]
-    algo = agent["algo"]
-    with open(run / "metrics.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    try:
+        data = load_run(run)
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"hierarchy_compare: {exc}") from None
+    cfg = json.loads((run / "config.json").read_text())
+    cols = data.columns
+    if not len(data.steps):
         raise SystemExit(f"hierarchy_compare: {run}/metrics.csv has no rows")
-    last = rows[-1]
     out: dict[str, object] = {
         "run": str(run),
-        "algo": algo,
-        "seed": cfg["seed"],
-        "env_steps": int(float(last["env_steps"])),
-        "train_avg_reward_at_end": round(float(last["avg_reward"]), 3),
-        "train_best_reward": max(float(r["best_reward"]) for r in rows),
+        "algo": data.algo,
+        "seed": data.seed,
+        "env_steps": int(data.steps[-1]),
+        "train_avg_reward_at_end": round(float(cols["avg_reward"][-1]), 3),
+        "train_best_reward": float(np.nanmax(cols["best_reward"])),
     }
-    if algo == "ppo_exp":
-        out["exploration_coef"] = agent["exploration"]["coef"]
-    if algo == "hdtsil":
-        out["c"] = agent["hier"]["horizon"]
+    if data.algo == "ppo_exp":
+        out["exploration_coef"] = config_value(cfg, "exploration.coef", str(run))
+    if data.algo == "hdtsil":
+        out["c"] = config_value(cfg, "hier.horizon", str(run))
     evals = {}
     for path in sorted(run.glob("generalization_*.json")):
         doc = json.loads(path.read_text())
