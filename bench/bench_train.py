@@ -174,10 +174,10 @@ def _bench_hierarchical(
     if from_run is None:
         agent = HierarchicalDTSIL(cfg.task, cfg)
     else:  # the run's own state and config, with this invocation's threads
-        agent = HierarchicalDTSIL.load(from_run)
-        torch.set_num_threads(cfg.torch_threads)
         if overrides:
             raise SystemExit("bench_train: --from takes the run's config; no --set with it")
+        agent = HierarchicalDTSIL.load(from_run)
+        torch.set_num_threads(cfg.torch_threads)
         agent.next_eval = math.inf  # no periodic test evaluation inside the timed iterations
     for _ in range(warmup):
         agent.iterate()
