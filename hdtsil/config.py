@@ -135,6 +135,12 @@ class HierConfig:
     """K: value-propagation rounds of the high-level network (>= the longest path planned)."""
     channels: int = 16
     """Per-cell feature channels of the high-level network."""
+    reward_floor: float = -40.0
+    """Initial log-reward of a cell that is not the goal in the high-level network's reward
+    map (the bias of its reward head; the goal's cell starts at about +5 above 0). Propagated
+    values below it are invisible (``u = max(u0, ...)``): it must lie below the cost of any
+    path within the time limit. -15 (before 2026-12-21) hid the gold behind long rock paths
+    (maze-1007: 30+ rock steps at a learned 0.4 nats each); bench/results/hierarchy/README.md."""
     low_units: int = 128
     """Units of the low-level network's two fully-connected layers."""
     goal_bonus: float = 1.0
@@ -154,6 +160,10 @@ class HierConfig:
     """Task of the periodic zero-shot evaluation (its structures never enter the buffer)."""
     eval_episodes: int = 60
     """Episodes of each periodic evaluation."""
+    eval_greedy: str = "high"
+    """Actions of the periodic evaluation: ``high`` (the high level's most probable proposal,
+    the low level sampling: the protocol of the results), ``none`` (both sampled), ``low``,
+    ``both``; as ``python -m evaluation generalization --greedy``."""
 
     def __post_init__(self) -> None:
         c = type(self)
@@ -161,6 +171,11 @@ class HierConfig:
             _require(getattr(self, name) >= 1, c, name, "must be >= 1", getattr(self, name))
         _require(self.eval_every >= 0, c, "eval_every", "must be >= 0", self.eval_every)
         _require(self.eval_episodes >= 1, c, "eval_episodes", "must be >= 1", self.eval_episodes)
+        _require(self.reward_floor < 0, c, "reward_floor", "must be < 0", self.reward_floor)
+        _require(
+            self.eval_greedy in ("none", "high", "low", "both"), c, "eval_greedy",
+            "must be one of none, high, low, both", self.eval_greedy,
+        )  # fmt: skip
         for name in ("goal_bonus", "reach_reward", "env_reward_scale"):
             _require(getattr(self, name) >= 0, c, name, "must be >= 0", getattr(self, name))
 

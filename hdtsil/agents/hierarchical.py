@@ -170,7 +170,7 @@ class HierarchicalDTSIL(AgentBase):
         n_actions = int(env.single_action_space.n)
         high = SubgoalNet(
             self.height, self.width, h.horizon, h.iterations, h.channels, obs_shape,
-            seed=seeds.policy_init,
+            seed=seeds.policy_init, reward_floor=h.reward_floor,
         ).to(self.device)  # fmt: skip
         low = ReachNet(
             self.height, self.width, h.horizon, n_actions, h.low_units, obs_shape,
@@ -569,7 +569,8 @@ class HierarchicalDTSIL(AgentBase):
 
         h = self.config.agent.hier
         task = resolve_task(h.eval_task)
-        res = self.evaluate(h.eval_episodes, task=task, seed=1_000_003 + self.updates)
+        greedy = False if h.eval_greedy == "none" else h.eval_greedy
+        res = self.evaluate(h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=greedy)
         s = score_zero_shot(task.structures, res)
         while self.next_eval <= self.env_steps:
             self.next_eval += h.eval_every

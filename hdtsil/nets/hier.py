@@ -10,7 +10,8 @@ its cell, and proposes a sub-goal in the window of cells around the agent (``hdt
 1. two 1x1 convolutions over [map, goal image] give per-cell features f (what a cell is:
    wall, floor, rock, apple, gold, the goal);
 2. from f, a per-cell reward map ``u0 = log sigmoid(r(f) + w_g [goal cell])`` (w_g a
-   learned scalar, initially 20: the goal is rewarding from the start) and step cost
+   learned scalar: the goal's cell starts at a logit of about +5, every other cell at
+   ``HierConfig.reward_floor``, -40, below the cost of any path the time limit allows) and step cost
    ``log p = -softplus(k(f))`` (1x1 convolutions too);
 3. K rounds of value propagation in log space (a value-propagation network, max-plus form):
    ``u <- max(u, max over the 4 neighbours of (u + log p))``, so u(s) is the best of
@@ -401,6 +402,7 @@ class SubgoalNet(_Level):
         channels: int = 16,
         obs_shape: tuple[int, ...] | None = None,
         seed: int = 0,
+        reward_floor: float = -40.0,
     ) -> None:
         super().__init__()
         self.height, self.width, self.radius = int(height), int(width), int(radius)
@@ -418,13 +420,17 @@ class SubgoalNet(_Level):
         # goal is rewarding from the start, so its value propagates and the gradients of the
         # first updates reach the costs along the paths to it (a learned reward map alone
         # starts flat, and a flat map propagates nothing).
-        self.goal_weight = nn.Parameter(torch.tensor(20.0))
+        self.goal_weight = nn.Parameter(torch.tensor(5.0 - float(reward_floor)))
         self.v_head = nn.Sequential(nn.Linear(ch + 4, 64), nn.ReLU(), nn.Linear(64, 1))
         gen = torch.Generator().manual_seed(int(seed))
         _init(self, gen)
         for head, gain in ((self.reward, 0.1), (self.cost, 0.1), (self.local, 0.01)):
             nn.init.orthogonal_(head.weight, gain, generator=gen)
-        nn.init.constant_(self.reward.bias, -15.0)  # every other cell starts unrewarding
+        # Every other cell starts unrewarding, at the floor: u = max(u0, propagated) hides a
+        # propagated value below u0, so the floor must lie below the cost of any path the
+        # time limit allows, or a goal far along costly cells (rock) is invisible from the
+        # start and the proposals there are noise (``HierConfig.reward_floor``).
+        nn.init.constant_(self.reward.bias, float(reward_floor))
         nn.init.constant_(self.cost.bias, -1.0)  # log p about -0.3 per cell entered
         nn.init.orthogonal_(self.v_head[-1].weight, 1.0, generator=gen)
         self._cache: dict[bytes, Tensor] = {}
