@@ -570,7 +570,9 @@ class HierarchicalDTSIL(AgentBase):
         h = self.config.agent.hier
         task = resolve_task(h.eval_task)
         greedy = False if h.eval_greedy == "none" else h.eval_greedy
-        res = self.evaluate(h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=greedy)
+        res = self.evaluate(
+            h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=greedy
+        )
         s = score_zero_shot(task.structures, res)
         while self.next_eval <= self.env_steps:
             self.next_eval += h.eval_every
