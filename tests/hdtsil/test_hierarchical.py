@@ -241,6 +241,39 @@ def test_propagation_is_shortest_path_with_costs():
     torch.testing.assert_close(u, -((3 - rows) + (4 - cols)).float())
 
 
+@pytest.mark.parametrize(("floor", "visible"), [(-40.0, True), (-15.0, False)])
+def test_the_reward_floor_lies_below_a_far_goal(floor, visible):
+    # A fresh network whose reward head is flat (the floor) and whose cost is 0.8 nats per
+    # cell entered, on a 13x17 map: 24 cells from the goal its value is 0.8 * 24 = 19.2 nats
+    # below the goal's own log-reward (about -0.007). Above a floor of -40 it reaches the far
+    # corner; a floor of -15 leaves the far cells at the floor, where every proposal looks
+    # the same (maze-1007 of train12: 30+ rock cells at a learned 0.4 nats each).
+    net = SubgoalNet(13, 17, 3, iterations=45, reward_floor=floor)
+    with torch.no_grad():
+        net.reward.weight.zero_()
+        net.cost.weight.zero_()
+        net.cost.bias.fill_(float(np.log(np.expm1(0.8))))  # softplus^-1(0.8)
+    maps = torch.zeros(1, 13, 17, 4)
+    maps[0, 11, 15, 3] = 1.0  # the goal's cell
+    u, _, _ = net._per_map(maps.reshape(1, -1))
+    u = u[0].detach()
+    goal = float(torch.nn.functional.logsigmoid(torch.tensor(floor + 5.0 - floor)))
+    torch.testing.assert_close(u[11, 15], torch.tensor(goal))
+    far = goal - 0.8 * (10 + 14)  # (1, 1): 10 rows and 14 columns away
+    if visible:
+        torch.testing.assert_close(u[1, 1], torch.tensor(far), atol=1e-4, rtol=0)
+    else:
+        torch.testing.assert_close(u[1, 1], torch.tensor(floor), atol=1e-4, rtol=0)
+        assert far < floor
+
+
+def test_hier_config_refuses_a_floor_above_zero_and_unknown_greedy_modes():
+    with pytest.raises(ConfigError, match="reward_floor"):
+        tiny_config(**{"hier.reward_floor": "0"})
+    with pytest.raises(ConfigError, match="eval_greedy"):
+        tiny_config(**{"hier.eval_greedy": "mid"})
+
+
 def test_level_networks_shapes_and_masking():
     obs = torch.randint(0, 256, (2, 3, 13, 17, 3), dtype=torch.uint8)
     cond = torch.tensor([[4.0, 4.0, 9.0, 9.0, 1.0]]).expand(2, 3, 5)
@@ -387,6 +420,21 @@ def test_evaluation_makes_only_the_chosen_level_greedy(agent, monkeypatch, greed
         monkeypatch.setattr(net, "act", spy)
     agent.evaluate(4, task="test6", greedy=greedy)
     assert seen["high"] == {want[0]} and seen["low"] == {want[1]}
+
+
+@pytest.mark.parametrize(("mode", "want"), [("high", "high"), ("none", False), ("both", "both")])
+def test_periodic_evaluation_follows_eval_greedy(monkeypatch, mode, want):
+    agent = HierarchicalDTSIL("train12", tiny_config(**{"hier.eval_greedy": mode}))
+    seen = []
+    evaluate = agent.evaluate
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("greedy"))
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(agent, "evaluate", spy)
+    out = agent._periodic_eval()
+    assert seen == [want] and set(out) >= {"test_norm_return", "test_trap_rate"}
 
 
 def test_scores_against_the_planner():
