@@ -1,0 +1,99 @@
+"""Probe of the high-level network's reward floor on trained hierarchical agents.
+
+    python bench/hierarchy_floor_probe.py RUN_DIR [RUN_DIR ...] --shift 25 \
+        --out bench/results/hierarchy/floor_probe.json
+
+The high level's values are ``u = max(u0, propagated)`` with ``u0`` the log-reward map, so a
+propagated value below the map's floor (the log-reward of an unrewarding cell) is invisible.
+This diagnosis lowers the floor of a *trained* network by ``--shift`` nats without touching
+the goal: the reward head's bias goes down by the shift and the goal weight up by the same
+amount (the goal's cell keeps its log-reward; every other cell, apples too, moves down). Each
+run is evaluated zero-shot (the protocol of ``python -m evaluation generalization``) before
+and after, on each task, with each ``--greedy`` mode. A diagnosis only: an agent changed after
+training is not a trained agent, and no result of the project is quoted from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def _commit() -> dict:
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
+                          text=True).stdout.strip()  # fmt: skip
+    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"],
+                           capture_output=True, text=True).stdout.strip()  # fmt: skip
+    return {"commit": head or None, "clean": not dirty}
+
+
+def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes: int,
+          modes: list[str]) -> list[dict]:  # fmt: skip
+    from evaluation.generalization import load_maze_dir
+    from hdtsil import HierarchicalDTSIL
+    from hdtsil.agents.flat import resolve_task
+    from hdtsil.scoring import score_zero_shot
+
+    rows = []
+    specs = [(t, resolve_task(t)) for t in tasks] + [(m, load_maze_dir(m)) for m in mazes]
+    for s in (0.0, shift):
+        agent = HierarchicalDTSIL.load(run)
+        net = agent.high.net
+        with torch.no_grad():
+            net.reward.bias -= s
+            net.goal_weight += s
+        for name, spec in specs:
+            for mode in modes:
+                res = agent.evaluate(episodes, task=spec, greedy=False if mode == "none" else mode)
+                sc = score_zero_shot(spec.structures, res)
+                rows.append({
+                    "run": str(run), "shift": s, "task": name, "greedy": mode,
+                    "episodes": int(res.returns.size), "env_steps_trained": int(agent.env_steps),
+                    "reward_bias": float(net.reward.bias), "goal_weight": float(net.goal_weight),
+                    "normalized_return": float(sc.normalized.mean()),
+                    "gold_rate": float(res.gold.mean()), "trap_rate": float(sc.trapped.mean()),
+                })  # fmt: skip
+                r = rows[-1]
+                print(f"{run.name:>14} shift {s:5.1f} {name:>14} {mode:>5}: "
+                      f"norm {r['normalized_return']:.3f} gold {r['gold_rate']:.2f} "
+                      f"trap {r['trap_rate']:.2f}", flush=True)  # fmt: skip
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path, help="hierarchical run directories")
+    p.add_argument("--shift", type=float, default=25.0, help="nats the floor goes down")
+    p.add_argument("--tasks", default="test6,train12", help="comma-separated tasks")
+    p.add_argument("--mazes", action="append", default=[], help="a directory of .txt mazes")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--greedy", default="none,high", help="comma-separated modes")
+    p.add_argument("--out", type=Path, default=None, help="JSON file to write")
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    tasks = [t for t in a.tasks.split(",") if t]
+    modes = [m for m in a.greedy.split(",") if m]
+    rows = [r for run in a.runs for r in probe(run, a.shift, tasks, a.mazes, a.episodes, modes)]
+    if a.out is not None:
+        from hdtsil.fileio import atomic_write_text
+
+        doc = {
+            "command": "python " + " ".join(shlex.quote(x) for x in [sys.argv[0], *sys.argv[1:]]),
+            **_commit(),
+            "rows": rows,
+        }
+        atomic_write_text(a.out, json.dumps(doc, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
