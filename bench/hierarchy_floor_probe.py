@@ -45,7 +45,7 @@ def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes:
 
     rows = []
     specs = [(t, resolve_task(t)) for t in tasks] + [(m, load_maze_dir(m)) for m in mazes]
-    for s in (0.0, shift):
+    for s in sorted({0.0, float(shift)}):  # --shift 0: the trained agent only
         agent = HierarchicalDTSIL.load(run)
         net = agent.high.net
         with torch.no_grad():
@@ -58,7 +58,7 @@ def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes:
                 rows.append({
                     "run": str(run), "shift": s, "task": name, "greedy": mode,
                     "episodes": int(res.returns.size), "env_steps_trained": int(agent.env_steps),
-                    "reward_bias": float(net.reward.bias), "goal_weight": float(net.goal_weight),
+                    "reward_bias": net.reward.bias.item(), "goal_weight": net.goal_weight.item(),
                     "normalized_return": float(sc.normalized.mean()),
                     "gold_rate": float(res.gold.mean()), "trap_rate": float(sc.trapped.mean()),
                 })  # fmt: skip
@@ -72,7 +72,8 @@ def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="hierarchical run directories")
-    p.add_argument("--shift", type=float, default=25.0, help="nats the floor goes down")
+    p.add_argument("--shift", type=float, default=25.0,
+                   help="nats the floor goes down (0: evaluate the trained agent only)")  # fmt: skip
     p.add_argument("--tasks", default="test6,train12", help="comma-separated tasks")
     p.add_argument("--mazes", action="append", default=[], help="a directory of .txt mazes")
     p.add_argument("--episodes", type=int, default=100)
