@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="hierarchical run directories")
     p.add_argument("--shift", type=float, default=25.0,
-                   help="nats the floor goes down (0: evaluate the trained agent only)")  # fmt: skip
+                   help="nats the floor goes down (0: the trained agent only)")  # fmt: skip
     p.add_argument("--tasks", default="test6,train12", help="comma-separated tasks")
     p.add_argument("--mazes", action="append", default=[], help="a directory of .txt mazes")
     p.add_argument("--episodes", type=int, default=100)
