@@ -1,11 +1,12 @@
 """Summary of hierarchical runs on train12: training and periodic test-set numbers per run.
 
-Reads each run directory's config.json and metrics.csv (and generalization_test6.json when
-the run was evaluated with ``python -m evaluation generalization``) and writes one JSON record
-(command, commit, clean tree, machine) with, per run: c, seed, steps, throughput, the training
-average reward over the last 10 % of the rows, the first step at which the test-set normalised
-return reached ``--threshold`` and the fraction of evaluations at or above it from then on, and
-every periodic evaluation::
+Reads each run directory's config.json and metrics.csv (and the overall numbers of every
+``generalization_*.json`` written by ``python -m evaluation generalization``) and writes one
+JSON record (command, commit, clean tree, machine) with, per run: c, seed, steps, throughput,
+the training average reward over the last 10 % of the rows, the actions of the periodic
+evaluations (``hier.eval_greedy``; ``none``, sampled, for runs made before it existed), the
+first step at which the test-set normalised return reached ``--threshold`` and the fraction of
+evaluations at or above it from then on, and every periodic evaluation::
 
     python bench/hierarchy_summary.py runs/hier/c3_s0 runs/h_s0 runs/hier/c10_s0 \\
         --out bench/results/hierarchy/ablation_c.json
@@ -48,6 +49,7 @@ def summarise(run: Path, threshold: float, upto: float | None) -> dict[str, obje
         "num_cells": int(col["num_cells"][-1]),
         "subgoal_success_last10pct": round(float(np.nanmean(col["subgoal_success"][-tail:])), 3),
         "goal_success_last10pct": round(float(np.nanmean(col["goal_success"][-tail:])), 3),
+        "periodic_eval_greedy": cfg["agent"]["hier"].get("eval_greedy", "none"),
         "test_threshold": threshold,
         "test_first_step_at_threshold": int(ev_steps[above[0]]) if above.size else None,
         "test_fraction_at_threshold_after": (
@@ -64,9 +66,13 @@ def summarise(run: Path, threshold: float, upto: float | None) -> dict[str, obje
             for s, i in zip(ev_steps, np.flatnonzero(evals), strict=True)
         ],
     }
-    gen = run / "generalization_test6.json"
-    if gen.is_file():
-        out["generalization_test6"] = json.loads(gen.read_text())
+    out["generalization"] = {
+        path.stem.removeprefix("generalization_"): {
+            "episodes": doc["episodes"], "greedy": doc["greedy"], **doc["overall"]
+        }
+        for path in sorted(run.glob("generalization_*.json"))
+        for doc in [json.loads(path.read_text())]
+    }  # fmt: skip
     return out
 
 
@@ -80,7 +86,7 @@ def main() -> int:
     load = os.getloadavg()
     results = [summarise(Path(r), args.threshold, args.upto) for r in args.runs]
     for r in results:
-        print({k: v for k, v in r.items() if k not in ("evaluations", "generalization_test6")})
+        print({k: v for k, v in r.items() if k not in ("evaluations", "generalization")})
     write_record(args.out, "hierarchical DTSIL runs on train12 (test6 zero-shot)", results, load)
     return 0
 
