@@ -16,24 +16,11 @@ training is not a trained agent, and no result of the project is quoted from it.
 from __future__ import annotations
 
 import argparse
-import json
-import shlex
-import subprocess
-import sys
+import os
 from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-
-def _commit() -> dict:
-    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
-                          text=True).stdout.strip()  # fmt: skip
-    dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"],
-                           capture_output=True, text=True).stdout.strip()  # fmt: skip
-    return {"commit": head or None, "clean": not dirty}
+from _common import write_record
 
 
 def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes: int,
@@ -53,7 +40,7 @@ def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes:
             net.goal_weight += s
         for name, spec in specs:
             for mode in modes:
-                res = agent.evaluate(episodes, task=spec, greedy=False if mode == "none" else mode)
+                res = agent.evaluate(episodes, task=spec, greedy=mode)
                 sc = score_zero_shot(spec.structures, res)
                 rows.append({
                     "run": str(run), "shift": s, "task": name, "greedy": mode,
@@ -81,18 +68,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="JSON file to write")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
+    load = os.getloadavg()
     tasks = [t for t in a.tasks.split(",") if t]
     modes = [m for m in a.greedy.split(",") if m]
     rows = [r for run in a.runs for r in probe(run, a.shift, tasks, a.mazes, a.episodes, modes)]
     if a.out is not None:
-        from hdtsil.fileio import atomic_write_text
-
-        doc = {
-            "command": "python " + " ".join(shlex.quote(x) for x in [sys.argv[0], *sys.argv[1:]]),
-            **_commit(),
-            "rows": rows,
-        }
-        atomic_write_text(a.out, json.dumps(doc, indent=2) + "\n")
+        write_record(a.out, "hierarchy reward-floor probe (zero-shot)", rows, load)
     return 0
 
 

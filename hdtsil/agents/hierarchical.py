@@ -569,9 +569,8 @@ class HierarchicalDTSIL(AgentBase):
 
         h = self.config.agent.hier
         task = resolve_task(h.eval_task)
-        greedy = False if h.eval_greedy == "none" else h.eval_greedy
         res = self.evaluate(
-            h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=greedy
+            h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=h.eval_greedy
         )
         s = score_zero_shot(task.structures, res)
         while self.next_eval <= self.env_steps:

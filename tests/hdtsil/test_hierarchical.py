@@ -422,8 +422,11 @@ def test_evaluation_makes_only_the_chosen_level_greedy(agent, monkeypatch, greed
     assert seen["high"] == {want[0]} and seen["low"] == {want[1]}
 
 
-@pytest.mark.parametrize(("mode", "want"), [("high", "high"), ("none", False), ("both", "both")])
+@pytest.mark.parametrize(
+    ("mode", "want"), [("high", (True, False)), ("none", (False, False)), ("both", (True, True))]
+)
 def test_periodic_evaluation_follows_eval_greedy(monkeypatch, mode, want):
+    # want: (high level greedy, low level greedy) of the evaluation the agent runs
     agent = HierarchicalDTSIL("train12", tiny_config(**{"hier.eval_greedy": mode}))
     seen = []
     evaluate = agent.evaluate
@@ -434,7 +437,8 @@ def test_periodic_evaluation_follows_eval_greedy(monkeypatch, mode, want):
 
     monkeypatch.setattr(agent, "evaluate", spy)
     out = agent._periodic_eval()
-    assert seen == [want] and set(out) >= {"test_norm_return", "test_trap_rate"}
+    assert [greedy_levels(g) for g in seen] == [want]
+    assert set(out) >= {"test_norm_return", "test_trap_rate"}
 
 
 def test_scores_against_the_planner():
