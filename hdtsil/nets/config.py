@@ -28,6 +28,11 @@ class NetConfig:
     """Attend over the demonstration part; False gives the plain recurrent PPO network."""
     demo_encoder: Literal["gru", "fc"] = "gru"
     """gru: demo states' FC features run through the shared GRU (from zero); fc: used as is."""
+    demo_offset_scale: float = 0.0
+    """0: the demo states enter as they are (B.2). A positive value: each demo state enters
+    as its offset from the agent's own embedding at that step (network view, every input
+    dimension), times this factor, through its own FC layer (``demo_embed``); the demo is
+    then encoded afresh at every step (no sharing of part encodings)."""
     mlp_units: tuple[int, ...] = (64, 64)
     """Hidden layers (tanh) of the MLP observation encoder; the last is its output size."""
     cnn_units: int = 512
@@ -62,5 +67,9 @@ class NetConfig:
         for name in ("embed_units", "hidden_size", "attention_units", "cnn_units"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"NetConfig.{name} must be positive, got {getattr(self, name)}")
+        if not self.demo_offset_scale >= 0:
+            raise ValueError(
+                f"NetConfig.demo_offset_scale must be >= 0, got {self.demo_offset_scale}"
+            )
         if not self.mlp_units or any(u <= 0 for u in self.mlp_units):
             raise ValueError(f"NetConfig.mlp_units {self.mlp_units} must be positive sizes")

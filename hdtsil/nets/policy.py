@@ -15,6 +15,11 @@ observation o_t. The network:
 5. ``[readout, h_t, obs features]`` -> linear policy head (categorical or Gaussian) and linear
    value head.
 
+Demo offsets (``demo_offset_scale > 0``, a departure from B.2 for the point mazes): step 1
+sees each demo state as its offset from the agent's own embedding at that step, times the
+scale, through a separate FC layer (``demo_embed``): "where the demonstration goes from here"
+instead of "where it is", so moving toward it is nearly a linear function of the input.
+
 ``use_demo=False`` drops steps 3-4 (same network otherwise): the recurrent PPO, PPO+EXP and
 PPO+SIL baselines.
 
@@ -156,6 +161,9 @@ class TrajectoryPolicy(nn.Module):
             self.att_key = nn.Linear(enc_dim, config.attention_units)
             self.att_v = nn.Linear(config.attention_units, 1, bias=False)
             feat += enc_dim
+        self.offsets = self.use_demo and config.demo_offset_scale > 0
+        if self.offsets:
+            self.demo_embed = nn.Linear(len(dims), config.embed_units)
 
         if isinstance(action_space, gym.spaces.Discrete):
             self.continuous = False
@@ -176,6 +184,8 @@ class TrajectoryPolicy(nn.Module):
         self._encoding_modules: tuple[nn.Module, ...] = ()
         if self.use_demo:
             self._encoding_modules = (self.embed, self.gru, self.att_key)
+            if self.offsets:
+                self._encoding_modules += (self.demo_embed,)
         self._init_parameters(torch.Generator().manual_seed(int(seed)))
 
     # ------------------------------------------------------------------ set-up
@@ -290,13 +300,17 @@ class TrajectoryPolicy(nn.Module):
         x = d.transpose(0, 1)
         return x, x.new_zeros(x.shape[1], self.hidden_size), None
 
+    def _demo_features(self, parts: Tensor) -> Tensor:
+        """FC features (K, M, E) of demo parts (K, M, D): ``demo_embed`` for offsets."""
+        return F.relu((self.demo_embed if self.offsets else self.embed)(parts))
+
     def _encode_parts(self, parts: Tensor, mask: Tensor) -> Tensor:
         """Encoder outputs (K, M, E) for K demo parts (K, M, D) with prefix masks (K, M).
 
         The GRU runs over all M states from zero; padding comes after the valid states, so it
         can only change the outputs at padded positions, which the attention ignores.
         """
-        d = F.relu(self.embed(parts))
+        d = self._demo_features(parts)
         if self.config.demo_encoder == "fc":
             return d
         return self._unroll_many([self._part_sequences(d)])[0].transpose(0, 1).contiguous()
@@ -351,6 +365,16 @@ class TrajectoryPolicy(nn.Module):
             if not outer:
                 self._demo_cache = None
 
+    def _parts(self, demo: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """:meth:`_unique_parts`, or with offsets (each step's part its own) every step's part
+        as it is, in the same env-major order."""
+        if not self.offsets:
+            return self._unique_parts(demo, mask)
+        t, b, m1, d = demo.shape
+        mask_bt = mask.transpose(0, 1).reshape(b * t, m1)
+        ids = torch.arange(b * t, device=demo.device)
+        return demo.transpose(0, 1).reshape(b * t, m1, d), mask_bt, ids, mask_bt
+
     def _unique_parts(self, demo: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The K distinct parts (K, M, D) of a (T, B) batch with their masks (K, M), the part
         of each step (BT,) and each step's mask (BT, M), steps in env-major order (b, t)."""
@@ -384,7 +408,8 @@ class TrajectoryPolicy(nn.Module):
         return readout.reshape(b, t, -1).transpose(0, 1)
 
     def _uses_cache(self, t: int) -> bool:
-        return t == 1 and self._caching and not torch.is_grad_enabled()  # in demo_cache()
+        # in demo_cache(); offsets change with the agent's every step, so they are not kept
+        return t == 1 and self._caching and not torch.is_grad_enabled() and not self.offsets
 
     def _attend(self, hs: Tensor, demo: Tensor, mask: Tensor) -> Tensor:
         """Readout (T, B, E) of hidden states (T, B, H) over demo parts encoded on their own
@@ -396,7 +421,7 @@ class TrajectoryPolicy(nn.Module):
             ids = torch.arange(b, device=demo.device)
             mask_bt = mask[0]
         else:
-            demo_u, mask_u, ids, mask_bt = self._unique_parts(demo, mask)
+            demo_u, mask_u, ids, mask_bt = self._parts(demo, mask)
             enc_u, keys_u = self._part_keys(demo_u, mask_u)  # (K, M, E/A)
         return self._readout(hs, enc_u, keys_u, ids, mask_bt)
 
@@ -405,8 +430,8 @@ class TrajectoryPolicy(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """Hidden states (T, B, H) and readouts (T, B, E): the agent's steps and the distinct
         demo parts (each from a zero state) in one packed GRU unroll."""
-        demo_u, mask_u, ids, mask_bt = self._unique_parts(demo, mask)
-        d = F.relu(self.embed(demo_u))  # (K, M, E)
+        demo_u, mask_u, ids, mask_bt = self._parts(demo, mask)
+        d = self._demo_features(demo_u)  # (K, M, E)
         hs, enc = self._unroll_many([(x, h0, reset), self._part_sequences(d)])
         enc_u = enc.transpose(0, 1).contiguous()  # (K, M, E)
         return hs, self._readout(hs, enc_u, self.att_key(enc_u), ids, mask_bt)
@@ -429,6 +454,9 @@ class TrajectoryPolicy(nn.Module):
         obs, emb, demo, demo_mask, reset, h0 = self._inputs(obs, emb, demo, demo_mask, reset, h0)
         t, b = emb.shape[:2]
         x = F.relu(self.embed(emb))
+        if self.offsets:  # each demo state relative to the agent's own, padding kept at zero
+            scale = self.config.demo_offset_scale
+            demo = (demo - emb[:, :, None, :]) * (demo_mask[..., None] * scale)
         if self.use_demo and self.config.demo_encoder == "gru" and not self._uses_cache(t):
             hs, readout = self._unroll_with_parts(x, reset, h0, demo, demo_mask)
             feats = [readout, hs]
