@@ -377,10 +377,11 @@ def test_policy_initialisation_is_seeded():
     assert not torch.equal(a.embed.weight, c.embed.weight)
 
 
+@pytest.mark.parametrize("offsets", [0.0, 10.0])
 @pytest.mark.parametrize("gru_backend", GRU_BACKENDS)
 @pytest.mark.parametrize("demo_encoder", ["gru", "fc"])
-def test_reset_mid_sequence_equals_fresh_start(demo_encoder, gru_backend):
-    pol = tiny_policy(demo_encoder=demo_encoder, gru_backend=gru_backend)
+def test_reset_mid_sequence_equals_fresh_start(demo_encoder, gru_backend, offsets):
+    pol = tiny_policy(demo_encoder=demo_encoder, gru_backend=gru_backend, demo_offset_scale=offsets)
     obs, emb, demo, mask, reset, h0 = inputs(7, 3, seed=5)
     reset[3] = True
     full = pol(obs, emb, demo, mask, reset, h0)
@@ -454,9 +455,10 @@ def test_sequence_forward_equals_stepping(seed, resets, switch_at, continuous):
     torch.testing.assert_close(h, seq.h, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("offsets", [0.0, 10.0])
 @pytest.mark.parametrize("demo_encoder", ["gru", "fc"])
-def test_padded_demo_states_do_not_change_output(demo_encoder):
-    pol = tiny_policy(demo_encoder=demo_encoder)
+def test_padded_demo_states_do_not_change_output(demo_encoder, offsets):
+    pol = tiny_policy(demo_encoder=demo_encoder, demo_offset_scale=offsets)
     obs, emb, demo, mask, reset, h0 = inputs(4, 3, seed=8)
     mask[:] = torch.tensor([True, True, False, False])
     base = pol(obs, emb, demo, mask, reset, h0)
@@ -564,3 +566,83 @@ def test_parts_shared_across_envs_and_steps_give_per_env_results():
         torch.testing.assert_close(one.value[:, 0], full.value[:, e], atol=1e-6, rtol=1e-5)
         torch.testing.assert_close(one.dist.logits[:, 0], full.dist.logits[:, e], atol=1e-6,
                                    rtol=1e-5)  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- demo offsets
+
+
+def offsets_reference(pol, emb, demo, mask, reset, h0):
+    """The slow reference of ``demo_offset_scale``: logits and values (T, B) written out step
+    by step, environment by environment, with the modules of ``pol`` (no obs encoder)."""
+    s = pol.config.demo_offset_scale
+    hs = grucell_reference(pol.gru, torch.relu(pol.embed(emb)), h0, reset)
+    t_len, b_len = emb.shape[:2]
+    logits = torch.zeros(t_len, b_len, pol.pi_head.linear.out_features)
+    values = torch.zeros(t_len, b_len)
+    for t in range(t_len):
+        for b in range(b_len):
+            valid = mask[t, b]
+            rel = (demo[t, b][valid] - emb[t, b]) * s  # (V, D) the valid states only
+            enc = torch.relu(pol.demo_embed(rel))
+            if pol.config.demo_encoder == "gru":
+                h, out = torch.zeros(1, pol.hidden_size), []
+                for j in range(enc.shape[0]):
+                    h = pol.gru(enc[j : j + 1], h)
+                    out.append(h[0])
+                enc = torch.stack(out)
+            score = pol.att_v(torch.tanh(pol.att_query(hs[t, b]) + pol.att_key(enc)))[:, 0]
+            readout = (torch.softmax(score, 0)[:, None] * enc).sum(0)
+            feat = torch.cat([readout, hs[t, b]])
+            logits[t, b] = pol.pi_head.linear(feat)
+            values[t, b] = pol.v_head(feat)[0]
+    return logits, values
+
+
+@pytest.mark.parametrize("demo_encoder", ["gru", "fc"])
+def test_demo_offsets_match_a_written_out_reference(demo_encoder):
+    """demo_offset_scale > 0: every demo state enters as (state - the agent's embedding at
+    that step) * scale through demo_embed; padding is ignored; resets as usual."""
+    pol = tiny_policy(demo_encoder=demo_encoder, demo_offset_scale=7.5)
+    obs, emb, demo, mask, reset, h0 = inputs(5, 3, seed=21, switch_at=2)
+    reset[3, 1] = True
+    out = pol(obs, emb, demo, mask, reset, h0)
+    logits, values = offsets_reference(pol, emb, demo, mask, reset, h0)
+    torch.testing.assert_close(out.dist.logits, logits, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(out.value, values, atol=1e-5, rtol=1e-4)
+
+
+def test_demo_offsets_see_only_relative_positions():
+    """The demo path's input is unchanged when the agent and the demonstration move
+    together; a demonstration moved alone changes the output."""
+    pol = tiny_policy(demo_encoder="fc", demo_offset_scale=3.0)
+    obs, emb, demo, mask, reset, h0 = inputs(3, 2, seed=22)
+    seen = []
+    pol.demo_embed.register_forward_hook(lambda mod, args, out: seen.append(args[0].clone()))
+    pol(obs, emb, demo, mask, reset, h0)
+    pol(obs, emb + 0.25, demo + 0.25, mask, reset, h0)
+    torch.testing.assert_close(seen[0], seen[1])
+    moved = pol(obs, emb, demo + 0.25, mask, reset, h0).value
+    assert not torch.allclose(moved, pol(obs, emb, demo, mask, reset, h0).value, atol=1e-5)
+
+
+def test_demo_offsets_collection_steps_equal_the_sequence_forward():
+    """Inside demo_cache() a policy with offsets encodes each step's part afresh (the agent
+    moves while the part stays): stepping with act()/value() equals the sequence forward."""
+    pol = tiny_policy(BOX, demo_offset_scale=10.0)
+    obs, emb, demo, mask, reset, h0 = inputs(5, 3, seed=23)  # one part throughout
+    seq = pol(obs, emb, demo, mask, reset, h0)
+    h = h0
+    with pol.demo_cache():
+        for t in range(5):
+            v = pol.value(None, emb[t], demo[t], mask[t], reset[t], h)
+            torch.testing.assert_close(v, seq.value[t].detach(), atol=1e-5, rtol=1e-4)
+            step = pol(None, emb[t : t + 1], demo[t : t + 1], mask[t : t + 1],
+                       reset[t : t + 1], h)  # fmt: skip
+            h = step.h
+    assert pol._demo_cache is None
+
+
+def test_demo_offset_scale_is_checked():
+    with pytest.raises(ValueError, match="demo_offset_scale"):
+        NetConfig(demo_offset_scale=-1.0)
+    assert not hasattr(tiny_policy(), "demo_embed")
