@@ -465,7 +465,13 @@ def _deep_sea(algo: str) -> AgentConfig:
     return replace(
         base,
         ppo=replace(base.ppo, lr=2.5e-4, num_steps=30, bootstrap_truncated=False),
-        net=replace(base.net, encoder="mlp", use_demo=uses_demo),
+        net=replace(
+            base.net,
+            encoder="mlp",
+            use_demo=uses_demo,
+            demo_encoder="fc",
+            demo_offset_scale=10.0 if uses_demo else 0.0,
+        ),
         sl=replace(base.sl, lr=2.5e-4),
         imitation=replace(base.imitation, part_len=10, lookahead=10),
         buffer=replace(base.buffer, top_k=1),
@@ -492,14 +498,25 @@ def _point_maze(algo: str) -> AgentConfig:
     demonstration: the policy's own noise there kept the trap's drift, docs/tasks.md); the
     top-10 exploitation candidates are only trajectories with the buffer's best total
     (``buffer.exploit_gap = 0``, Alg. 2's "reaching the near-optimal score": without it the
-    ten best hold trajectories that end in the trap, whatever the agent has found).
+    ten best hold trajectories that end in the trap, whatever the agent has found); the demo
+    states enter the network as offsets from the agent's own embedding, times 10 (a cell of
+    the 0.1 grid is then 1 unit of input), attended directly (``net.demo_offset_scale = 10``,
+    ``net.demo_encoder = "fc"``): with the absolute states and J = 0 the policy followed
+    about one demonstration in six and a seed ignored its demonstrations for 2M steps
+    (bench/results/point_maze/README.md).
     """
     uses_demo = algo in ("dtsil", "dtra")
     base = _apple_gold(algo)
     return replace(
         base,
         ppo=replace(base.ppo, lr=1e-4, bootstrap_truncated=True, ent_coef=0.0),
-        net=replace(base.net, encoder="mlp", use_demo=uses_demo),
+        net=replace(
+            base.net,
+            encoder="mlp",
+            use_demo=uses_demo,
+            demo_encoder="fc",
+            demo_offset_scale=10.0 if uses_demo else 0.0,
+        ),
         sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
         imitation=replace(base.imitation, part_len=10, lookahead=10, after_demo="random"),
         buffer=replace(base.buffer, top_k=10, exploit_gap=0.0),

@@ -186,6 +186,8 @@ def test_tasks_and_defaults():
     assert a.ppo.lr == 1e-4 and a.imitation.part_len == a.imitation.lookahead == 10
     assert a.sl.updates_below == a.sl.updates_above == 0 and a.buffer.top_k == 10
     assert a.ppo.bootstrap_truncated
+    assert a.net.demo_offset_scale == 10 and a.net.demo_encoder == "fc"
+    assert default_config("pointmaze1", "ppo", family="point_maze").agent.net.demo_offset_scale == 0
     assert default_config("pointmaze2", "ppo_exp", family="point_maze").agent.exploration.coef == 1
 
 
