@@ -221,10 +221,16 @@ def ray_readings(
     n = pos.shape[0]
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / _DIRS  # (R, 2); inf along an axis the ray does not move on
-        lo = (boxes[None, None, :, :2] - pos[:, None, None, :]) * inv[None, :, None, :]
-        hi = (boxes[None, None, :, 2:] - pos[:, None, None, :]) * inv[None, :, None, :]
-        near = np.nan_to_num(np.minimum(lo, hi), nan=-np.inf).max(axis=-1)  # (N, R, K)
-        far = np.nan_to_num(np.maximum(lo, hi), nan=np.inf).min(axis=-1)
+        # Per axis, (N, R, K) arrays: the entry and exit distances of each ray into each box's
+        # slab (0 * inf = nan where a ray lies on a slab's edge: that axis does not bound it).
+        near = far = None
+        for a in (0, 1):
+            p, i = pos[:, a, None, None], inv[None, :, a, None]
+            lo, hi = (boxes[:, a] - p) * i, (boxes[:, 2 + a] - p) * i
+            a_near = np.nan_to_num(np.minimum(lo, hi), copy=False, nan=-np.inf)
+            a_far = np.nan_to_num(np.maximum(lo, hi, out=lo), copy=False, nan=np.inf)
+            near = a_near if near is None else np.maximum(near, a_near, out=near)
+            far = a_far if far is None else np.minimum(far, a_far, out=far)
     hit = (far >= np.maximum(near, 0.0)) & present[:, None, :]
     t = np.where(hit, np.maximum(near, 0.0), np.inf)
     first = t.argmin(axis=-1)  # (N, R)

@@ -113,6 +113,58 @@ def test_time_limit_truncates_and_the_start_is_noisy():
     assert info["embedding"].shape == (3,)
 
 
+def _ray_reference(pos, boxes, kinds, present):
+    """The range sensor written out ray by ray and box by box (slab test in scalars): per
+    ray (distance / 6 or 1, the kind met or -1), and the gap to the second-nearest box."""
+    out = []
+    for r in range(8):
+        dx, dy = np.cos(r * np.pi / 4), np.sin(r * np.pi / 4)
+        hits = []
+        for k, (x0, y0, x1, y1) in enumerate(boxes):
+            if not present[k]:
+                continue
+            t_near, t_far = 0.0, np.inf
+            for p, d, lo, hi in ((pos[0], dx, x0, x1), (pos[1], dy, y0, y1)):
+                if d == 0.0:
+                    if not lo <= p <= hi:
+                        t_near = np.inf
+                    continue
+                a, b = (lo - p) / d, (hi - p) / d
+                t_near, t_far = max(t_near, min(a, b)), min(t_far, max(a, b))
+            if t_near <= t_far:
+                hits.append((t_near, k))
+        hits.sort()
+        t, k = hits[0]
+        gap = hits[1][0] - t if len(hits) > 1 else np.inf
+        out.append((t / 6.0, int(kinds[k]), gap) if t <= 6.0 else (1.0, -1, gap))
+    return out
+
+
+@pytest.mark.parametrize("maze", ["pointmaze1", "pointmaze2"])
+def test_range_sensor_matches_a_ray_by_ray_reference(maze):
+    from tasks.point_maze import _boxes, ray_readings
+
+    lay = layout(maze)
+    boxes, kinds = _boxes(lay)
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(2.5, 19.5, (40, 2))
+    pos[:5] = np.asarray(lay.start)  # the start: on the axes of several box edges
+    present = rng.random((40, len(boxes))) < 0.85
+    present[:, : len(lay.walls)] = True
+    got = ray_readings(pos, boxes, kinds, present).reshape(40, 8, 7)
+    checked = 0
+    for n in range(40):
+        for r, (dist, kind, gap) in enumerate(_ray_reference(pos[n], boxes, kinds, present[n])):
+            assert got[n, r, 0] == pytest.approx(dist, abs=1e-6)
+            if gap > 1e-9:  # no tie between two boxes at the same distance
+                onehot = np.zeros(6, np.float32)
+                if kind >= 0:
+                    onehot[kind] = 1.0
+                np.testing.assert_array_equal(got[n, r, 1:], onehot)
+                checked += 1
+    assert checked > 200
+
+
 def test_observation_sees_walls_doors_and_keys():
     env = PointMazeEnv("pointmaze1")
     obs, _ = env.reset(seed=0)
