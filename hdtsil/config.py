@@ -465,13 +465,7 @@ def _deep_sea(algo: str) -> AgentConfig:
     return replace(
         base,
         ppo=replace(base.ppo, lr=2.5e-4, num_steps=30, bootstrap_truncated=False),
-        net=replace(
-            base.net,
-            encoder="mlp",
-            use_demo=uses_demo,
-            demo_encoder="fc",
-            demo_offset_scale=10.0 if uses_demo else 0.0,
-        ),
+        net=replace(base.net, encoder="mlp", use_demo=uses_demo),
         sl=replace(base.sl, lr=2.5e-4),
         imitation=replace(base.imitation, part_len=10, lookahead=10),
         buffer=replace(base.buffer, top_k=1),

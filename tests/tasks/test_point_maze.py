@@ -240,6 +240,9 @@ def test_tasks_and_defaults():
     assert a.ppo.bootstrap_truncated
     assert a.net.demo_offset_scale == 10 and a.net.demo_encoder == "fc"
     assert default_config("pointmaze1", "ppo", family="point_maze").agent.net.demo_offset_scale == 0
+    for task, family in (("deepsea30", "deep_sea"), ("apple_gold", "apple_gold")):
+        net = default_config(task, "dtsil", family=family).agent.net  # B.2's absolute demo
+        assert net.demo_offset_scale == 0 and net.demo_encoder == "gru", task
     assert default_config("pointmaze2", "ppo_exp", family="point_maze").agent.exploration.coef == 1
 
 
