@@ -495,8 +495,8 @@ def _point_maze(algo: str) -> AgentConfig:
     ten best hold trajectories that end in the trap, whatever the agent has found); the demo
     states enter the network as offsets from the agent's own embedding, times 10 (a cell of
     the 0.1 grid is then 1 unit of input), attended directly (``net.demo_offset_scale = 10``,
-    ``net.demo_encoder = "fc"``): with the absolute states and J = 0 the policy followed
-    about one demonstration in six and a seed ignored its demonstrations for 2M steps
+    ``net.demo_encoder = "fc"``): with the absolute states and J = 0 a seed's success ratio
+    averaged 0.13 over 1.8M steps, its policy ignoring which demonstration it was shown
     (bench/results/point_maze/README.md).
     """
     uses_demo = algo in ("dtsil", "dtra")
