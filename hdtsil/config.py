@@ -90,6 +90,9 @@ class ImitationConfig:
     """What acts once nothing is left to follow (the demonstration completed, or empty):
     ``policy``, the policy shown no demo part (the official release); ``random``, uniform
     random actions, left out of the PPO policy loss (the point mazes; docs/tasks.md)."""
+    random_hold: int = 1
+    """With ``after_demo = "random"``: each random draw is repeated for this many steps (a
+    fresh draw when the random phase starts; 1: a new draw every step)."""
 
     def __post_init__(self) -> None:
         c = type(self)
@@ -102,6 +105,7 @@ class ImitationConfig:
             self.after_demo,
         )
         _require(self.lookahead >= 1, c, "lookahead", "must be >= 1", self.lookahead)
+        _require(self.random_hold >= 1, c, "random_hold", "must be >= 1", self.random_hold)
         _require(self.r_im >= 0, c, "r_im", "must be >= 0", self.r_im)
         _require(
             0 <= self.switch_margin < self.part_len,

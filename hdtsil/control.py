@@ -186,7 +186,8 @@ class RandomAfterDemoController(PolicyController):
     literally. The policy still runs on every step (its values, recurrent state and the
     value of every state are those of the policy); the random steps are marked
     ``acted = False`` so PPO leaves them out of its policy loss. Random actions come from a
-    numpy generator of their own."""
+    numpy generator of their own; with ``hold`` > 1 each env's draw is repeated for ``hold``
+    steps (a fresh draw when its random phase starts, on a reset, or when the hold runs out)."""
 
     def __init__(
         self,
@@ -197,10 +198,16 @@ class RandomAfterDemoController(PolicyController):
         action_space: spaces.Space,
         random_seed: int,
         deterministic: bool = False,
+        hold: int = 1,
     ) -> None:
         super().__init__(policy, seed, use_obs, sees_condition, deterministic)
+        if hold < 1:
+            raise ValueError(f"RandomAfterDemoController hold must be >= 1, got {hold}")
         self.action_space = action_space
         self.random = np.random.default_rng(random_seed)
+        self.hold = int(hold)
+        self._held: np.ndarray | None = None  # (N, ...) the current draw per env
+        self._left = np.zeros(0, dtype=np.int64)  # steps it is still held for
 
     def act(
         self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
@@ -210,18 +217,36 @@ class RandomAfterDemoController(PolicyController):
             return step
         free = ~np.asarray(cond.mask).any(axis=-1)
         actions = step.actions
+        if self.hold > 1:
+            if self._held is None or len(self._held) != len(free):
+                self._held = np.zeros((len(free), *actions.shape[1:]), dtype=actions.dtype)
+                self._left = np.zeros(len(free), dtype=np.int64)
+            self._left[~free | np.asarray(reset, dtype=bool)] = 0  # a new random phase
         if free.any():
             random = random_actions(self.action_space, self.random, len(free))
+            if self.hold > 1:
+                assert self._held is not None
+                draw = free & (self._left == 0)
+                self._held[draw] = random[draw]
+                self._left[draw] = self.hold
+                self._left[free] -= 1
+                random = self._held
             where = free[:, None] if actions.ndim > 1 else free
             actions = np.where(where, random, actions).astype(actions.dtype)
         return ControlStep(actions, step.log_prob, step.value, acted=~free)
 
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "random": self.random.bit_generator.state}
+        state = {**super().state_dict(), "random": self.random.bit_generator.state}
+        if self._held is not None:
+            state["held"], state["held_left"] = self._held.copy(), self._left.copy()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         restore_generator(self.random, state["random"], "controller.random")
+        if "held" in state:
+            self._held = np.array(state["held"])
+            self._left = np.array(state["held_left"], dtype=np.int64)
 
 
 def random_actions(space: spaces.Space, rng: np.random.Generator, n: int) -> np.ndarray:

@@ -176,13 +176,15 @@ def build_collector(
     deterministic: bool = False,
     frame_stack: int = 0,
     random_after_demo: bool = False,
+    random_hold: int = 1,
 ) -> Collector:
     """The collector of a flat method: its controller, demo source and learning reward.
 
     The policy acts for every method that learns (conditioned on the demo part when the method
     is demo-conditioned; with ``random_after_demo``, uniform random actions once the
-    demonstration is completed); DTRA replays the demo's actions, then acts at random. Every
-    method hands its finished episodes to the buffer.
+    demonstration is completed, each draw held for ``random_hold`` steps); DTRA replays the
+    demo's actions, then acts at random. Every method hands its finished episodes to the
+    buffer.
     """
     if algo.uses_demo and follower is None:
         raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
@@ -197,7 +199,7 @@ def build_collector(
         if random_after_demo and algo.uses_demo:
             controller: Any = RandomAfterDemoController(
                 policy, action_seed, action_space=env.single_action_space,
-                random_seed=random_seed, **kw,
+                random_seed=random_seed, hold=random_hold, **kw,
             )  # fmt: skip
         else:
             controller = PolicyController(policy, action_seed, **kw)
@@ -238,6 +240,7 @@ def collector_options(task: Any, agent: AgentConfig, algo: AlgoSpec) -> dict[str
         "record_obs": obs_input and (agent.buffer.store_obs or algo.sil),
         "frame_stack": int(getattr(task, "frame_stack", 0) or 0),
         "random_after_demo": agent.imitation.after_demo == "random",
+        "random_hold": agent.imitation.random_hold,
     }
 
 
@@ -388,6 +391,8 @@ class FlatDTSIL(AgentBase):
         """K > 1: finished episodes (and the buffer) keep newest frames (hdtsil.framestack)."""
         self.random_after_demo: bool = opts["random_after_demo"]
         """Uniform random actions once a demonstration is completed (imitation.after_demo)."""
+        self.random_hold: int = opts["random_hold"]
+        """Steps each such random action is held (imitation.random_hold)."""
         self.collector: Collector | RemoteCollector
         if cfg.collectors:
             close = getattr(env, "close", None)
@@ -598,6 +603,7 @@ class FlatDTSIL(AgentBase):
             random_seed=seed + 2,
             deterministic=greedy,
             random_after_demo=self.random_after_demo,
+            random_hold=self.random_hold,
         )
         col.sinks = []  # evaluation episodes do not enter even the copied buffer
         ids = tuple(getattr(task, "structure_ids", ()) or ())
