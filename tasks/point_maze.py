@@ -209,6 +209,19 @@ _DIRS = np.stack(
 )
 
 
+def _slab(pos: np.ndarray, boxes: np.ndarray, a: int) -> tuple[np.ndarray, np.ndarray]:
+    """Entry and exit distances (N, R, K) of every ray into every box's slab along axis ``a``
+    (0 * inf = nan where a ray lies on a slab's edge without moving along ``a``: that axis
+    then does not bound it, -inf / +inf)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / _DIRS[None, :, a, None]  # inf where the ray does not move along a
+        p = pos[:, a, None, None]
+        lo, hi = (boxes[:, a] - p) * inv, (boxes[:, 2 + a] - p) * inv
+        near = np.nan_to_num(np.minimum(lo, hi), copy=False, nan=-np.inf)
+        far = np.nan_to_num(np.maximum(lo, hi, out=lo), copy=False, nan=np.inf)
+    return near, far
+
+
 def ray_readings(
     pos: np.ndarray, boxes: np.ndarray, kinds: np.ndarray, present: np.ndarray
 ) -> np.ndarray:
@@ -219,18 +232,9 @@ def ray_readings(
     picked keys are gone). Slab intersection of every ray with every box, all at once.
     """
     n = pos.shape[0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / _DIRS  # (R, 2); inf along an axis the ray does not move on
-        # Per axis, (N, R, K) arrays: the entry and exit distances of each ray into each box's
-        # slab (0 * inf = nan where a ray lies on a slab's edge: that axis does not bound it).
-        near = far = None
-        for a in (0, 1):
-            p, i = pos[:, a, None, None], inv[None, :, a, None]
-            lo, hi = (boxes[:, a] - p) * i, (boxes[:, 2 + a] - p) * i
-            a_near = np.nan_to_num(np.minimum(lo, hi), copy=False, nan=-np.inf)
-            a_far = np.nan_to_num(np.maximum(lo, hi, out=lo), copy=False, nan=np.inf)
-            near = a_near if near is None else np.maximum(near, a_near, out=near)
-            far = a_far if far is None else np.minimum(far, a_far, out=far)
+    (near_x, far_x), (near_y, far_y) = _slab(pos, boxes, 0), _slab(pos, boxes, 1)
+    near = np.maximum(near_x, near_y, out=near_x)  # (N, R, K)
+    far = np.minimum(far_x, far_y, out=far_x)
     hit = (far >= np.maximum(near, 0.0)) & present[:, None, :]
     t = np.where(hit, np.maximum(near, 0.0), np.inf)
     first = t.argmin(axis=-1)  # (N, R)
