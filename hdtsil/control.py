@@ -206,8 +206,14 @@ class RandomAfterDemoController(PolicyController):
         self.action_space = action_space
         self.random = np.random.default_rng(random_seed)
         self.hold = int(hold)
-        self._held: np.ndarray | None = None  # (N, ...) the current draw per env
+        shape, dtype = action_layout(action_space)
+        self._held = np.zeros((0, *shape), dtype=dtype)  # (N, ...) the current draw per env
         self._left = np.zeros(0, dtype=np.int64)  # steps it is still held for
+
+    def start(self, num_envs: int) -> None:
+        super().start(num_envs)
+        self._held = np.zeros((num_envs, *self._held.shape[1:]), dtype=self._held.dtype)
+        self._left = np.zeros(num_envs, dtype=np.int64)
 
     def act(
         self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
@@ -218,14 +224,10 @@ class RandomAfterDemoController(PolicyController):
         free = ~np.asarray(cond.mask).any(axis=-1)
         actions = step.actions
         if self.hold > 1:
-            if self._held is None or len(self._held) != len(free):
-                self._held = np.zeros((len(free), *actions.shape[1:]), dtype=actions.dtype)
-                self._left = np.zeros(len(free), dtype=np.int64)
             self._left[~free | np.asarray(reset, dtype=bool)] = 0  # a new random phase
         if free.any():
             random = random_actions(self.action_space, self.random, len(free))
             if self.hold > 1:
-                assert self._held is not None
                 draw = free & (self._left == 0)
                 self._held[draw] = random[draw]
                 self._left[draw] = self.hold
@@ -237,7 +239,7 @@ class RandomAfterDemoController(PolicyController):
 
     def state_dict(self) -> dict[str, Any]:
         state = {**super().state_dict(), "random": self.random.bit_generator.state}
-        if self._held is not None:
+        if self.hold > 1:
             state["held"], state["held_left"] = self._held.copy(), self._left.copy()
         return state
 
