@@ -184,8 +184,6 @@ class TrajectoryPolicy(nn.Module):
         self._encoding_modules: tuple[nn.Module, ...] = ()
         if self.use_demo:
             self._encoding_modules = (self.embed, self.gru, self.att_key)
-            if self.offsets:
-                self._encoding_modules += (self.demo_embed,)
         self._init_parameters(torch.Generator().manual_seed(int(seed)))
 
     # ------------------------------------------------------------------ set-up
