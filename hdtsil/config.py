@@ -501,13 +501,26 @@ def _point_maze(algo: str) -> AgentConfig:
     the 0.1 grid is then 1 unit of input), attended directly (``net.demo_offset_scale = 10``,
     ``net.demo_encoder = "fc"``): with the absolute states and J = 0 a seed's success ratio
     averaged 0.13 over 1.8M steps, its policy ignoring which demonstration it was shown
-    (bench/results/point_maze/README.md).
+    (bench/results/point_maze/README.md); each random action after the demonstration is held
+    for 10 steps (``imitation.random_hold = 10``: a 10-step push crosses a cell, where a new draw
+    every step mostly jitters in place); the demo-conditioned algorithms' advantages are not
+    normalised (``ppo.norm_adv = False``): while the policy follows little of its
+    demonstrations most minibatches hold no imitation reward, their advantages are the value
+    function's errors (value loss near 1e-6), and normalising them to unit scale drove the
+    policy away from every demonstration in a seed that then never followed one
+    (docs/tasks.md).
     """
     uses_demo = algo in ("dtsil", "dtra")
     base = _apple_gold(algo)
     return replace(
         base,
-        ppo=replace(base.ppo, lr=1e-4, bootstrap_truncated=True, ent_coef=0.0),
+        ppo=replace(
+            base.ppo,
+            lr=1e-4,
+            bootstrap_truncated=True,
+            ent_coef=0.0,
+            norm_adv=not uses_demo,
+        ),
         net=replace(
             base.net,
             encoder="mlp",
@@ -516,7 +529,9 @@ def _point_maze(algo: str) -> AgentConfig:
             demo_offset_scale=10.0 if uses_demo else 0.0,
         ),
         sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
-        imitation=replace(base.imitation, part_len=10, lookahead=10, after_demo="random"),
+        imitation=replace(
+            base.imitation, part_len=10, lookahead=10, after_demo="random", random_hold=10
+        ),
         buffer=replace(base.buffer, top_k=10, exploit_gap=0.0),
         exploration=replace(base.exploration, coef=1.0),
     )

@@ -239,10 +239,15 @@ def test_tasks_and_defaults():
     assert a.sl.updates_below == a.sl.updates_above == 0 and a.buffer.top_k == 10
     assert a.ppo.bootstrap_truncated
     assert a.net.demo_offset_scale == 10 and a.net.demo_encoder == "fc"
-    assert default_config("pointmaze1", "ppo", family="point_maze").agent.net.demo_offset_scale == 0
+    assert a.imitation.after_demo == "random" and a.imitation.random_hold == 10
+    assert not a.ppo.norm_adv  # the demo-conditioned algorithms only
+    ppo = default_config("pointmaze1", "ppo", family="point_maze").agent
+    assert ppo.net.demo_offset_scale == 0 and ppo.ppo.norm_adv
     for task, family in (("deepsea30", "deep_sea"), ("apple_gold", "apple_gold")):
-        net = default_config(task, "dtsil", family=family).agent.net  # B.2's absolute demo
+        other = default_config(task, "dtsil", family=family).agent
+        net = other.net  # B.2's absolute demo
         assert net.demo_offset_scale == 0 and net.demo_encoder == "gru", task
+        assert other.ppo.norm_adv and other.imitation.random_hold == 1, task
     assert default_config("pointmaze2", "ppo_exp", family="point_maze").agent.exploration.coef == 1
 
 
