@@ -477,7 +477,7 @@ def _deep_sea(algo: str) -> AgentConfig:
     )
 
 
-def _point_maze(algo: str) -> AgentConfig:
+def _point_maze(algo: str, two_keys: bool = False) -> AgentConfig:
     """MuJoCo key/door mazes (Appendix C.7, Table 1): lr 1e-4, m = Δt = 10, J = 0, top-10,
     PPO+EXP λ = 1.
 
@@ -501,14 +501,18 @@ def _point_maze(algo: str) -> AgentConfig:
     the 0.1 grid is then 1 unit of input), attended directly (``net.demo_offset_scale = 10``,
     ``net.demo_encoder = "fc"``): with the absolute states and J = 0 a seed's success ratio
     averaged 0.13 over 1.8M steps, its policy ignoring which demonstration it was shown
-    (bench/results/point_maze/README.md); each random action after the demonstration is held
-    for 10 steps (``imitation.random_hold = 10``: a 10-step push crosses a cell, where a new draw
-    every step mostly jitters in place); the demo-conditioned algorithms' advantages are not
-    normalised (``ppo.norm_adv = False``): while the policy follows little of its
-    demonstrations most minibatches hold no imitation reward, their advantages are the value
-    function's errors (value loss near 1e-6), and normalising them to unit scale drove the
-    policy away from every demonstration in a seed that then never followed one
-    (docs/tasks.md).
+    (bench/results/point_maze/README.md).
+
+    ``two_keys`` (pointmaze2, the family ``point_maze2``): each random action after the
+    demonstration is held for 10 steps (``imitation.random_hold = 10``: a 10-step push crosses
+    about a cell, where a new draw every step mostly jitters in place), and the
+    demo-conditioned algorithms' advantages are not normalised (``ppo.norm_adv = False``):
+    while the policy follows little of its demonstrations most minibatches hold no imitation
+    reward, their advantages are only the value function's errors (value loss near 1e-6), and
+    normalised to unit scale they drove one seed's policy away from every demonstration.
+    pointmaze1 keeps a draw every step and the normalisation: with both changes its three
+    seeds ended at 8.78 / 7.8 / 8.35 after 3M steps against 9.0 in all three without them
+    (docs/tasks.md, bench/results/point_maze/README.md).
     """
     uses_demo = algo in ("dtsil", "dtra")
     base = _apple_gold(algo)
@@ -519,7 +523,7 @@ def _point_maze(algo: str) -> AgentConfig:
             lr=1e-4,
             bootstrap_truncated=True,
             ent_coef=0.0,
-            norm_adv=not uses_demo,
+            norm_adv=not (two_keys and uses_demo),
         ),
         net=replace(
             base.net,
@@ -530,7 +534,11 @@ def _point_maze(algo: str) -> AgentConfig:
         ),
         sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
         imitation=replace(
-            base.imitation, part_len=10, lookahead=10, after_demo="random", random_hold=10
+            base.imitation,
+            part_len=10,
+            lookahead=10,
+            after_demo="random",
+            random_hold=10 if two_keys and uses_demo else 1,
         ),
         buffer=replace(base.buffer, top_k=10, exploit_gap=0.0),
         exploration=replace(base.exploration, coef=1.0),
@@ -569,6 +577,7 @@ TASK_FAMILY_DEFAULTS: dict[str, Callable[[str], AgentConfig]] = {
     "apple_gold": _apple_gold,
     "deep_sea": _deep_sea,
     "point_maze": _point_maze,
+    "point_maze2": lambda algo: _point_maze(algo, two_keys=True),
 }
 """Agent defaults per task family, as functions of the algorithm."""
 

@@ -496,7 +496,8 @@ def _register_point_maze(name: str) -> None:
             name=name,
             description=f"MuJoCo point mass, coloured keys and doors, a treasure (optimum "
             f"{_POINT_MAZE_OPTIMUM[name]}; 1,000-step limit, bootstrapped)",
-            family="point_maze",
+            # pointmaze2's defaults hold random actions and leave advantages unnormalised
+            family="point_maze2" if name == "pointmaze2" else "point_maze",
             embedding_spec=POINT_MAZE_SPEC,
             env_factory=make_env,
             vector_env_factory=make_vector_env,

@@ -3,6 +3,8 @@ equal to N single envs, gymnasium's checks, checkpoint state, and a smoke run th
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,7 @@ import gymnasium  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import tasks  # noqa: E402
-from hdtsil.config import default_config  # noqa: E402
+from hdtsil.config import default_config, default_config_for  # noqa: E402
 from hdtsil.safestate import from_bytes, to_bytes  # noqa: E402
 from hdtsil.train import main  # noqa: E402
 from tasks.point_maze import (  # noqa: E402
@@ -239,16 +241,27 @@ def test_tasks_and_defaults():
     assert a.sl.updates_below == a.sl.updates_above == 0 and a.buffer.top_k == 10
     assert a.ppo.bootstrap_truncated
     assert a.net.demo_offset_scale == 10 and a.net.demo_encoder == "fc"
-    assert a.imitation.after_demo == "random" and a.imitation.random_hold == 10
-    assert not a.ppo.norm_adv  # the demo-conditioned algorithms only
+    assert a.imitation.after_demo == "random" and a.imitation.random_hold == 1
+    assert a.ppo.norm_adv
     ppo = default_config("pointmaze1", "ppo", family="point_maze").agent
     assert ppo.net.demo_offset_scale == 0 and ppo.ppo.norm_adv
+    # pointmaze2: the same defaults but for held random actions and, for the demo-conditioned
+    # algorithms only, unnormalised advantages
+    assert tasks.get("pointmaze2").family == "point_maze2"
+    two = default_config_for(tasks.get("pointmaze2")).agent
+    assert two.imitation.random_hold == 10 and not two.ppo.norm_adv
+    assert replace(two, imitation=a.imitation, ppo=a.ppo) == a
+    for algo in ("ppo", "ppo_exp", "ppo_sil"):
+        base = default_config_for(tasks.get("pointmaze2"), algo).agent
+        assert base.ppo.norm_adv, algo
+        assert base == default_config("pointmaze1", algo, family="point_maze").agent, algo
+    assert not default_config_for(tasks.get("pointmaze2"), "dtra").agent.ppo.norm_adv
     for task, family in (("deepsea30", "deep_sea"), ("apple_gold", "apple_gold")):
         other = default_config(task, "dtsil", family=family).agent
         net = other.net  # B.2's absolute demo
         assert net.demo_offset_scale == 0 and net.demo_encoder == "gru", task
         assert other.ppo.norm_adv and other.imitation.random_hold == 1, task
-    assert default_config("pointmaze2", "ppo_exp", family="point_maze").agent.exploration.coef == 1
+    assert default_config("pointmaze2", "ppo_exp", family="point_maze2").agent.exploration.coef == 1
 
 
 @pytest.mark.parametrize("task", ["pointmaze1", "pointmaze2"])
