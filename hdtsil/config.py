@@ -515,6 +515,7 @@ def _point_maze(algo: str, two_keys: bool = False) -> AgentConfig:
     (docs/tasks.md, bench/results/point_maze/README.md).
     """
     uses_demo = algo in ("dtsil", "dtra")
+    held_raw = two_keys and uses_demo  # held random actions, unnormalised advantages
     base = _apple_gold(algo)
     return replace(
         base,
@@ -523,7 +524,7 @@ def _point_maze(algo: str, two_keys: bool = False) -> AgentConfig:
             lr=1e-4,
             bootstrap_truncated=True,
             ent_coef=0.0,
-            norm_adv=not (two_keys and uses_demo),
+            norm_adv=not held_raw,
         ),
         net=replace(
             base.net,
@@ -538,7 +539,7 @@ def _point_maze(algo: str, two_keys: bool = False) -> AgentConfig:
             part_len=10,
             lookahead=10,
             after_demo="random",
-            random_hold=10 if two_keys and uses_demo else 1,
+            random_hold=10 if held_raw else 1,
         ),
         buffer=replace(base.buffer, top_k=10, exploit_gap=0.0),
         exploration=replace(base.exploration, coef=1.0),
