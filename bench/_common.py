@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from hdtsil.fileio import atomic_write_text
+from hdtsil.state.files import atomic_write_text
 
 __all__ = [
     "VectorEnvRunner",

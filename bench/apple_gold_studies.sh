@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's Apple-Gold studies (issue: sweeps, faithful baselines, Figure 4, Appendix E, F),
-# each one sweep of `python -m hdtsil.sweep` on the local cores (one run per core, one torch
+# each one sweep of `python -m hdtsil.cli.sweep` on the local cores (one run per core, one torch
 # thread each). Run directories go to runs/studies/<study>/; at the end of each study its runs'
 # config.json and metrics.csv, the sweep's summary and curves are copied to
 # bench/results/studies/<study>/, and RUNS.txt there records the commit, whether the tree was
@@ -58,14 +58,14 @@ for study in "$@"; do
     mkdir -p "$runs" "$out"
     dirty=$(git status --porcelain --untracked-files=no | wc -l)
     # shellcheck disable=SC2086
-    cmd="$PY -m hdtsil.sweep ${COMMON[*]} $args --out $runs"
+    cmd="$PY -m hdtsil.cli.sweep ${COMMON[*]} $args --out $runs"
     {
         echo "commit $(git rev-parse HEAD) clean=$([ "$dirty" = 0 ] && echo true || echo false)"
         echo "command: $cmd"
         echo "started $(date -u +%FT%TZ) on $(nproc) cores"
     } > "$out/RUNS.txt"
     # shellcheck disable=SC2086
-    $PY -m hdtsil.sweep "${COMMON[@]}" $args --out "$runs" || echo "sweep exit $?" >> "$out/RUNS.txt"
+    $PY -m hdtsil.cli.sweep "${COMMON[@]}" $args --out "$runs" || echo "sweep exit $?" >> "$out/RUNS.txt"
     echo "finished $(date -u +%FT%TZ)" >> "$out/RUNS.txt"
     for d in "$runs"/*/; do
         [ -f "$d/metrics.csv" ] || continue

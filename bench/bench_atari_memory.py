@@ -29,7 +29,7 @@ from _common import write_record
 import tasks
 from hdtsil import FlatDTSIL
 from hdtsil.config import apply_overrides, default_config_for
-from hdtsil.log import Metrics
+from hdtsil.state.metrics import Metrics
 from tasks.atari import FRAME_SKIP
 
 

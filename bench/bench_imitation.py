@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 from _common import command_line, machine_info, write_json
 
+from hdtsil.collect.imitation import DemoFollower
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.imitation import DemoFollower
 
 GRID = 10
 SPEC = EmbeddingSpec(dim=3, location_dims=(0, 1), delta=(1 / GRID, 1 / GRID))

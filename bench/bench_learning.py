@@ -74,11 +74,11 @@ from _common import command_line, machine_info, write_json, write_record
 from torch import Tensor
 from torch.nn.utils.rnn import pack_sequence, pad_packed_sequence, pad_sequence
 
+from hdtsil.learn.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_update
+from hdtsil.learn.sil import SILBuffer, SILConfig, sil_update
+from hdtsil.learn.sl import SLConfig, sl_update
 from hdtsil.nets import NetConfig, TrajectoryPolicy, attention
 from hdtsil.nets.gru import GRU_BACKENDS, GRUGroup, gru_unroll, gru_unroll_many
-from hdtsil.ppo import PPOConfig, RolloutBatch, make_optimizer, ppo_update
-from hdtsil.sil import SILBuffer, SILConfig, sil_update
-from hdtsil.sl import SLConfig, sl_update
 
 RESULTS = Path(__file__).resolve().parent / "results" / "learning.json"
 GRU_RESULTS = RESULTS.with_name("gru_backends.json")
@@ -418,9 +418,9 @@ def bench_attention(args: argparse.Namespace) -> None:
 
 def bench_profile(args: argparse.Namespace) -> None:
     """``--mode profile``: see the module docstring."""
+    import hdtsil.learn.ppo as ppo
     import hdtsil.nets.attention as attention
     import hdtsil.nets.gru as gru
-    import hdtsil.ppo as ppo
     from hdtsil import runtime
 
     runtime.configure(1, allocator=True)  # as training does (RunConfig.tune_allocator)

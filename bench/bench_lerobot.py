@@ -2,7 +2,7 @@
 
     .venv-lerobot/bin/python bench/bench_lerobot.py RUN_DIR [RUN_DIR ...] --out RESULT.json
 
-For each run directory: export every stored trajectory (``hdtsil.lerobot.export_run``, with
+For each run directory: export every stored trajectory (``hdtsil.datasets.lerobot.export_run``, with
 the embedding also as environment state), load the dataset back with ``LeRobotDataset`` and
 compare episode count, frame counts per episode, actions, states and rewards with the
 buffer's; seed an empty buffer from the dataset and compare its entries with the run's (cells,
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hdtsil.buffer import TrajectoryBuffer  # noqa: E402
-from hdtsil.lerobot import (  # noqa: E402
+from hdtsil.datasets.lerobot import (  # noqa: E402
     _lerobot_dataset,
     export_run,
     seed_buffer,

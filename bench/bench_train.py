@@ -105,7 +105,7 @@ def bench(
     agent = FlatDTSIL(task, cfg)
     for _ in range(warmup):
         agent.iterate()
-    import hdtsil.agents.loop as loop
+    import hdtsil.agents.learner as loop
 
     timers = {
         "collect": PhaseTimer(agent.collector.collect),

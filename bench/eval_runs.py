@@ -20,7 +20,7 @@ import torch
 from _common import write_record
 
 from hdtsil.agents import agent_class
-from hdtsil.checkpoint import load_checkpoint
+from hdtsil.state.checkpoint import load_checkpoint
 
 
 def evaluate_run(run: str, episodes: int, threshold: float) -> dict:

@@ -28,7 +28,7 @@ def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes:
     from evaluation.generalization import load_maze_dir
     from hdtsil import HierarchicalDTSIL
     from hdtsil.agents.flat import resolve_task
-    from hdtsil.scoring import score_zero_shot
+    from maze_generator.scoring import score_zero_shot
 
     rows = []
     specs = [(t, resolve_task(t)) for t in tasks] + [(m, load_maze_dir(m)) for m in mazes]

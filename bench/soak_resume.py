@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from _common import ROOT, command_line, machine_info, write_json
 
-from hdtsil.checkpoint import load_checkpoint
-from hdtsil.log import TIMING_COLUMNS
+from hdtsil.state.checkpoint import load_checkpoint
+from hdtsil.state.metrics import TIMING_COLUMNS
 
 TMP_NAMES = (".checkpoint.pt.", ".buffer.")
 

@@ -1,7 +1,8 @@
 """Learning curves from run directories, in the style of the DTSIL paper's figures.
 
 Each run directory holds ``config.json`` (task, algorithm, seed) and ``metrics.csv``
-(:mod:`hdtsil.log`). Runs are grouped by (task, algorithm); each group gets one colour, each
+(:mod:`hdtsil.state.metrics`). Runs are grouped by (task, algorithm); each group gets one colour,
+each
 seed a thin light curve and the group's mean over seeds a thick dark one. The mean is taken on
 a common grid of environment steps, by linear interpolation of each seed, over the steps every
 seed of the group has reached (so the mean never mixes in a seed that has stopped).
@@ -20,8 +21,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hdtsil.fileio import atomic_write_bytes
-from hdtsil.log import METRICS_FILE, read_metrics
+from hdtsil.state.files import atomic_write_bytes
+from hdtsil.state.metrics import METRICS_FILE, read_metrics
 
 DEFAULT_PANELS: tuple[tuple[str, str], ...] = (
     ("avg_reward", "average episode reward"),

@@ -18,7 +18,7 @@ Each mode writes its own files: ``generalization_<task>.json`` for sampled actio
 Per structure and overall: mean return, gold-reached rate, apple-trap rate (episodes that did
 not reach the gold and ended at or below the myopic return of their start and gold: the
 apples' local optimum) and normalised return (each episode's return divided by the exact
-planner's optimum for its start and gold, :mod:`hdtsil.scoring`). A table goes to stdout,
+planner's optimum for its start and gold, :mod:`maze_generator.scoring`). A table goes to stdout,
 ``generalization_<name>.json`` and ``.csv`` into the run directory.
 
 ``--mazes DIR`` evaluates on every ``*.txt`` structure file of a directory (the text format of
@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from hdtsil.fileio import atomic_write_text
+from hdtsil.state.files import atomic_write_text
 
 __all__ = ["evaluate_run", "load_maze_dir"]
 
@@ -95,7 +95,7 @@ def evaluate_run(
     from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL
     from hdtsil.agents.flat import resolve_task
     from hdtsil.config import load_json
-    from hdtsil.scoring import score_zero_shot
+    from maze_generator.scoring import score_zero_shot
 
     run = Path(run_dir)
     if not (run / "checkpoint.pt").is_file():
@@ -156,7 +156,7 @@ def evaluate_run(
 
 def _greedy_mode(greedy: bool | str, algo: str) -> str:
     """ "none" (sampled actions), "both", "low" or "high"; one level only for the hierarchy."""
-    from hdtsil.two_level import greedy_mode
+    from hdtsil.collect.hierarchy import greedy_mode
 
     mode = greedy_mode(greedy)
     if algo != "hdtsil" and mode in ("low", "high"):
@@ -167,7 +167,7 @@ def _greedy_mode(greedy: bool | str, algo: str) -> str:
 def format_table(doc: dict[str, Any]) -> str:
     """The per-structure table of :func:`evaluate_run`'s document."""
     head = f"{'structure':<16}{'episodes':>9}{'return':>9}{'gold':>7}{'trap':>7}{'norm':>7}"
-    from hdtsil.two_level import greedy_mode
+    from hdtsil.collect.hierarchy import greedy_mode
 
     acting = {"none": "sampled actions", "both": "greedy", "low": "greedy low level",
               "high": "greedy high level"}[greedy_mode(doc.get("greedy", False))]  # fmt: skip

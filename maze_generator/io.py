@@ -30,7 +30,7 @@ The CSV layout of the original DTSIL release has one grid row per line, comma-se
 first gold cell in row-major order are the canonical ones. It gets the same checks.
 
 Writing is atomic (temporary file in the same directory, fsync, ``os.replace``; see
-:mod:`hdtsil.fileio`).
+:mod:`hdtsil.state.files`).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hdtsil.fileio import atomic_write_bytes
+from hdtsil.state.files import atomic_write_bytes
 from maze_generator.structure import (
     DEFAULT_TIME_LIMIT,
     MARKER_CHARS,

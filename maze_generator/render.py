@@ -17,7 +17,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from hdtsil.fileio import atomic_write_bytes
+from hdtsil.state.files import atomic_write_bytes
 from maze_generator.io import save
 from maze_generator.planner import MYOPIC, OPTIMAL, solve
 from maze_generator.structure import APPLE, FLOOR, ROCK, WALL, Structure

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# A separate environment for the LeRobot export and import (hdtsil.export, hdtsil.lerobot):
+# A separate environment for the LeRobot export and import (hdtsil.cli.export, hdtsil.datasets.lerobot):
 # .venv-lerobot with torch 2.14.1 and torchvision 0.29.1 (a CUDA build, about 5.5 GB; pip on
 # Python 3.11 takes both from this machine's disk), LeRobot 0.4.4 without its torch caps, and
 # hdtsil installed into it. The main .venv (scripts/setup.sh, torch 2.13.0 CPU) is untouched.

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from hdtsil.statecheck import check_stamp, checked_arrays, new_generator, stamp
+from hdtsil.state.check import check_stamp, checked_arrays, new_generator, stamp
 
 
 def reseed_sub_envs(

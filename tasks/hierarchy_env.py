@@ -2,7 +2,8 @@
 
 Agents ``manager`` and ``worker`` act in one Apple-Gold world of a maze task (``train12`` by
 default), under the sub-goal mechanics the hierarchical agent's collector uses
-(:class:`hdtsil.subgoals.SubgoalMechanics`: same proposal window, reaching test and rewards):
+(:class:`hdtsil.collect.subgoals.SubgoalMechanics`: same proposal window, reaching test and
+rewards):
 
 - ``manager`` proposes a sub-goal, a cell of the ``(2c+1) x (2c+1)`` window around the agent
   (``Discrete((2c+1)^2)``), whenever one is due (observation ``due`` = 1: at the episode's
@@ -29,9 +30,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from hdtsil.collect.hierarchy import GOLD_COLOR, visible_cells
+from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import HierConfig
-from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.two_level import GOLD_COLOR, visible_cells
 
 ENV_NAME = "hdtsil_hierarchy_v0"
 _AGENT = HierConfig()  # the hierarchical agent's defaults are this env's

@@ -40,8 +40,8 @@ from typing import Any
 import gymnasium
 from gymnasium.vector import VectorEnv
 
+from hdtsil.config.scalars import parse_scalar
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.values import parse_scalar
 from maze_generator.structure import Structure, builtin
 from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv
 from tasks.deep_sea import DeepSeaEnv, DeepSeaVectorEnv
@@ -149,7 +149,7 @@ class TaskSpec:
     """K > 1: an observation (K, H, W) is the episode's last K frames, oldest first, an
     episode's first observation being its first frame repeated K times (Atari: 4). Finished
     episodes then keep only each step's newest frame, and stacks are rebuilt from them where a
-    network needs one (``hdtsil.framestack``): a quarter of the memory. 0: observations as
+    network needs one (``hdtsil.nets.framestack``): a quarter of the memory. 0: observations as
     they are."""
 
     def option(self, name: str) -> TaskOption:

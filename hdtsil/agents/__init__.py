@@ -1,20 +1,20 @@
 """Agents: one collect-then-update loop (Alg. 1) and the methods as configurations of it.
 
-- :mod:`hdtsil.agents.baselines`: :class:`AlgoSpec` per method (dtsil, ppo, ppo_exp,
+- :mod:`hdtsil.config.algos`: :class:`AlgoSpec` per method (dtsil, ppo, ppo_exp,
   ppo_sil, dtra);
-- :mod:`hdtsil.agents.loop`: the update half (:class:`Learner`) and episode statistics;
+- :mod:`hdtsil.agents.learner`: the update half (:class:`Learner`) and episode statistics;
 - :mod:`hdtsil.agents.flat`: :class:`FlatDTSIL`, the agent on one task;
 - :mod:`hdtsil.agents.hierarchical`: :class:`HierarchicalDTSIL`, the two-level agent on
   suites of mazes (``algo = "hdtsil"``).
 
-Every agent is trained by the shared run driver (:mod:`hdtsil.driver`); :data:`AGENTS` says
+Every agent is trained by the shared run driver (:mod:`hdtsil.agents.driver`); :data:`AGENTS` says
 which agent class trains each method (the CLI's ``--algo``).
 """
 
-from hdtsil.agents.baselines import ALGO_SPECS, AlgoSpec, algo_spec
 from hdtsil.agents.flat import EvalResult, FlatDTSIL
 from hdtsil.agents.hierarchical import HierarchicalDTSIL, ZeroShotResult
-from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
+from hdtsil.agents.learner import EpisodeWindow, Learner, LearnStats
+from hdtsil.config.algos import ALGO_SPECS, AlgoSpec, algo_spec
 
 AGENTS: dict[str, type] = {name: FlatDTSIL for name in ALGO_SPECS}
 AGENTS["hdtsil"] = HierarchicalDTSIL

@@ -14,11 +14,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, TypeVar
 
-from hdtsil import driver
-from hdtsil.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hdtsil.agents import driver
 from hdtsil.config import RESUMABLE, ConfigError, RunConfig, changed_fields, from_dict
-from hdtsil.fileio import atomic_write_bytes
-from hdtsil.log import Metrics
+from hdtsil.state.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hdtsil.state.files import atomic_write_bytes
+from hdtsil.state.metrics import Metrics
 
 A = TypeVar("A", bound="AgentBase")
 
@@ -54,9 +54,10 @@ class AgentBase:
 
     def seed_buffer(self, dataset: str | os.PathLike[str]) -> int:
         """Add the episodes of a LeRobot dataset to the buffer as seed demonstrations
-        (:func:`hdtsil.lerobot.seed_buffer`, the LeRobot environment); returns their number.
+        (:func:`hdtsil.datasets.lerobot.seed_buffer`, the LeRobot environment); returns their
+        number.
         Agents call it when built at step 0 with ``buffer.seed_dataset`` set."""
-        from hdtsil.lerobot import seed_buffer
+        from hdtsil.datasets.lerobot import seed_buffer
 
         return seed_buffer(self.buffer, dataset, self.task)
 
@@ -73,7 +74,7 @@ class AgentBase:
         callback: Callable[[Metrics], None] | None = None,
     ) -> list[Metrics]:
         """Train for ``steps`` more environment steps (default: up to ``config.total_steps``)
-        through the shared run driver (:func:`hdtsil.driver.train`, which documents targets,
+        through the shared run driver (:func:`hdtsil.agents.driver.train`, which documents targets,
         run directories, checkpoints and Ctrl-C). Returns this call's metrics."""
         return driver.train(self, steps, run_dir=run_dir, progress=progress, callback=callback)  # type: ignore[arg-type]
 

@@ -4,13 +4,14 @@
 
     from hdtsil import FlatDTSIL
     agent = FlatDTSIL("apple_gold", seed=0, total_steps=200_000)  # Table-1 defaults, 200k horizon
-    history = agent.train()                            # to total_steps; hdtsil.log.Metrics rows
+    history = agent.train()                            # to total_steps;
+    hdtsil.state.metrics.Metrics rows
     agent.save("agent.pt"); agent = FlatDTSIL.load("agent.pt")
     ppo = FlatDTSIL("apple_gold", algo="ppo")         # a baseline: same loop, other switches
 
-One iteration: the :class:`~hdtsil.collector.Collector` steps all environments for
+One iteration: the :class:`~hdtsil.collect.collector.Collector` steps all environments for
 ``ppo.num_steps`` steps (demonstrations from the buffer, imitation reward, every finished
-episode into the buffer), then the :class:`~hdtsil.agents.loop.Learner` updates the policy
+episode into the buffer), then the :class:`~hdtsil.agents.learner.Learner` updates the policy
 (PPO, then SL or SIL as the method asks).
 
 The horizon of the explore/exploit schedule (Alg. 2: p rises with training progress
@@ -21,11 +22,11 @@ docs/training.md). A
 ``train(steps)`` whose target passes it extends it to the target, as ``--resume --steps``
 does; a shorter ``train(steps)`` is a chunk of the planned run.
 
-:meth:`FlatDTSIL.train` is the shared run driver (:func:`hdtsil.driver.train`): given a run
+:meth:`FlatDTSIL.train` is the shared run driver (:func:`hdtsil.agents.driver.train`): given a run
 directory it writes ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and the buffer, so a
 run continues exactly where it stopped (:meth:`FlatDTSIL.resume`); Ctrl-C finishes the current
 iteration, saves, then raises KeyboardInterrupt. The agent itself is wiring (which controller,
-demo source and learning reward the method uses, :mod:`hdtsil.control`), one iteration,
+demo source and learning reward the method uses, :mod:`hdtsil.collect.control`), one iteration,
 evaluation and persistence.
 
 The task is a :class:`tasks.TaskSpec` object (a registered name is resolved for convenience);
@@ -42,22 +43,13 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from hdtsil import driver, runtime
+from hdtsil import runtime
+from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
-from hdtsil.agents.baselines import AlgoSpec, algo_spec
-from hdtsil.agents.loop import EpisodeWindow, Learner, LearnStats
+from hdtsil.agents.learner import EpisodeWindow, Learner, LearnStats
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.checkpoint import Checkpoint
-from hdtsil.collector import Collector
-from hdtsil.config import (
-    AgentConfig,
-    ConfigError,
-    RunConfig,
-    component_seeds,
-    default_config_for,
-    to_dict,
-)
-from hdtsil.control import (
+from hdtsil.collect.collector import Collector
+from hdtsil.collect.control import (
     CountBonusReward,
     DemoSource,
     EnvReward,
@@ -67,14 +59,24 @@ from hdtsil.control import (
     RandomAfterDemoController,
     ReplayRandomController,
 )
+from hdtsil.collect.imitation import DemoFollower, atari_reward, identity
+from hdtsil.collect.remote import RemoteCollector
+from hdtsil.collect.subgoals import cells_from_embedding
+from hdtsil.config import (
+    AgentConfig,
+    ConfigError,
+    RunConfig,
+    component_seeds,
+    default_config_for,
+    to_dict,
+)
+from hdtsil.config.algos import AlgoSpec, algo_spec
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.imitation import DemoFollower, atari_reward, identity
-from hdtsil.log import Metrics
+from hdtsil.learn.ppo import make_optimizer
+from hdtsil.learn.sil import SILBuffer
 from hdtsil.nets import TrajectoryPolicy
-from hdtsil.ppo import make_optimizer
-from hdtsil.remote import RemoteCollector
-from hdtsil.sil import SILBuffer
-from hdtsil.subgoals import cells_from_embedding
+from hdtsil.state.checkpoint import Checkpoint
+from hdtsil.state.metrics import Metrics
 
 CHECKPOINT_FILE = driver.CHECKPOINT_FILE
 CONFIG_FILE = driver.CONFIG_FILE
@@ -388,7 +390,7 @@ class FlatDTSIL(AgentBase):
         self.record_obs: bool = opts["record_obs"]
         """Finished episodes keep observations (for the buffer's SL or the SIL replay)."""
         self.frame_stack: int = opts["frame_stack"]
-        """K > 1: finished episodes (and the buffer) keep newest frames (hdtsil.framestack)."""
+        """K > 1: finished episodes (and the buffer) keep newest frames (hdtsil.nets.framestack)."""
         self.random_after_demo: bool = opts["random_after_demo"]
         """Uniform random actions once a demonstration is completed (imitation.after_demo)."""
         self.random_hold: int = opts["random_hold"]
@@ -651,7 +653,7 @@ class FlatDTSIL(AgentBase):
     # ------------------------------------------------------------------ persistence
 
     def checkpoint(self) -> Checkpoint:
-        """Everything needed to continue this agent exactly (see hdtsil.checkpoint)."""
+        """Everything needed to continue this agent exactly (see hdtsil.state.checkpoint)."""
         state = {
             "collector": self.collector.state_dict(),
             "buffer": self.buffer.state_dict(),

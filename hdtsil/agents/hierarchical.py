@@ -19,21 +19,21 @@ exploitation draw of a trajectory that found the gold aims at the gold the obser
 since the gold's cell changes per episode; zero-shot evaluation on unseen structures does the
 same for every episode (the buffer is neither read nor written there).
 
-Every sub-goal the high level proposes (a cell 1 to c steps away, :mod:`hdtsil.subgoals`)
+Every sub-goal the high level proposes (a cell 1 to c steps away, :mod:`hdtsil.collect.subgoals`)
 lasts until reached or c steps; the low level is rewarded only for reaching it, the high level
 by the scaled environment reward plus a bonus on reaching g. Once g is reached (or when there
 is none) sub-goals are drawn at random among the valid ones: the hierarchy explores beyond
 the frontier, and every finished episode enters the buffer.
 
 One iteration (:meth:`HierarchicalDTSIL.iterate`): the two-level collector steps all worlds
-for ``ppo.num_steps`` steps (:class:`hdtsil.two_level.TwoLevelCollector`); the shared PPO
-(:func:`hdtsil.ppo.ppo_update`) updates the low level on the rollout and the high level on
+for ``ppo.num_steps`` steps (:class:`hdtsil.collect.hierarchy.TwoLevelCollector`); the shared PPO
+(:func:`hdtsil.learn.ppo.ppo_update`) updates the low level on the rollout and the high level on
 its finished decisions; then the supervised objective of C.9 on buffer trajectories: for a
 stored trajectory with goal g = its final cell, at step t the correct high-level action is the
 cell reached at t + c (the last cell if sooner) and the correct low-level action is a_t under
 that sub-goal; J updates of each, J adaptive on its last accuracy (Table 1).
 
-Runs go through the shared run driver (:func:`hdtsil.driver.train`): same progress bar,
+Runs go through the shared run driver (:func:`hdtsil.agents.driver.train`): same progress bar,
 metrics.csv (with the extra columns of :attr:`HierarchicalDTSIL.extra_columns`),
 checkpoints, ``--resume``. With ``hier.eval_every`` the agent evaluates zero-shot on
 ``hier.eval_task`` at that interval and logs the test-set columns.
@@ -52,21 +52,28 @@ import numpy as np
 import torch
 from torch import nn
 
-from hdtsil import driver, runtime
+from hdtsil import runtime
+from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.flat import _resolve_config, resolve_task
-from hdtsil.agents.loop import EpisodeWindow
+from hdtsil.agents.learner import EpisodeWindow
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.checkpoint import Checkpoint
+from hdtsil.collect.hierarchy import (
+    GOLD_COLOR,
+    GoalSource,
+    HighBatch,
+    LowRollout,
+    TwoLevelCollector,
+)
+from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
-from hdtsil.finite import guarded_step
-from hdtsil.log import Metrics
+from hdtsil.learn.guards import guarded_step
+from hdtsil.learn.ppo import RolloutBatch, gae, make_optimizer, ppo_update
+from hdtsil.learn.sl import num_sl_updates
 from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
-from hdtsil.ppo import RolloutBatch, gae, make_optimizer, ppo_update
-from hdtsil.safestate import restore_generator
-from hdtsil.sl import num_sl_updates
-from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.two_level import GOLD_COLOR, GoalSource, HighBatch, LowRollout, TwoLevelCollector
+from hdtsil.state.checkpoint import Checkpoint
+from hdtsil.state.metrics import Metrics
+from hdtsil.state.plain import restore_generator
 
 NAN = float("nan")
 
@@ -565,7 +572,7 @@ class HierarchicalDTSIL(AgentBase):
         )
 
     def _periodic_eval(self) -> dict[str, float]:
-        from hdtsil.scoring import score_zero_shot
+        from maze_generator.scoring import score_zero_shot
 
         h = self.config.agent.hier
         task = resolve_task(h.eval_task)

@@ -26,7 +26,7 @@ import numpy as np
 from hdtsil.buffer.index import _exact_group_ids, _KeyIndex
 from hdtsil.buffer.types import BufferConfig, BufferFormatError
 from hdtsil.embedding import EmbeddingSpec, key_rows_to_bytes
-from hdtsil.fileio import atomic_write_bytes
+from hdtsil.state.files import atomic_write_bytes
 
 if TYPE_CHECKING:
     from hdtsil.buffer.core import TrajectoryBuffer

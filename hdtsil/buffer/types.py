@@ -8,7 +8,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from hdtsil.schedules import (
+from hdtsil.buffer.schedules import (
     ExploitSchedule,
     LinearSchedule,
     schedule_from_dict,
@@ -150,7 +150,8 @@ class BufferConfig:
     embeddings, each group with its own top-K and visit counts. Empty: one group. Not
     together with ``random_initial`` (which groups by the whole start cell)."""
     seed_dataset: str | None = field(default=None, compare=False)
-    """A LeRobot dataset directory whose episodes seed a new run's buffer (:mod:`hdtsil.lerobot`,
+    """A LeRobot dataset directory whose episodes seed a new run's buffer
+    (:mod:`hdtsil.datasets.lerobot`,
     the LeRobot environment): read once when the agent is built at step 0, never on resume.
     An instruction to the agent, not a setting of the buffer: not compared; kept in files (as
     where the run's first trajectories came from) only when set."""

@@ -5,7 +5,8 @@ sampled at their top-left pixel) and are feed-forward: the map shows everything 
 need (agent, apples left, gold, terrain), so there is no recurrent state (``hidden_size`` 0).
 
 :class:`SubgoalNet` (high level) sees the map and the long-term goal as a gray image marking
-its cell, and proposes a sub-goal in the window of cells around the agent (``hdtsil.subgoals``):
+its cell, and proposes a sub-goal in the window of cells around the agent
+(``hdtsil.collect.subgoals``):
 
 1. two 1x1 convolutions over [map, goal image] give per-cell features f (what a cell is:
    wall, floor, rock, apple, gold, the goal);
@@ -26,8 +27,8 @@ walls). :class:`ReachNet` (low level) sees the map and the sub-goal cropped to t
 fully-connected layers; sub-goals are at most c steps away, so the window holds everything
 needed to reach one, the same way on every map.
 
-Inputs follow the batch layout of :class:`hdtsil.ppo.RolloutBatch`, so the shared PPO learns
-either level: ``obs`` (T, B, H*s, W*s, 3) uint8; the condition in the ``demo`` slot,
+Inputs follow the batch layout of :class:`hdtsil.learn.ppo.RolloutBatch`, so the shared PPO
+learns either level: ``obs`` (T, B, H*s, W*s, 3) uint8; the condition in the ``demo`` slot,
 (T, B, 5) float ``[agent_row, agent_col, target_row, target_col, has_target]`` (target: the
 long-term goal for the high level, the sub-goal for the low level); the high level's valid
 window cells in the ``demo_mask`` slot, (T, B, W2) bool. ``emb``, ``reset`` and ``h0`` are
@@ -139,7 +140,8 @@ class _Level(nn.Module):
         h0: Tensor,
         actions: Tensor,
     ) -> EvalOutput:
-        """log pi(a), entropy and V over (T, B) (the :class:`hdtsil.ppo.SequencePolicy` call)."""
+        """log pi(a), entropy and V over (T, B) (the :class:`hdtsil.learn.ppo.SequencePolicy`
+        call)."""
         dist, value = self.dist_value(obs, demo, demo_mask)
         actions = torch.as_tensor(actions, device=self.device)
         return EvalOutput(dist.log_prob(actions), dist.entropy(), value, h0)

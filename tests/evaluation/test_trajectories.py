@@ -10,7 +10,7 @@ from evaluation.trajectories import plot_run_trajectories, select_trajectories
 from hdtsil.agents.flat import FlatDTSIL
 from hdtsil.buffer import Demo
 from hdtsil.config import apply_overrides, default_config
-from hdtsil.log import read_metrics
+from hdtsil.state.metrics import read_metrics
 
 
 def _demo(total: float, length: int) -> Demo:

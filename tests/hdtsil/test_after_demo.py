@@ -49,7 +49,7 @@ def test_apple_gold_acts_at_random_where_the_demo_is_done_and_resumes_exactly(tm
 
 def test_the_policy_loss_leaves_the_random_steps_out(monkeypatch):
     """PPO's batch carries the mask: the loss sees ``acted`` for every minibatch."""
-    import hdtsil.ppo as ppo
+    import hdtsil.learn.ppo as ppo
 
     seen = []
     loss = ppo.ppo_loss
@@ -132,7 +132,7 @@ def test_random_hold_holds_each_draw_on_a_hand_made_sequence():
     twice, a reset starts a fresh hold, and the draws are the hold-1 controller's draws."""
     import gymnasium as gym
 
-    from hdtsil.control import Condition, RandomAfterDemoController
+    from hdtsil.collect.control import Condition, RandomAfterDemoController
     from hdtsil.nets import NetConfig, TrajectoryPolicy
 
     space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)

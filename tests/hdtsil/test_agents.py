@@ -19,15 +19,15 @@ from hypothesis import strategies as st
 
 import tasks.registry as registry
 from hdtsil import FlatDTSIL, TrajectoryBuffer
-from hdtsil.agents.baselines import ALGO_SPECS, algo_spec
 from hdtsil.agents.flat import build_collector
 from hdtsil.buffer import BufferConfig, Episode
-from hdtsil.collector import EpisodeRecorder
+from hdtsil.buffer.schedules import ConstantSchedule
+from hdtsil.collect.collector import EpisodeRecorder
+from hdtsil.collect.control import CellCounter
+from hdtsil.collect.imitation import DemoFollower
 from hdtsil.config import ALGOS, FLAT_ALGOS, ConfigError, apply_overrides, default_config, load_json
-from hdtsil.control import CellCounter
-from hdtsil.imitation import DemoFollower
+from hdtsil.config.algos import ALGO_SPECS, algo_spec
 from hdtsil.nets import NetConfig, TrajectoryPolicy
-from hdtsil.schedules import ConstantSchedule
 from tests.hypothesis_profiles import examples
 
 SMALL = [
@@ -550,7 +550,7 @@ def test_act_and_evaluate():
 def test_fractional_sil_updates_alternate(monkeypatch):
     """M = 0.5: one SIL update every second PPO update, M = 1.5: 1, 2, 1, 2, ...; the owed
     remainder is part of the learner's checkpoint state."""
-    import hdtsil.agents.loop as loop
+    import hdtsil.agents.learner as loop
 
     calls: list[int] = []
     real = loop.sil_update

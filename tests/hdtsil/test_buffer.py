@@ -24,14 +24,14 @@ from hdtsil.buffer import (
     Episode,
     TrajectoryBuffer,
 )
-from hdtsil.embedding import EmbeddingSpec
-from hdtsil.schedules import (
+from hdtsil.buffer.schedules import (
     OFFICIAL_RELEASE_SCHEDULE,
     ConstantSchedule,
     LinearSchedule,
     schedule_from_dict,
     schedule_to_dict,
 )
+from hdtsil.embedding import EmbeddingSpec
 from tests.hdtsil.reference_buffer import ReferenceBuffer
 from tests.hypothesis_profiles import examples
 
@@ -851,7 +851,7 @@ def test_state_dict_round_trip_through_torch_save():
 def test_copy_and_checkpoint_state_round_trip():
     """Checkpoints hold the buffer's state_dict (plain data): a buffer restored from it, or a
     copy(), continues identically (sampling tables built before the copy)."""
-    from hdtsil.safestate import from_bytes, to_bytes
+    from hdtsil.state.plain import from_bytes, to_bytes
 
     buf = filled_buffer(True)
     buf.sample(3, 0.2, np.zeros((3, 3)))
@@ -873,7 +873,7 @@ def test_restored_buffer_allocates_what_the_running_one_did():
     """Grown step by step past 1,100 cells (hash table, store columns doubling), a buffer
     restored from its state holds the same capacities, so nbytes (the buffer_bytes metric)
     agrees and keeps agreeing as both grow."""
-    from hdtsil.safestate import from_bytes, to_bytes
+    from hdtsil.state.plain import from_bytes, to_bytes
 
     buf = TrajectoryBuffer(SPEC3, BufferConfig(), seed=3)
     rng = np.random.default_rng(5)

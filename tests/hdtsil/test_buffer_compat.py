@@ -28,8 +28,8 @@ import numpy as np
 import pytest
 
 from hdtsil.buffer import FORMAT_VERSION, BufferConfig, Demo, Episode, TrajectoryBuffer
+from hdtsil.buffer.schedules import ConstantSchedule, LinearSchedule
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.schedules import ConstantSchedule, LinearSchedule
 
 DATA = Path(__file__).resolve().parent / "data"
 VERSION = 1  # the format version the fixtures were written with
@@ -180,7 +180,7 @@ def test_same_stream_gives_the_same_file_and_samples(name, expected):
 def test_buffer_loaded_from_a_checkpoint_state_continues_identically(name, expected):
     """A checkpoint holds the buffer's state_dict (the same bytes as its file): restored into
     a fresh buffer through the checkpoint encoding, it continues as the original would."""
-    from hdtsil.safestate import from_bytes, to_bytes
+    from hdtsil.state.plain import from_bytes, to_bytes
 
     loaded = TrajectoryBuffer.load(DATA / f"buffer_v{VERSION}_{name}.bin")
     buf = TrajectoryBuffer(loaded.spec, loaded.config)

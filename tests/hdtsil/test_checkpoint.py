@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hdtsil.checkpoint import (
+from hdtsil.state.checkpoint import (
     CHECKPOINT_VERSION,
     Checkpoint,
     CheckpointError,

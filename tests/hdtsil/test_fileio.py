@@ -1,4 +1,4 @@
-"""Atomic file writes (hdtsil.fileio)."""
+"""Atomic file writes (hdtsil.state.files)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import stat
 
 import pytest
 
-from hdtsil.fileio import atomic_write, atomic_write_bytes, atomic_write_text
+from hdtsil.state.files import atomic_write, atomic_write_bytes, atomic_write_text
 
 
 def test_atomic_write_replaces_and_leaves_no_temp_files(tmp_path):

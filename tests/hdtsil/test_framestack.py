@@ -1,4 +1,4 @@
-"""Frame-stack observations kept as newest frames (hdtsil.framestack): the stacks rebuilt from
+"""Frame-stack observations kept as newest frames (hdtsil.nets.framestack): the stacks rebuilt from
 them equal the env's, SL segments built from frames equal those built from stacks."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hdtsil.buffer import Demo
-from hdtsil.framestack import gather_stacks, newest_frames, stack_frames
-from hdtsil.sl import sample_segments
+from hdtsil.learn.sl import sample_segments
+from hdtsil.nets.framestack import gather_stacks, newest_frames, stack_frames
 from tests.hypothesis_profiles import examples
 
 

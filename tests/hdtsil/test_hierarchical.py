@@ -16,6 +16,8 @@ import torch
 import tasks
 from hdtsil import HierarchicalDTSIL
 from hdtsil.buffer import BufferConfig, Demo, Episode, TrajectoryBuffer
+from hdtsil.collect.hierarchy import decision_gae, greedy_levels, greedy_mode, visible_cells
+from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import ConfigError, apply_overrides, default_config
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets.hier import (
@@ -27,11 +29,9 @@ from hdtsil.nets.hier import (
     propagate_reference,
     unique_rows,
 )
-from hdtsil.scoring import score_episodes
-from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.two_level import decision_gae, greedy_levels, greedy_mode, visible_cells
 from maze_generator.io import loads
 from maze_generator.planner import optimal_return
+from maze_generator.scoring import score_episodes
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -135,7 +135,7 @@ def test_cells_from_embedding_round_trip():
 
 
 def test_the_goal_colour_is_the_gold_of_the_palette():
-    from hdtsil.two_level import GOLD_COLOR
+    from hdtsil.collect.hierarchy import GOLD_COLOR
     from tasks.apple_gold import PALETTE
 
     assert GOLD_COLOR == tuple(int(c) for c in PALETTE[4])

@@ -1,4 +1,4 @@
-"""The update half of the loop (hdtsil/agents/loop.py): what Learner.update wires together
+"""The update half of the loop (hdtsil/agents/learner.py): what Learner.update wires together
 (which demos SL draws, min_demos, adaptive J, the SIL replay's hidden states) and the
 EpisodeWindow behind the metrics the README quotes."""
 
@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-import hdtsil.agents.loop as loop
+import hdtsil.agents.learner as loop
 from hdtsil import FlatDTSIL
-from hdtsil.agents.loop import EpisodeWindow
+from hdtsil.agents.learner import EpisodeWindow
 from hdtsil.buffer import Episode
-from hdtsil.collector import FinishedEpisode
+from hdtsil.collect.collector import FinishedEpisode
 from hdtsil.config import apply_overrides, default_config
-from hdtsil.sil import discounted_returns
-from hdtsil.sl import num_sl_updates
+from hdtsil.learn.sil import discounted_returns
+from hdtsil.learn.sl import num_sl_updates
 
 SMALL = [
     "ppo.num_envs=4",

@@ -1,4 +1,4 @@
-"""Tests of hdtsil.ppo: GAE, the PPO loss terms, recurrent minibatching and the update."""
+"""Tests of hdtsil.learn.ppo: GAE, the PPO loss terms, recurrent minibatching and the update."""
 
 from __future__ import annotations
 
@@ -12,8 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from hdtsil.nets import NetConfig, TrajectoryPolicy
-from hdtsil.ppo import (
+from hdtsil.learn.ppo import (
     PPOConfig,
     RolloutBatch,
     env_minibatches,
@@ -22,6 +21,7 @@ from hdtsil.ppo import (
     ppo_loss,
     ppo_update,
 )
+from hdtsil.nets import NetConfig, TrajectoryPolicy
 from tests.hypothesis_profiles import examples
 
 torch.set_num_threads(1)
@@ -337,7 +337,7 @@ def test_ppo_update_raises_probability_of_advantaged_action_and_fits_value():
 
 def _recording_loss(monkeypatch):
     """Replace ppo_update's loss by one that records the advantages it is given."""
-    import hdtsil.ppo as ppo_mod
+    import hdtsil.learn.ppo as ppo_mod
 
     seen = []
 
@@ -462,7 +462,7 @@ def test_ppo_loss_with_no_acted_sample_keeps_only_the_value_term():
 
 
 def test_advantages_are_normalised_over_the_acted_samples():
-    from hdtsil.ppo import _normalised
+    from hdtsil.learn.ppo import _normalised
 
     adv = torch.tensor([1.0, 3.0, 100.0, 5.0])
     acted = torch.tensor([True, True, False, True])

@@ -1,4 +1,5 @@
-"""Collector workers (hdtsil.remote): merged rollouts, replicas equal to the learner's buffer,
+"""Collector workers (hdtsil.collect.remote): merged rollouts, replicas equal to the learner's
+buffer,
 exact resume, summed PPO+EXP counts, and the Ray backend giving the inline backend's run."""
 
 from __future__ import annotations
@@ -15,10 +16,10 @@ from hypothesis import strategies as st
 import tasks
 from hdtsil import FlatDTSIL
 from hdtsil.buffer import Episode, TrajectoryBuffer
-from hdtsil.collector import Rollout
+from hdtsil.collect.collector import Rollout
+from hdtsil.collect.control import CellCounter
+from hdtsil.collect.remote import merge_rollouts, replica_state, worker_seeds
 from hdtsil.config import ConfigError
-from hdtsil.control import CellCounter
-from hdtsil.remote import merge_rollouts, replica_state, worker_seeds
 from tests.hdtsil.test_agents import _same, _strip, save_load_continues_exactly, small_config
 from tests.hypothesis_profiles import examples
 

@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from hdtsil.safestate import (
+from hdtsil.state.plain import (
     StateError,
     check_stamp,
     decode,
@@ -212,7 +212,7 @@ def test_generators_restore_exactly_and_refuse_other_states():
 
 
 def test_checked_arrays_copy_or_refuse_naming_the_field():
-    from hdtsil.statecheck import checked_arrays
+    from hdtsil.state.check import checked_arrays
 
     good = {"a": np.arange(3, dtype=np.int64), "b": np.zeros((2, 2), np.float32)}
     spec = {"a": ((3,), np.int64), "b": ((2, 2), np.float32)}

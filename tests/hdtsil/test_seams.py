@@ -17,16 +17,16 @@ import torch
 
 import hdtsil
 import tasks
-from hdtsil import driver
-from hdtsil.agents.baselines import algo_spec
+from hdtsil.agents import driver
 from hdtsil.agents.flat import FlatDTSIL, build_collector
 from hdtsil.buffer import BufferConfig, TrajectoryBuffer
+from hdtsil.cli.train import main
+from hdtsil.collect.imitation import DemoFollower
 from hdtsil.config import ConfigError, RunConfig, apply_overrides, default_config, load_json
+from hdtsil.config.algos import algo_spec
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.imitation import DemoFollower
-from hdtsil.log import METRIC_NAMES, Metrics
 from hdtsil.nets import NetConfig, TrajectoryPolicy
-from hdtsil.train import main
+from hdtsil.state.metrics import METRIC_NAMES, Metrics
 from tests.hdtsil.test_agents import SMALL as AGENT_SMALL
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -57,7 +57,7 @@ def _modules() -> list[str]:
 def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
     """No import cycles: each module, first in a fresh interpreter, imports cleanly."""
     modules = _modules()
-    assert "hdtsil.collector" in modules and "hdtsil.control" in modules
+    assert "hdtsil.collect.collector" in modules and "hdtsil.collect.control" in modules
 
     def try_import(name: str) -> tuple[str, str] | None:
         r = subprocess.run(
@@ -229,7 +229,7 @@ def test_truncated_steps_carry_the_value_of_the_state_they_reached():
         rtol=1e-5,
     )
     # And GAE bootstraps from them instead of treating the cut as an end.
-    from hdtsil.agents.loop import rollout_batch
+    from hdtsil.agents.learner import rollout_batch
 
     with_b = rollout_batch(r, 0.99, 0.95).advantages.numpy()
     without = rollout_batch(r._replace(final_values=None), 0.99, 0.95).advantages.numpy()

@@ -70,7 +70,15 @@ def test_without_lerobot_export_and_seeding_say_how_to_get_it(tmp_path):
     run = tmp_path / "run"
     FlatDTSIL("apple_gold", small_config("dtsil")).train(64, run_dir=run)
     done = subprocess.run(
-        [sys.executable, "-m", "hdtsil.export", "lerobot", str(run), "--out", str(tmp_path / "d")],
+        [
+            sys.executable,
+            "-m",
+            "hdtsil.cli.export",
+            "lerobot",
+            str(run),
+            "--out",
+            str(tmp_path / "d"),
+        ],
         capture_output=True,
         text=True,
         cwd=ROOT,

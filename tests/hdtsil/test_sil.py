@@ -1,4 +1,5 @@
-"""Tests of hdtsil.sil: returns, the replay buffer, the SIL loss and update (Oh et al. 2018)."""
+"""Tests of hdtsil.learn.sil: returns, the replay buffer, the SIL loss and update (Oh et al.
+2018)."""
 
 from __future__ import annotations
 
@@ -9,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from hdtsil.learn.ppo import PPOConfig, make_optimizer
+from hdtsil.learn.sil import SILBuffer, SILConfig, discounted_returns, sil_loss, sil_update
 from hdtsil.nets import NetConfig, TrajectoryPolicy
-from hdtsil.ppo import PPOConfig, make_optimizer
-from hdtsil.sil import SILBuffer, SILConfig, discounted_returns, sil_loss, sil_update
 
 torch.set_num_threads(1)
 

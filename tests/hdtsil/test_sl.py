@@ -1,4 +1,4 @@
-"""Tests of hdtsil.sl: segment sampling, the Eq. 3 loss, adaptive J and the SL update."""
+"""Tests of hdtsil.learn.sl: segment sampling, the Eq. 3 loss, adaptive J and the SL update."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from hdtsil.learn.ppo import PPOConfig, make_optimizer
+from hdtsil.learn.sl import SLConfig, num_sl_updates, sample_segments, sl_loss, sl_update
 from hdtsil.nets import NetConfig, TrajectoryPolicy
-from hdtsil.ppo import PPOConfig, make_optimizer
-from hdtsil.sl import SLConfig, num_sl_updates, sample_segments, sl_loss, sl_update
 
 torch.set_num_threads(1)
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from hdtsil import train
-from hdtsil.log import read_metrics
-from hdtsil.sweep import SweepError, SweepSpec, main, parse_seeds, plan_runs, run_state
+from hdtsil.cli import train
+from hdtsil.cli.sweep import SweepError, SweepSpec, main, parse_seeds, plan_runs, run_state
+from hdtsil.state.metrics import read_metrics
 
 TINY = {
     "ppo.num_envs": "4", "ppo.num_steps": "16", "ppo.minibatches": "2", "sl.min_demos": "1",

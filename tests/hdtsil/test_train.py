@@ -17,7 +17,8 @@ import pytest
 import torch
 
 from hdtsil.agents.flat import FlatDTSIL
-from hdtsil.checkpoint import load_checkpoint, save_checkpoint
+from hdtsil.buffer.schedules import ConstantSchedule, LinearSchedule
+from hdtsil.cli.train import main
 from hdtsil.config import (
     ALGOS,
     ConfigError,
@@ -29,9 +30,8 @@ from hdtsil.config import (
     parse_override,
     save_json,
 )
-from hdtsil.log import METRIC_NAMES, TIMING_COLUMNS, Metrics, MetricsLogger, read_metrics
-from hdtsil.schedules import ConstantSchedule, LinearSchedule
-from hdtsil.train import main
+from hdtsil.state.checkpoint import load_checkpoint, save_checkpoint
+from hdtsil.state.metrics import METRIC_NAMES, TIMING_COLUMNS, Metrics, MetricsLogger, read_metrics
 
 SMALL = [
     "--set", "ppo.num_envs=4", "--set", "ppo.num_steps=16", "--set", "sl.min_demos=1",
@@ -433,8 +433,8 @@ def test_a_non_finite_loss_stops_the_run_naming_it_and_resume_works(tmp_path, ca
     """A NaN loss in iteration 6 stops the run before any parameter takes it: exit 1, a
     message naming the loss, the iteration and the checkpoint kept; the files are those of
     the last checkpoint (at 256 steps), and --resume from them finishes the run."""
-    import hdtsil.driver as driver_mod
-    import hdtsil.ppo as ppo_mod
+    import hdtsil.agents.driver as driver_mod
+    import hdtsil.learn.ppo as ppo_mod
 
     run = tmp_path / "run"
     args = ["--out", str(run), "--steps", "512", "--no-progress", *SMALL]

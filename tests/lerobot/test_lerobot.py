@@ -25,7 +25,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL  # noqa: E402
 from hdtsil.buffer import TrajectoryBuffer  # noqa: E402
 from hdtsil.config import apply_overrides, default_config  # noqa: E402
-from hdtsil.lerobot import (  # noqa: E402
+from hdtsil.datasets.lerobot import (  # noqa: E402
     LeRobotError,
     export_buffer,
     export_run,
@@ -134,7 +134,7 @@ def test_top_k_exports_the_best_trajectories(apple_run, tmp_path):
 
 def test_cli_exports_and_refuses_an_existing_directory(apple_run, tmp_path):
     out = tmp_path / "cli"
-    cmd = [sys.executable, "-m", "hdtsil.export", "lerobot", str(apple_run), "--out", str(out)]
+    cmd = [sys.executable, "-m", "hdtsil.cli.export", "lerobot", str(apple_run), "--out", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert done.returncode == 0, done.stderr
     assert "episodes" in done.stdout and (out / "meta" / "info.json").is_file()
@@ -142,7 +142,15 @@ def test_cli_exports_and_refuses_an_existing_directory(apple_run, tmp_path):
     assert again.returncode == 2
     assert f"{out}: exists" in again.stderr
     bad = subprocess.run(
-        [sys.executable, "-m", "hdtsil.export", "lerobot", str(tmp_path), "--out", str(out) + "x"],
+        [
+            sys.executable,
+            "-m",
+            "hdtsil.cli.export",
+            "lerobot",
+            str(tmp_path),
+            "--out",
+            str(out) + "x",
+        ],
         capture_output=True,
         text=True,
         cwd=ROOT,

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import tasks.apple_gold as ag
-from hdtsil.safestate import from_bytes, to_bytes
+from hdtsil.state.plain import from_bytes, to_bytes
 from maze_generator import APPLE, FLOOR, ROCK, WALL, Structure, builtin, from_lines
 from tasks.apple_gold import PALETTE, AppleGoldEnv, AppleGoldVectorEnv
 from tests.hypothesis_profiles import examples

@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("ale_py")  # the optional `atari` extra (in `test` too)
 
-from hdtsil.safestate import from_bytes, to_bytes  # noqa: E402
+from hdtsil.state.plain import from_bytes, to_bytes  # noqa: E402
 from tasks.atari import GAMES, SIZE, TIME_LIMIT, AtariEnv, AtariVectorEnv  # noqa: E402
 
 NOOP, UP, RIGHT, LEFT, DOWN = 0, 2, 3, 4, 5
@@ -159,9 +159,9 @@ def test_time_limit_is_4500_agent_steps():
 
 def test_tasks_defaults_and_a_smoke_run_through_the_cli(tmp_path):
     import tasks
+    from hdtsil.buffer.schedules import StepSchedule
+    from hdtsil.cli.train import main
     from hdtsil.config import default_config
-    from hdtsil.schedules import StepSchedule
-    from hdtsil.train import main
 
     assert tasks.get("montezuma").family == "atari"
     assert tasks.get("pitfall-sticky").family == "atari_sticky"

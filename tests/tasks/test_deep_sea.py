@@ -17,9 +17,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import tasks
+from hdtsil.cli.train import main
 from hdtsil.config import default_config
-from hdtsil.safestate import from_bytes, to_bytes
-from hdtsil.train import main
+from hdtsil.state.plain import from_bytes, to_bytes
 from tasks.deep_sea import ENV_ID, DeepSeaEnv, DeepSeaVectorEnv, right_actions
 from tests.hypothesis_profiles import examples
 

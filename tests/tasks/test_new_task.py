@@ -18,7 +18,7 @@ import tasks
 from hdtsil import FlatDTSIL
 from hdtsil.config import apply_overrides, default_config
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.safestate import StateError
+from hdtsil.state.plain import StateError
 
 
 class CorridorVectorEnv(VectorEnv):

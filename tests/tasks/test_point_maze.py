@@ -14,9 +14,9 @@ import gymnasium  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import tasks  # noqa: E402
+from hdtsil.cli.train import main  # noqa: E402
 from hdtsil.config import default_config, default_config_for  # noqa: E402
-from hdtsil.safestate import from_bytes, to_bytes  # noqa: E402
-from hdtsil.train import main  # noqa: E402
+from hdtsil.state.plain import from_bytes, to_bytes  # noqa: E402
 from tasks.point_maze import (  # noqa: E402
     ENV_ID,
     OBS_DIM,

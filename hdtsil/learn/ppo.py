@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from hdtsil.finite import guarded_step
+from hdtsil.learn.guards import guarded_step
 from hdtsil.nets.policy import EvalOutput
 
 
@@ -378,7 +378,7 @@ def ppo_update(
 ) -> UpdateStats:
     """``config.epochs`` passes over ``batch``, each in ``config.minibatches`` minibatches of
     whole environment sequences (drawn with ``rng``), one clipped-gradient step each. A
-    non-finite loss or gradient norm raises :class:`~hdtsil.finite.NonFiniteLossError` naming
+    non-finite loss or gradient norm raises :class:`~hdtsil.learn.guards.NonFiniteLossError` naming
     ``loss_name`` before any parameter changes in that step."""
     batch.check()
     n = batch.emb.shape[1]

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from hdtsil.fileio import atomic_write_text
+from hdtsil.state.files import atomic_write_text
 
 METRICS_FILE = "metrics.csv"
 

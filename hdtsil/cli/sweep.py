@@ -2,9 +2,9 @@
 
 ::
 
-    python -m hdtsil.sweep --tasks apple_gold --algos dtsil,ppo --seeds 0-2 --steps 1e7 \\
+    python -m hdtsil.cli.sweep --tasks apple_gold --algos dtsil,ppo --seeds 0-2 --steps 1e7 \\
         --set ppo.lr=1e-4,2.5e-4 --out sweeps/ag [--address ADDR] [--threshold 8.4]
-    python -m hdtsil.sweep --file sweep.json --out sweeps/ag
+    python -m hdtsil.cli.sweep --file sweep.json --out sweeps/ag
 
 The grid is tasks x algos x seeds x every ``--set PATH=V1,V2,...`` (a comma list makes an axis;
 a single value applies to every run); a JSON file gives the same keys (``tasks``, ``algos``,
@@ -314,7 +314,7 @@ def summarise(out: Path, runs: Sequence[RunSpec], metric: str, threshold: float 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m hdtsil.sweep",
+        prog="python -m hdtsil.cli.sweep",
         description="Run a grid of training runs as Ray tasks; see the module docstring.",
     )
     p.add_argument("--tasks", default=None, help="comma-separated task names")

@@ -376,7 +376,7 @@ def export_run(
     env_state: bool = False,
 ) -> ExportSummary:
     """:func:`export_buffer` of a run directory's buffer file, for the task of its config."""
-    from hdtsil import driver
+    from hdtsil.agents import driver
     from hdtsil.config import ConfigError, load_json
 
     run = Path(run_dir)

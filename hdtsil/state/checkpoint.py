@@ -6,13 +6,13 @@ unfinished episodes, recurrent state), the trajectory buffer, every random gener
 counters. Same seed, same run: a run of N steps equals a run of N/2 steps, a resume, and N/2
 more (tests/hdtsil/test_checkpoint.py and test_train.py check this).
 
-A checkpoint holds plain data only (:mod:`hdtsil.safestate`): each component gives an explicit
+A checkpoint holds plain data only (:mod:`hdtsil.state.plain`): each component gives an explicit
 state of arrays and plain values with its kind and version, and the file is read with
 ``torch.load(weights_only=True)``, so loading a checkpoint or a shared agent file never runs
 code from it. A file that is not a checkpoint, is truncated, of another version or crafted is
 refused with a :class:`CheckpointError` naming it.
 
-A checkpoint file is written atomically (:func:`hdtsil.fileio.atomic_write`), so a crash leaves
+A checkpoint file is written atomically (:func:`hdtsil.state.files.atomic_write`), so a crash leaves
 either the old file or the new one, never half of one.
 """
 
@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from hdtsil.fileio import atomic_write_bytes
-from hdtsil.safestate import StateError, from_bytes, to_bytes
-from hdtsil.statecheck import restore_generator
+from hdtsil.state.check import restore_generator
+from hdtsil.state.files import atomic_write_bytes
+from hdtsil.state.plain import StateError, from_bytes, to_bytes
 
 CHECKPOINT_VERSION = 2
 """Bumped whenever the layout of :class:`Checkpoint` changes incompatibly (2: plain data, no
@@ -52,7 +52,7 @@ def numpy_rng_state(rng: np.random.Generator) -> dict[str, Any]:
 
 def set_numpy_rng_state(rng: np.random.Generator, state: dict[str, Any]) -> None:
     """Restore a state from :func:`numpy_rng_state` in place (checked:
-    :func:`hdtsil.statecheck.restore_generator`)."""
+    :func:`hdtsil.state.check.restore_generator`)."""
     restore_generator(rng, state)
 
 

@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from hdtsil.statecheck import checked_arrays
+from hdtsil.state.check import checked_arrays
 from maze_generator.planner import step_distances
 from maze_generator.structure import Structure
 

@@ -9,7 +9,7 @@ its observations, for supervised imitation) and the SIL replay. Each of the K wo
 - a copy of the policy, given the learner's weights at the start of every rollout;
 - a DemoFollower and a *replica* of the buffer without observations, from which it samples the
   demonstrations of its episodes with a generator of its own;
-- a :class:`hdtsil.collector.Collector` over them, with no episode sinks.
+- a :class:`hdtsil.collect.collector.Collector` over them, with no episode sinks.
 
 One iteration (:meth:`RemoteCollector.collect`) is synchronous by default, like the in-process
 loop (collect with the current weights, then update): every worker collects T steps of its envs;
@@ -53,9 +53,9 @@ import numpy as np
 import torch
 
 from hdtsil.buffer import Episode, TrajectoryBuffer
-from hdtsil.collector import CollectResult, FinishedEpisode, Rollout
+from hdtsil.collect.collector import CollectResult, FinishedEpisode, Rollout
+from hdtsil.collect.control import CellCounter, CountBonusReward
 from hdtsil.config import ConfigError, RunConfig, component_seeds
-from hdtsil.control import CellCounter, CountBonusReward
 
 _ENV_AXIS = {"h0": 0, "last_values": 0}
 """Rollout fields whose env axis is 0 (every other field is time-major, env axis 1)."""
@@ -105,13 +105,13 @@ class CollectorWorker:
         self, task: Any, config: RunConfig, index: int, buffer_state: dict[str, Any]
     ) -> None:
         from hdtsil import runtime
-        from hdtsil.agents.baselines import algo_spec
         from hdtsil.agents.flat import (
             build_collector,
             build_policy,
             collector_options,
             make_follower,
         )
+        from hdtsil.config.algos import algo_spec
 
         runtime.configure(1, config.tune_allocator)  # one CPU per worker
         a = config.agent
@@ -261,7 +261,7 @@ class _RayWorkers:
 
 
 class RemoteCollector:
-    """Stands where a :class:`hdtsil.collector.Collector` stands in the flat agent:
+    """Stands where a :class:`hdtsil.collect.collector.Collector` stands in the flat agent:
     :meth:`collect`, ``action_space``, :meth:`state_dict` / :meth:`load_state_dict`, with the
     envs stepped by ``config.collectors`` workers (module doc).
 
@@ -296,7 +296,7 @@ class RemoteCollector:
         t, c, state = (self.workers.shared(x) for x in (task, config, replica_state(buffer)))
         self.workers.start([(t, c, w, state) for w in range(k)])
         self.observation_space, self.action_space = self.workers.call("spaces", [()] * k)[0]
-        from hdtsil.agents.baselines import algo_spec
+        from hdtsil.config.algos import algo_spec
 
         self.counter: CellCounter | None = None
         """The learner's visit counts (methods with a count bonus): every worker's summed."""

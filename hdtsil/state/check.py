@@ -1,7 +1,7 @@
 """Checks every component's state shares: the error, kind/version stamps, generator states.
 
 Numpy only (no torch), so the environments of ``tasks/`` use the same checks as the agents
-without importing torch; :mod:`hdtsil.safestate` re-exports them beside the file format.
+without importing torch; :mod:`hdtsil.state.plain` re-exports them beside the file format.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ that finished during it (already handed to the episode sinks, the trajectory buf
 statistics. It holds the state that lives across rollouts (current observations, demonstrations,
 unfinished episodes), so a rollout boundary changes nothing about what the agent does.
 
-What acts and what is learned are components (:mod:`hdtsil.control`): a controller (the
+What acts and what is learned are components (:mod:`hdtsil.collect.control`): a controller (the
 policy, DTRA's replay-then-random, later the two-level controller), an optional demo source
 (buffer + DemoFollower) and a learning reward (imitation, env, env + count bonus). The
 collector itself has no branch on the method.
@@ -43,7 +43,7 @@ import torch
 from gymnasium import spaces
 
 from hdtsil.buffer import Episode
-from hdtsil.control import (
+from hdtsil.collect.control import (
     NO_CONDITION,
     CellCounter,
     Controller,
@@ -53,8 +53,8 @@ from hdtsil.control import (
     action_layout,
 )
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.framestack import newest_frames
-from hdtsil.safestate import StateError, check_stamp, stamp
+from hdtsil.nets.framestack import newest_frames
+from hdtsil.state.plain import StateError, check_stamp, stamp
 
 __all__ = [
     "CellCounter",
@@ -300,7 +300,7 @@ class Collector:
     Args:
         env: a vector env keeping docs/interfaces.md (same-step autoreset, info keys).
         spec: the task's embedding spec.
-        controller: what acts (:mod:`hdtsil.control`).
+        controller: what acts (:mod:`hdtsil.collect.control`).
         reward: the learning reward component.
         demos: the demo source (None for methods without demonstrations).
         sinks: where finished episodes go (the trajectory buffer), in this order.
@@ -313,7 +313,7 @@ class Collector:
         env_seed: env i is reset with seed ``env_seed + i``.
         frame_stack: K > 1: observations are stacks of the last K frames
             (``TaskSpec.frame_stack``); finished episodes keep each step's newest frame only,
-            (T + 1, 1, H, W) (:mod:`hdtsil.framestack`).
+            (T + 1, 1, H, W) (:mod:`hdtsil.nets.framestack`).
     """
 
     def __init__(
@@ -595,7 +595,7 @@ class Collector:
 
     def state_dict(self) -> dict[str, Any]:
         """Everything that lives across rollouts except the policy's weights and the buffer,
-        as plain data (:mod:`hdtsil.safestate`); the env gives its own ``state_dict()``."""
+        as plain data (:mod:`hdtsil.state.plain`); the env gives its own ``state_dict()``."""
         return {
             "env": env_state(self.env),
             "demos": None if self.demos is None else self.demos.state_dict(),
@@ -631,7 +631,7 @@ def _copy(a: Any) -> Any:
 
 def env_state(env: Any) -> dict[str, Any]:
     """A vector env's checkpoint state: its ``state_dict()`` (every env a checkpointed run
-    steps must have one, holding plain data: :mod:`hdtsil.safestate`)."""
+    steps must have one, holding plain data: :mod:`hdtsil.state.plain`)."""
     if not callable(getattr(env, "state_dict", None)):
         raise StateError(
             f"{type(env).__name__} has no state_dict(): a run's vector env must give its "

@@ -2,13 +2,13 @@
 
 ::
 
-    python -m hdtsil.export lerobot RUN_DIR --out DIR [--top K | --all] [--repo-id local/NAME]
+    python -m hdtsil.cli.export lerobot RUN_DIR --out DIR [--top K | --all] [--repo-id local/NAME]
                                      [--fps N] [--env-state]
 
 Writes the run's buffer trajectories (all of them by default, or the K best by total reward)
-through LeRobot's own API (:mod:`hdtsil.lerobot` documents the features); ``DIR`` must not
+through LeRobot's own API (:mod:`hdtsil.datasets.lerobot` documents the features); ``DIR`` must not
 exist and is either written whole or not at all. Needs the LeRobot environment
-(``bash scripts/setup_lerobot.sh``, then ``.venv-lerobot/bin/python -m hdtsil.export ...``).
+(``bash scripts/setup_lerobot.sh``, then ``.venv-lerobot/bin/python -m hdtsil.cli.export ...``).
 A missing or malformed run directory, an existing ``DIR`` or a missing LeRobot is reported in
 one line and the exit status is 2.
 """
@@ -23,7 +23,9 @@ EXIT_USAGE = 2
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hdtsil.export", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m hdtsil.cli.export", description=__doc__.split("\n")[0]
+    )
     sub = p.add_subparsers(dest="format", required=True)
     lr = sub.add_parser("lerobot", help="a run's buffer trajectories as a LeRobot dataset")
     lr.add_argument("run_dir", help="run directory (config.json and the buffer file)")
@@ -45,13 +47,13 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from hdtsil.buffer import BufferFormatError
-    from hdtsil.lerobot import LeRobotError, _summary_line, export_run
+    from hdtsil.datasets.lerobot import LeRobotError, _summary_line, export_run
 
     try:
         summary = export_run(args.run_dir, args.out, top=args.top, repo_id=args.repo_id,
                              fps=args.fps, env_state=args.env_state)  # fmt: skip
     except (LeRobotError, BufferFormatError, OSError) as exc:
-        print(f"python -m hdtsil.export: error: {exc}", file=sys.stderr)
+        print(f"python -m hdtsil.cli.export: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     print(_summary_line(summary))
     return 0

@@ -1,7 +1,7 @@
 """The run driver: one training loop around any agent (flat, hierarchical, baselines).
 
 An agent keeps the small :class:`Agent` protocol: ``iterate()`` runs one collect-then-update
-iteration and returns its :class:`~hdtsil.log.Metrics` row, ``save_run(dir)`` writes its
+iteration and returns its :class:`~hdtsil.state.metrics.Metrics` row, ``save_run(dir)`` writes its
 checkpoint (and buffer) into a run directory, and it exposes its ``config``, ``env_steps``,
 ``updates`` and the names of the metric columns it adds (``extra_columns``). :func:`train`
 does everything around that, the same way for every agent:
@@ -17,7 +17,7 @@ does everything around that, the same way for every agent:
 - stop handling: Ctrl-C (SIGINT, main thread) lets the current iteration finish, writes the
   checkpoint and raises KeyboardInterrupt; a second Ctrl-C aborts at once without saving. Any
   other exception writes nothing, so the last good checkpoint stays, and propagates; a
-  non-finite loss (:class:`~hdtsil.finite.NonFiniteLossError`) is re-raised naming the loss,
+  non-finite loss (:class:`~hdtsil.learn.guards.NonFiniteLossError`) is re-raised naming the loss,
   the iteration and the checkpoint kept;
 - a checkpoint that cannot be written (disk full, directory no longer writable) raises
   :class:`CheckpointWriteError` saying which checkpoint is on disk: the previous one, intact
@@ -42,10 +42,10 @@ from types import FrameType, TracebackType
 from typing import Any, Protocol, runtime_checkable
 
 from hdtsil.config import RunConfig, save_json
-from hdtsil.fileio import atomic_write_text
-from hdtsil.finite import NonFiniteLossError
-from hdtsil.log import Metrics, MetricsLogger, Progress
-from hdtsil.safestate import StateError
+from hdtsil.learn.guards import NonFiniteLossError
+from hdtsil.state.files import atomic_write_text
+from hdtsil.state.metrics import Metrics, MetricsLogger, Progress
+from hdtsil.state.plain import StateError
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_FILE = "checkpoint.pt"

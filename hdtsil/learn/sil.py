@@ -35,9 +35,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hdtsil.finite import guarded_step
+from hdtsil.learn.guards import guarded_step
 from hdtsil.nets.policy import TrajectoryPolicy
-from hdtsil.safestate import restore_generator
+from hdtsil.state.plain import restore_generator
 
 _PRIORITY_EPS = 1e-6
 

@@ -53,7 +53,7 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.statecheck import StateError, check_stamp, checked_arrays, stamp
+from hdtsil.state.check import StateError, check_stamp, checked_arrays, stamp
 
 RewardFn = Callable[[np.ndarray], np.ndarray]
 """Maps environment rewards (N,) to the f(r) of Eq. 1, elementwise."""

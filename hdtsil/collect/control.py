@@ -1,6 +1,7 @@
 """What acts in the collector and what it learns from: controllers, demo sources, rewards.
 
-The :class:`~hdtsil.collector.Collector` steps a vector env and records episodes; it does not
+The :class:`~hdtsil.collect.collector.Collector` steps a vector env and records episodes; it does
+not
 know which method it serves. Three small components, chosen by the agent, say what happens at
 each step:
 
@@ -10,7 +11,7 @@ each step:
   ``log pi(a_t)`` and ``V(s_t)`` for PPO, and ``V`` of any state for bootstrapping;
 - a **demo source** (:class:`DemoSource`, optional): draws a demonstration from the trajectory
   buffer for every episode that starts (explore or exploit, Alg. 2), tracks it with the
-  :class:`~hdtsil.imitation.DemoFollower` and shows the current part as the step's
+  :class:`~hdtsil.collect.imitation.DemoFollower` and shows the current part as the step's
   *condition*;
 - a **learning reward** (:class:`EnvReward`, :class:`ImitationReward`,
   :class:`CountBonusReward`): the reward PPO learns from, from the env reward and what the
@@ -31,9 +32,9 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from hdtsil.collect.imitation import DemoFollower, StepResult
 from hdtsil.embedding import EmbeddingSpec
-from hdtsil.imitation import DemoFollower, StepResult
-from hdtsil.safestate import StateError, restore_generator
+from hdtsil.state.plain import StateError, restore_generator
 
 
 class Condition(NamedTuple):

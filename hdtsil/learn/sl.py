@@ -32,8 +32,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hdtsil.finite import guarded_step
-from hdtsil.framestack import gather_stacks
+from hdtsil.learn.guards import guarded_step
+from hdtsil.nets.framestack import gather_stacks
 from hdtsil.nets.heads import CategoricalDist
 from hdtsil.nets.policy import TrajectoryPolicy
 
@@ -147,7 +147,7 @@ def sample_segments(
     """``batch_size`` segments of ``part_len`` steps from demos picked uniformly (with
     replacement) among those with at least one step; see the module docstring.
     ``frame_stack`` K > 1: demos holding (L + 1, 1, H, W) newest frames give segments of the
-    (K, H, W) stacks rebuilt from them (:mod:`hdtsil.framestack`); demos holding whole stacks
+    (K, H, W) stacks rebuilt from them (:mod:`hdtsil.nets.framestack`); demos holding whole stacks
     (a buffer written before frames were kept) are used as they are."""
     if part_len < 1:
         raise ValueError(f"sample_segments: part_len must be >= 1, got {part_len}")

@@ -2,7 +2,7 @@
 
 :class:`TwoLevelCollector` steps a vector env of maze worlds with the high-level
 :class:`~hdtsil.nets.hier.SubgoalNet` and the low-level :class:`~hdtsil.nets.hier.ReachNet`,
-through the shared sub-goal mechanics (:mod:`hdtsil.subgoals`), and returns per rollout:
+through the shared sub-goal mechanics (:mod:`hdtsil.collect.subgoals`), and returns per rollout:
 
 - the low level's time-major rollout (T steps x N worlds, every step, whatever proposed the
   sub-goal): its reward is the sub-goal reward, and every sub-goal is an episode of its own
@@ -13,7 +13,8 @@ through the shared sub-goal mechanics (:mod:`hdtsil.subgoals`), and returns per 
   A decision belongs to the rollout in which it ends; GAE over each world's decisions
   discounts by ``gamma ** duration`` (:func:`decision_gae`);
 - the finished episodes (already handed to the sinks, the trajectory buffer), as
-  :class:`~hdtsil.collector.FinishedEpisode` records (``demo_len`` 1 and ``success_ratio`` 1 or
+  :class:`~hdtsil.collect.collector.FinishedEpisode` records (``demo_len`` 1 and ``success_ratio``
+  1 or
   0 when the episode had a long-term goal and reached it).
 
 Long-term goals come from a :class:`GoalSource` at every episode start: from the trajectory
@@ -31,17 +32,17 @@ import numpy as np
 import torch
 
 from hdtsil.buffer import Episode
-from hdtsil.collector import (
+from hdtsil.collect.collector import (
     EpisodeRecorder,
     EpisodeSink,
     FinishedEpisode,
     env_state,
     load_env_state,
 )
+from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets.hier import COND_DIM
-from hdtsil.safestate import StateError, restore_generator
-from hdtsil.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
+from hdtsil.state.plain import StateError, restore_generator
 
 __all__ = [
     "GOLD_COLOR",
@@ -125,7 +126,7 @@ class GoalSource:
 
 
 class LowRollout(NamedTuple):
-    """The low level's rollout, time-major (T, N, ...) (the layout of hdtsil.ppo)."""
+    """The low level's rollout, time-major (T, N, ...) (the layout of hdtsil.learn.ppo)."""
 
     obs: np.ndarray
     cond: np.ndarray

@@ -1,13 +1,13 @@
 """The update half of Alg. 1 and the bookkeeping around the collect-then-update loop.
 
-:class:`Learner` turns one :class:`hdtsil.collector.CollectResult` into parameter updates,
+:class:`Learner` turns one :class:`hdtsil.collect.collector.CollectResult` into parameter updates,
 according to the method's :class:`AlgoSpec`:
 
-1. PPO on the rollout (GAE, recurrent clipped surrogate; :mod:`hdtsil.ppo`), for every method
+1. PPO on the rollout (GAE, recurrent clipped surrogate; :mod:`hdtsil.learn.ppo`), for every method
    that learns;
-2. supervised imitation of the buffer's trajectories (Eq. 3; :mod:`hdtsil.sl`), J updates, J
+2. supervised imitation of the buffer's trajectories (Eq. 3; :mod:`hdtsil.learn.sl`), J updates, J
    adaptive on the last accuracy (Table 1), for DTSIL;
-3. self-imitation from a replay of past transitions (:mod:`hdtsil.sil`), M updates, for
+3. self-imitation from a replay of past transitions (:mod:`hdtsil.learn.sil`), M updates, for
    PPO+SIL; the finished episodes of the rollout are added to the replay first.
 
 :class:`EpisodeWindow` keeps the episode statistics the metrics report (last 40 returns, last
@@ -24,14 +24,14 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from hdtsil.agents.baselines import AlgoSpec
-from hdtsil.collector import CollectResult, FinishedEpisode, Rollout
+from hdtsil.collect.collector import CollectResult, FinishedEpisode, Rollout
 from hdtsil.config import AgentConfig
-from hdtsil.framestack import stack_frames
-from hdtsil.ppo import RolloutBatch, gae, ppo_update
-from hdtsil.safestate import check_stamp, restore_generator, stamp
-from hdtsil.sil import SILBuffer, sil_update
-from hdtsil.sl import sl_update
+from hdtsil.config.algos import AlgoSpec
+from hdtsil.learn.ppo import RolloutBatch, gae, ppo_update
+from hdtsil.learn.sil import SILBuffer, sil_update
+from hdtsil.learn.sl import sl_update
+from hdtsil.nets.framestack import stack_frames
+from hdtsil.state.plain import check_stamp, restore_generator, stamp
 
 NAN = float("nan")
 
@@ -108,7 +108,7 @@ class Learner:
     ) -> None:
         self.policy = policy
         self.frame_stack = int(frame_stack)
-        """K > 1: episodes and buffer trajectories hold newest frames (hdtsil.framestack);
+        """K > 1: episodes and buffer trajectories hold newest frames (hdtsil.nets.framestack);
         SL segments and the SIL replay get the stacks rebuilt."""
         self.optimizer = optimizer
         self.config = config

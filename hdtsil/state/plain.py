@@ -18,7 +18,7 @@ or structured dtype are refused in both directions.
 
 Components stamp their state with :func:`stamp` (a kind and a version) and check it with
 :func:`check_stamp`, so a state of another component or another version is refused with a
-message naming both; those checks and the generator ones live in :mod:`hdtsil.statecheck`
+message naming both; those checks and the generator ones live in :mod:`hdtsil.state.check`
 (numpy only, so ``tasks/`` uses them without importing torch) and are re-exported here.
 """
 
@@ -36,14 +36,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from hdtsil.fileio import atomic_write_bytes
-from hdtsil.statecheck import (
+from hdtsil.state.check import (
     StateError,
     check_stamp,
     new_generator,
     restore_generator,
     stamp,
 )
+from hdtsil.state.files import atomic_write_bytes
 
 __all__ = [
     "StateError",

@@ -1,0 +1,290 @@
+"""Training command line: ``python -m hdtsil.train --tasks apple_gold --algo dtsil --steps 5e6``.
+
+Options:
+
+- ``--tasks`` task or suite name from the registry (default ``apple_gold``), ``--algo`` one of
+  dtsil, ppo, ppo_exp, ppo_sil, dtra, hdtsil (the hierarchical agent, the default of the maze
+  suites train12 and test6), ``--steps`` total environment steps (``5e6`` accepted),
+  ``--eval_every STEPS`` (hierarchical agent: zero-shot evaluation on test6 at that interval),
+  ``--seed``, ``--out`` run directory (default ``runs/<task>_<algo>_s<seed>``);
+- ``--resume``: continue the run in ``--out`` from its checkpoint (its saved config is used;
+  ``--steps`` may raise the total, and ``--set`` may change how it runs: logging, checkpoint
+  cadence, threads, device, collector backend, ``net.cnn_dtype``; anything else that would
+  change the run is an error); a
+  run stopped before its first checkpoint (config.json only) starts again from step 0 with
+  its config, its metrics rewritten;
+- config fields: ``--set ppo.lr=1e-4`` (repeatable), or one flag per field, ``--ppo.lr 1e-4``
+  (``--help`` lists them all with their docstrings);
+- ``--config FILE``: start from a config.json instead of the task family's defaults;
+- task options: ``--set task.obs_type=rgb`` (``task.sticky_prob=0.25``,
+  ``task.start_anywhere=true``, ...), checked against the options the task declares;
+- ``--set device=cuda``: policy and learner on a GPU (default cpu).
+
+The agent class is picked by ``--algo`` (:data:`hdtsil.agents.AGENTS`); without ``--algo`` the
+task's default method is trained.
+
+The run directory receives ``config.json``, ``metrics.csv`` (one row per iteration),
+``checkpoint.pt`` and the buffer (every ``checkpoint_every`` steps and at the end; Ctrl-C
+finishes the iteration, saves and exits with status 130), and ``tb/`` when tensorboard is
+installed. An unknown task, a bad value, a directory that cannot be written, a checkpoint that
+cannot be resumed (damaged, of an unknown task) or an agent that cannot be built is reported in
+one line (naming the file where there is one) and the exit status is 2. A run that stops on a
+non-finite loss or on a checkpoint it cannot write (disk full) says which loss or file, and
+which checkpoint is on disk, in one line, with exit status 1; ``--resume`` continues from that
+checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import NoReturn
+
+from hdtsil.config import (
+    ALGOS,
+    RESUMABLE,
+    ConfigError,
+    RunConfig,
+    apply_overrides,
+    changed_fields,
+    default_config_for,
+    leaf_fields,
+    load_json,
+)
+
+EXIT_USAGE = 2
+
+# RunConfig fields that have their own named flag.
+_NAMED = {
+    "task": "--tasks",
+    "total_steps": "--steps",
+    "seed": "--seed",
+    "agent.algo": "--algo",
+    "task_options": "--set task.NAME=VALUE",
+}
+
+
+def _flag(path: str) -> str:
+    return "--" + path.removeprefix("agent.")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser, with one ``--section.field`` flag per config field."""
+    p = argparse.ArgumentParser(
+        prog="python -m hdtsil.train",
+        description="Train DTSIL or a baseline on a task; see docs/training.md.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--tasks", default=None, help="task or suite name (default apple_gold)")
+    p.add_argument(
+        "--algo",
+        default=None,
+        choices=ALGOS,
+        help="method (default: the task's; dtsil, or hdtsil on train12)",
+    )
+    p.add_argument("--steps", default=None, help="total environment steps, e.g. 5e6")
+    p.add_argument("--seed", default=None, help="run seed (default 0)")
+    p.add_argument("--out", default=None, help="run directory (default runs/<task>_<algo>_s<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--config", default=None, help="start from this config.json")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="override a config field, e.g. --set ppo.lr=1e-4, or a task option, e.g. "
+        "--set task.obs_type=rgb (repeatable)",
+    )
+    p.add_argument(
+        "--eval_every",
+        default=None,
+        metavar="STEPS",
+        help="hierarchical agent: evaluate zero-shot on hier.eval_task (test6) every STEPS "
+        "environment steps (same as --set hier.eval_every=STEPS)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fields_group = p.add_argument_group("config fields (same as --set PATH=VALUE)")
+    for path, _tp, doc in leaf_fields(RunConfig):
+        if path in _NAMED:
+            continue
+        fields_group.add_argument(
+            _flag(path), dest=f"field:{path}", default=None, metavar="V", help=doc or None
+        )
+    return p
+
+
+def _fail(parser: argparse.ArgumentParser, message: str) -> NoReturn:
+    parser.exit(EXIT_USAGE, f"{parser.prog}: error: {message}\n")
+
+
+def _check_writable(directory: Path) -> list[Path]:
+    """Create ``directory`` and prove a file can be written in it (OSError otherwise);
+    returns the directories this created, deepest first."""
+    created = [p for p in (directory, *directory.parents) if not p.exists()]
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".write-test.", dir=directory)
+    os.close(fd)
+    os.unlink(tmp)
+    return created
+
+
+def _remove_empty(created: list[Path]) -> None:
+    """Remove the directories :func:`_check_writable` created, while they are empty."""
+    for p in created:
+        try:
+            p.rmdir()
+        except OSError:
+            return
+
+
+def _overrides(args: argparse.Namespace) -> list[tuple[str, str]]:
+    out: list[tuple[str, str]] = []
+    if args.tasks is not None:
+        out.append(("task", args.tasks))
+    if args.steps is not None:
+        out.append(("total_steps", args.steps))
+    if args.seed is not None:
+        out.append(("seed", args.seed))
+    for key, value in vars(args).items():
+        if key.startswith("field:") and value is not None:
+            out.append((key.removeprefix("field:"), value))
+    for item in args.set:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r} must look like PATH=VALUE (e.g. ppo.lr=1e-4)")
+        path, value = item.split("=", 1)
+        out.append((path.strip(), value.strip()))
+    if args.eval_every is not None:
+        out.append(("agent.hier.eval_every", str(int(float(args.eval_every)))))
+    if args.no_progress:
+        out.append(("progress", "false"))
+    return out
+
+
+def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
+    """The run config and run directory the arguments describe (ConfigError, KeyError, OSError)."""
+    import tasks.registry as registry
+
+    overrides = _overrides(args)
+    if args.resume:
+        if args.out is None:
+            raise ConfigError("--resume needs --out, the run directory to continue")
+        out = Path(args.out)
+        cfg_path = out / "config.json"
+        if not cfg_path.is_file():
+            raise ConfigError(
+                f"--resume: {out} holds no config.json (and no checkpoint.pt) to resume"
+            )
+        saved = load_json(cfg_path.read_text(), str(cfg_path))
+        if args.algo is not None and args.algo != saved.agent.algo:
+            raise ConfigError(
+                f"--resume: the run's algo is {saved.agent.algo!r}, not {args.algo!r}"
+            )
+        cfg = apply_overrides(saved, overrides)
+        changed = changed_fields(saved, cfg) - RESUMABLE
+        if changed:
+            raise ConfigError(
+                f"--resume cannot change {', '.join(sorted(changed))} of the saved run "
+                f"(only {', '.join(sorted(RESUMABLE))})"
+            )
+    else:
+        task = args.tasks or "apple_gold"
+        spec = registry.get(task)  # UnknownTaskError lists the known tasks
+        if args.config is not None:
+            path = Path(args.config)
+            try:
+                base = load_json(path.read_text(), str(path))
+            except OSError as exc:
+                raise ConfigError(f"--config {path}: cannot read ({exc.strerror})") from None
+            if args.algo is not None:
+                base = apply_overrides(base, [("algo", args.algo)])
+        else:
+            base = default_config_for(spec, args.algo)
+        cfg = apply_overrides(base, overrides)
+        spec = registry.get(cfg.task)
+        out = Path(args.out or f"runs/{cfg.task}_{cfg.agent.algo}_s{cfg.seed}")
+        if (out / "checkpoint.pt").exists():
+            raise ConfigError(
+                f"{out} already holds a run (checkpoint.pt); pass --resume to continue it or "
+                "choose another --out"
+            )
+    task = registry.get(cfg.task)
+    try:
+        options = task.check_options(cfg.task_options)
+    except registry.TaskOptionError as exc:
+        raise ConfigError(str(exc)) from None
+    return replace(cfg, task_options=options), out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse, validate, train; returns the exit status (2 on a usage error)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    import tasks.registry as registry
+
+    try:
+        cfg, out = resolve(args)
+        created = _check_writable(out)
+    except (ConfigError, registry.UnknownTaskError) as exc:
+        _fail(parser, str(exc))
+    except OSError as exc:
+        target = exc.filename or args.out
+        _fail(parser, f"run directory {target} is not writable ({exc.strerror or exc})")
+
+    from hdtsil import runtime
+    from hdtsil.agents import agent_class
+    from hdtsil.agents.driver import CHECKPOINT_FILE, CheckpointWriteError
+    from hdtsil.learn.guards import NonFiniteLossError
+    from hdtsil.state.checkpoint import CheckpointError
+    from hdtsil.state.plain import StateError
+
+    cls = agent_class(cfg.agent.algo)
+    fresh = args.resume and not (out / CHECKPOINT_FILE).is_file()
+    if fresh:  # stopped before its first checkpoint: nothing was lost but the steps
+        print(f"{out}: no checkpoint yet, starting again from step 0 with its config.json")
+    try:
+        if args.resume and not fresh:
+            agent = cls.resume(out, config=cfg)  # built with cfg, then the checkpoint's state
+            runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it
+        else:
+            agent = cls(registry.get(cfg.task), cfg)
+    except (
+        CheckpointError,
+        registry.UnknownTaskError,
+        ConfigError,
+        ValueError,
+        OSError,
+    ) as exc:
+        message = str(exc) or type(exc).__name__
+        _remove_empty(created)  # nothing half-made: no empty run directory is left behind
+        if args.resume:
+            path = str(out / CHECKPOINT_FILE)
+            _fail(parser, message if path in message else f"{path}: cannot resume ({message})")
+        _fail(parser, f"cannot build the {cfg.agent.algo} agent for {cfg.task}: {message}")
+    remaining = max(cfg.total_steps - agent.env_steps, 0)
+    print(
+        f"{cfg.agent.algo} on {cfg.task}, seed {cfg.seed}: {agent.env_steps} -> "
+        f"{cfg.total_steps} steps, run directory {out}",
+        file=sys.stderr,
+    )
+    try:
+        agent.train(remaining, run_dir=out)
+    except KeyboardInterrupt:
+        print(f"interrupted at {agent.env_steps} steps; last checkpoint in {out}", file=sys.stderr)
+        return 130
+    except (NonFiniteLossError, CheckpointWriteError) as exc:
+        print(f"python -m hdtsil.train: error: {exc}", file=sys.stderr)
+        return 1
+    except StateError as exc:  # a component that cannot be checkpointed (found at the start)
+        _fail(parser, str(exc))
+    return 0
+
+
+__all__ = ["build_parser", "main", "resolve"]
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Collection: the collector over controllers, demo following, learning rewards, workers."""

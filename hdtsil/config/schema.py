@@ -1,0 +1,333 @@
+"""The configuration schema: frozen dataclasses of a run and its agent, and the run's seeds.
+
+One :class:`RunConfig` describes a run completely (``config.json`` in the run directory); it
+nests an :class:`AgentConfig`, which nests the configs of the parts the agent is built from
+(``ppo``, ``net``, ``sl``, ``sil``, ``buffer``, ``imitation``, ``exploration``, ``hier``).
+Design and defaults: docs/training.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal, NamedTuple
+
+import numpy as np
+
+from hdtsil.buffer import BufferConfig
+from hdtsil.config.algos import ALGOS, Algo
+from hdtsil.learn.ppo import PPOConfig
+from hdtsil.learn.sil import SILConfig
+from hdtsil.learn.sl import SLConfig
+from hdtsil.nets import NetConfig
+
+"""The methods of the flat agent (FlatDTSIL); ``hdtsil`` is the hierarchical agent's."""
+
+
+class ConfigError(ValueError):
+    """A configuration value that is unknown, of the wrong type, or out of range."""
+
+
+def _require(ok: bool, cls: type, name: str, message: str, value: Any) -> None:
+    if not ok:
+        raise ConfigError(f"{cls.__name__}.{name} {message}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    """The DemoFollower's parameters: imitation reward (Eq. 1) and demo parts (B.2)."""
+
+    part_len: int = 10
+    """m: the policy sees m + 1 demonstration states at a time (Table 1; SL segment length)."""
+    lookahead: int = 10
+    """Δt: demo states past the last visited one that a state is compared with (Table 1)."""
+    r_im: float = 0.1
+    """Imitation bonus r_im added to f(r) when the agent reaches a demo state (Eq. 1)."""
+    reward_fn: Literal["identity", "atari"] = "identity"
+    """f of Eq. 1: identity (Apple-Gold) or atari (2 * clip(r, 0, 1))."""
+    switch_margin: int = 0
+    """The demo part switches once u >= p + m - switch_margin (0: the official release)."""
+    after_demo: Literal["policy", "random"] = "policy"
+    """What acts once nothing is left to follow (the demonstration completed, or empty):
+    ``policy``, the policy shown no demo part (the official release); ``random``, uniform
+    random actions, left out of the PPO policy loss (the point mazes; docs/tasks.md)."""
+    random_hold: int = 1
+    """With ``after_demo = "random"``: each random draw is repeated for this many steps (a
+    fresh draw when the random phase starts; 1: a new draw every step)."""
+
+    def __post_init__(self) -> None:
+        c = type(self)
+        _require(self.part_len >= 1, c, "part_len", "must be >= 1", self.part_len)
+        _require(
+            self.after_demo in ("policy", "random"),
+            c,
+            "after_demo",
+            "must be 'policy' or 'random'",
+            self.after_demo,
+        )
+        _require(self.lookahead >= 1, c, "lookahead", "must be >= 1", self.lookahead)
+        _require(self.random_hold >= 1, c, "random_hold", "must be >= 1", self.random_hold)
+        _require(self.r_im >= 0, c, "r_im", "must be >= 0", self.r_im)
+        _require(
+            0 <= self.switch_margin < self.part_len,
+            c,
+            "switch_margin",
+            f"must be in [0, part_len={self.part_len})",
+            self.switch_margin,
+        )
+
+
+@dataclass(frozen=True)
+class ExplorationConfig:
+    """Count-based exploration bonus of the PPO+EXP baseline: coef / sqrt(N(cell))."""
+
+    coef: float = 0.1
+    """λ: bonus for arriving in a cell visited N times (N counted after the visit)."""
+
+    def __post_init__(self) -> None:
+        _require(self.coef >= 0, type(self), "coef", "must be >= 0", self.coef)
+
+
+@dataclass(frozen=True)
+class HierConfig:
+    """The hierarchical agent (``algo = "hdtsil"``, Appendix C.9; hdtsil.agents.hierarchical)."""
+
+    horizon: int = 3
+    """c: steps a sub-goal lasts at most; sub-goals are cells 1 to c steps from the agent. 3
+    from the ablation over c in {3, 5, 10} (bench/results/hierarchy/README.md): at 2.5M
+    steps, three seeds of c = 3 reach test6 normalised returns 0.54-0.63, c = 5 0.12-0.25."""
+    iterations: int = 45
+    """K: value-propagation rounds of the high-level network (>= the longest path planned)."""
+    channels: int = 16
+    """Per-cell feature channels of the high-level network."""
+    reward_floor: float = -40.0
+    """Initial log-reward of a cell that is not the goal in the high-level network's reward
+    map (the bias of its reward head; the goal's cell starts at about +5 above 0). Propagated
+    values below it are invisible (``u = max(u0, ...)``): it must lie below the cost of any
+    path within the time limit. -15 (before 2026-12-21) hid the gold behind long rock paths
+    (maze-1007: 30+ rock steps at a learned 0.4 nats each); bench/results/hierarchy/README.md."""
+    low_units: int = 128
+    """Units of the low-level network's two fully-connected layers."""
+    goal_bonus: float = 1.0
+    """High-level reward on the step the agent reaches its long-term goal."""
+    reach_reward: float = 1.0
+    """Low-level reward on the step the agent reaches its sub-goal."""
+    env_reward_scale: float = 0.1
+    """Factor on the environment reward in the high level's reward."""
+    gold_reward: float = 10.0
+    """A stored trajectory whose total reaches this found the gold: exploitation then aims at
+    the gold the observation shows (its cell varies per episode)."""
+    sl_samples: int = 256
+    """States per supervised update of each level (from buffer trajectories, C.9)."""
+    eval_every: int = 0
+    """Environment steps between zero-shot evaluations on ``eval_task`` (0: never)."""
+    eval_task: str = "test6"
+    """Task of the periodic zero-shot evaluation (its structures never enter the buffer)."""
+    eval_episodes: int = 60
+    """Episodes of each periodic evaluation."""
+    eval_greedy: str = "high"
+    """Actions of the periodic evaluation: ``high`` (the high level's most probable proposal,
+    the low level sampling: the protocol of the results), ``none`` (both sampled), ``low``,
+    ``both``; as ``python -m evaluation generalization --greedy``."""
+
+    def __post_init__(self) -> None:
+        c = type(self)
+        for name in ("horizon", "iterations", "channels", "low_units", "sl_samples"):
+            _require(getattr(self, name) >= 1, c, name, "must be >= 1", getattr(self, name))
+        _require(self.eval_every >= 0, c, "eval_every", "must be >= 0", self.eval_every)
+        _require(self.eval_episodes >= 1, c, "eval_episodes", "must be >= 1", self.eval_episodes)
+        _require(self.reward_floor < 0, c, "reward_floor", "must be < 0", self.reward_floor)
+        _require(
+            self.eval_greedy in ("none", "high", "low", "both"), c, "eval_greedy",
+            "must be one of none, high, low, both", self.eval_greedy,
+        )  # fmt: skip
+        for name in ("goal_bonus", "reach_reward", "env_reward_scale"):
+            _require(getattr(self, name) >= 0, c, name, "must be >= 0", getattr(self, name))
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Everything that defines an agent and how it learns (but not the run around it)."""
+
+    algo: Algo = "dtsil"
+    """Method: dtsil, ppo, ppo_exp, ppo_sil or dtra (all one loop, see agents/baselines.py)."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO and rollout: envs, steps per rollout, GAE, clipping, optimiser."""
+    net: NetConfig = field(default_factory=NetConfig)
+    """The trajectory-conditioned policy network (B.2)."""
+    sl: SLConfig = field(default_factory=SLConfig)
+    """Supervised imitation of buffer trajectories (Eq. 3) with adaptive J (Table 1)."""
+    sil: SILConfig = field(default_factory=SILConfig)
+    """Self-imitation learning replay and loss (PPO+SIL only)."""
+    buffer: BufferConfig = field(default_factory=BufferConfig)
+    """Trajectory buffer: cells, selection of demonstrations, exploitation schedule."""
+    imitation: ImitationConfig = field(default_factory=ImitationConfig)
+    """Imitation reward and demonstration parts."""
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    """Count-based bonus (PPO+EXP only)."""
+    hier: HierConfig = field(default_factory=HierConfig)
+    """The hierarchy: sub-goal horizon, networks, rewards, periodic evaluation (hdtsil only)."""
+
+    def __post_init__(self) -> None:
+        _require(self.algo in ALGOS, type(self), "algo", f"must be one of {ALGOS}", self.algo)
+
+    @property
+    def num_envs(self) -> int:
+        """Environments stepped together (``ppo.num_envs``)."""
+        return self.ppo.num_envs
+
+    @property
+    def rollout_steps(self) -> int:
+        """Steps per environment per rollout (``ppo.num_steps``)."""
+        return self.ppo.num_steps
+
+    @property
+    def batch_size(self) -> int:
+        """Environment steps per collect-then-update iteration."""
+        return self.ppo.num_envs * self.ppo.num_steps
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A whole training run: task, seed, length, bookkeeping, and the agent."""
+
+    task: str = "apple_gold"
+    """Task or suite name from the task registry (``tasks.registry``)."""
+    seed: int = 0
+    """Seed of every random generator of the run (split per component)."""
+    total_steps: int = 10_000_000
+    """Environment steps to train for (whole iterations); the exploitation schedule's horizon."""
+    checkpoint_every: int = 500_000
+    """Environment steps between checkpoints (one is also written at exit)."""
+    log_every: int = 1
+    """Iterations between rows of metrics.csv."""
+    window: int = 40
+    """Episodes averaged by the reward and success-ratio metrics."""
+    task_options: dict[str, Any] = field(default_factory=dict)
+    """Options of the task's environments (``--set task.obs_type=rgb``), checked against
+    those the task declares (``tasks.TaskSpec.options``); unset ones take their defaults."""
+    device: str = "cpu"
+    """Torch device of the policy and the learner (``cuda``, ``cuda:1``); the collector
+    exchanges numpy arrays with the environments."""
+    torch_threads: int = 1
+    """torch.set_num_threads for the run (1 or 2 on a small machine)."""
+    tune_allocator: bool = True
+    """Keep freed memory in the process (glibc ``mallopt``, ``hdtsil.runtime``): page faults
+    on the policy's large temporaries otherwise cost a large share of each update."""
+    tensorboard: bool = True
+    """Also write TensorBoard scalars when tensorboard is installed."""
+    progress: bool = True
+    """Show a progress bar."""
+    collectors: int = 0
+    """Collector workers stepping the envs (the flat agent; :mod:`hdtsil.collect.remote`): 0
+    collects
+    in the learner's process; K >= 1 splits ``agent.num_envs`` over K workers, each with its
+    own copy of the policy and a replica of the buffer, feeding this one learner."""
+    collector_backend: str = "ray"
+    """Where the workers run: ``ray`` (Ray actors, one CPU each; the ``dist`` extra) or
+    ``inline`` (the same workers called in turn in this process, for tests and debugging:
+    the same run as with Ray)."""
+    collector_overlap: bool = False
+    """With collectors: the workers collect the next rollout while the learner updates on
+    this one, with the weights from before that update (one update of policy lag; a
+    departure from the paper, docs/training.md). Off: collect, then update, as in one process."""
+    ray_address: str | None = None
+    """Ray cluster to join (``auto``, ``ray://host:10001``); None starts a local Ray."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """The agent."""
+
+    def __post_init__(self) -> None:
+        c = type(self)
+        _require(bool(self.task), c, "task", "must be a task name", self.task)
+        _require(self.seed >= 0, c, "seed", "must be >= 0", self.seed)
+        _require(self.total_steps >= 0, c, "total_steps", "must be >= 0", self.total_steps)
+        _require(
+            self.checkpoint_every > 0, c, "checkpoint_every", "must be > 0", self.checkpoint_every
+        )
+        _require(self.log_every >= 1, c, "log_every", "must be >= 1", self.log_every)
+        _require(self.window >= 1, c, "window", "must be >= 1", self.window)
+        _require(self.torch_threads >= 1, c, "torch_threads", "must be >= 1", self.torch_threads)
+        _require(
+            isinstance(self.task_options, Mapping)
+            and all(isinstance(k, str) and k.isidentifier() for k in self.task_options),
+            c,
+            "task_options",
+            "must map option names to values",
+            self.task_options,
+        )
+        _require(_valid_device(self.device), c, "device", "must be a torch device", self.device)
+        _require(self.collectors >= 0, c, "collectors", "must be >= 0", self.collectors)
+        _require(
+            self.collector_backend in ("ray", "inline"),
+            c,
+            "collector_backend",
+            "must be 'ray' or 'inline'",
+            self.collector_backend,
+        )
+        _require(
+            self.collectors > 0 or not self.collector_overlap,
+            c,
+            "collector_overlap",
+            "needs collectors >= 1 (it overlaps the workers' collection with the update)",
+            self.collector_overlap,
+        )
+        if self.collectors:
+            _require(
+                self.agent.num_envs % self.collectors == 0,
+                c,
+                "collectors",
+                f"must divide agent.num_envs ({self.agent.num_envs})",
+                self.collectors,
+            )
+
+    @property
+    def total_updates(self) -> int:
+        """Collect-then-update iterations needed for ``total_steps``."""
+        return math.ceil(self.total_steps / self.agent.batch_size)
+
+
+def _valid_device(name: Any) -> bool:
+    if not isinstance(name, str):
+        return False
+    import torch
+
+    try:
+        torch.device(name)
+    except (RuntimeError, ValueError):
+        return False
+    return True
+
+
+# ----------------------------------------------------------------------------- seeds
+
+
+class Seeds(NamedTuple):
+    """Independent seeds for each random component of a run, all derived from the run seed."""
+
+    env: int
+    """Vector environment (env i gets env + i)."""
+    buffer: int
+    """Trajectory buffer's sampling."""
+    policy_init: int
+    """Network initialisation."""
+    action: int
+    """torch.Generator for sampling actions."""
+    ppo: int
+    """Minibatch shuffling of PPO."""
+    sl: int
+    """Segment sampling of supervised imitation."""
+    sil: int
+    """SIL replay sampling."""
+    explore: int
+    """Random actions of DTRA."""
+
+
+def component_seeds(seed: int) -> Seeds:
+    """Split a run seed into :class:`Seeds` with numpy's SeedSequence (stable across versions)."""
+    children = np.random.SeedSequence(seed).generate_state(len(Seeds._fields), dtype=np.uint32)
+    env = int(children[0]) % (2**31 - 1024)  # env i is seeded env + i
+    return Seeds(env, *(int(c) for c in children[1:]))
+
+
+# ----------------------------------------------------------------------------- task families

@@ -1,0 +1,1 @@
+"""Datasets: the trajectory buffer out to LeRobot and LeRobot datasets back in."""

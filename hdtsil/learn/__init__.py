@@ -1,0 +1,1 @@
+"""Learning rules: PPO, supervised imitation (SL), self-imitation (SIL) and loss guards."""

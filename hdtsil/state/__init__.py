@@ -1,0 +1,1 @@
+"""Plain-data state, checkpoints, atomic files, metrics logs and run directories."""
