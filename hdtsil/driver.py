@@ -9,10 +9,12 @@ does everything around that, the same way for every agent:
 - the target: ``steps`` more environment steps (default: up to ``config.total_steps``); a
   target past ``config.total_steps`` raises it first (the exploitation schedule's horizon) and
   config.json records it;
-- a run directory: temporary files left by a write that was killed are removed first;
-  ``config.json`` (atomically), ``metrics.csv`` (core columns plus the
-  agent's; on resume the rows after the checkpoint are dropped and the header is checked), a
-  checkpoint every ``checkpoint_every`` steps and when training stops;
+- a run directory: held for this process first (:func:`~hdtsil.state.rundir.lock_run_dir`;
+  :class:`~hdtsil.state.rundir.RunDirInUse` naming the holder when another process has it,
+  before anything is written); temporary files left by a write that was killed are removed;
+  ``config.json`` (atomically), ``metrics.csv`` (core columns plus
+  the agent's; on resume the rows after the checkpoint are dropped and the header is checked),
+  a checkpoint every ``checkpoint_every`` steps and when training stops;
 - a progress bar;
 - stop handling: Ctrl-C (SIGINT, main thread) lets the current iteration finish, writes the
   checkpoint and raises KeyboardInterrupt; a second Ctrl-C aborts at once without saving. Any
@@ -36,6 +38,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
 from types import FrameType, TracebackType
@@ -46,10 +49,13 @@ from hdtsil.fileio import atomic_write_text
 from hdtsil.finite import NonFiniteLossError
 from hdtsil.log import Metrics, MetricsLogger, Progress
 from hdtsil.safestate import StateError
-
-CONFIG_FILE = "config.json"
-CHECKPOINT_FILE = "checkpoint.pt"
-BUFFER_FILE = "buffer"
+from hdtsil.state.rundir import (
+    BUFFER_FILE,
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    METRICS_FILE,
+    lock_run_dir,
+)
 
 
 class CheckpointWriteError(OSError):
@@ -123,10 +129,11 @@ class StopRequest:
 
 def remove_stale_temp_files(run_dir: Path) -> list[Path]:
     """Remove the temporary files that a killed atomic write of a run file left behind (no
-    write of this run is in progress when training starts); returns them."""
+    write of this run is in progress when training starts: the caller holds the directory);
+    returns them. Only those temporary files: never ``run.lock`` nor any other file."""
     stale = [
         p
-        for name in (CONFIG_FILE, CHECKPOINT_FILE, BUFFER_FILE, "metrics.csv")
+        for name in (CONFIG_FILE, CHECKPOINT_FILE, BUFFER_FILE, METRICS_FILE)
         for p in run_dir.glob(f".{name}.*.tmp")
     ]
     for p in stale:
@@ -153,21 +160,42 @@ def train(
     if target > cfg.total_steps:
         agent.config = cfg = replace(cfg, total_steps=target)
     out = Path(run_dir) if run_dir is not None else None
+    if out is not None and agent.env_steps == 0 and callable(getattr(agent, "checkpoint", None)):
+        # fail now, not at the first checkpoint: every component must give plain state
+        try:
+            agent.checkpoint()
+        except StateError as exc:
+            raise StateError(f"{out}: this run cannot be checkpointed: {exc}") from exc
+    stop = StopRequest()
+    with ExitStack() as held:
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            held.enter_context(lock_run_dir(out))  # before anything is written into it
+        rows = _run(agent, target, out, callback, progress, stop)
+    if stop.requested:
+        raise KeyboardInterrupt(f"training stopped by Ctrl-C at {agent.env_steps} steps")
+    return rows
+
+
+def _run(
+    agent: Agent,
+    target: int,
+    out: Path | None,
+    callback: Callable[[Metrics], None] | None,
+    progress: bool | None,
+    stop: StopRequest,
+) -> list[Metrics]:
+    """:func:`train`'s loop, once the run directory (if any) is held."""
+    cfg = agent.config
     logger = None
     if out is not None:
-        if agent.env_steps == 0 and callable(getattr(agent, "checkpoint", None)):
-            # fail now, not at the first checkpoint: every component must give plain state
-            try:
-                agent.checkpoint()
-            except StateError as exc:
-                raise StateError(f"{out}: this run cannot be checkpointed: {exc}") from exc
-        out.mkdir(parents=True, exist_ok=True)
         remove_stale_temp_files(out)
+        resumed = agent.env_steps > 0
         atomic_write_text(out / CONFIG_FILE, save_json(cfg))
         logger = MetricsLogger(
             out,
             tensorboard=cfg.tensorboard,
-            resume_steps=agent.env_steps if agent.env_steps > 0 else None,
+            resume_steps=agent.env_steps if resumed else None,
             extra_columns=tuple(agent.extra_columns),
         )
     show = (cfg.progress and out is not None) if progress is None else progress
@@ -176,7 +204,6 @@ def train(
     bar = Progress(total=end, initial=agent.env_steps, enabled=show)
     rows: list[Metrics] = []
     last_ckpt = agent.env_steps
-    stop = StopRequest()
 
     def kept() -> str:
         if out is None:
@@ -226,8 +253,6 @@ def train(
         bar.close()
         if logger is not None:
             logger.close()
-    if stop.requested:
-        raise KeyboardInterrupt(f"training stopped by Ctrl-C at {agent.env_steps} steps")
     return rows
 
 

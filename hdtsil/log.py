@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hdtsil.fileio import atomic_write_text
-
-METRICS_FILE = "metrics.csv"
+from hdtsil.state.rundir import METRICS_FILE
 
 TIMING_COLUMNS = ("time_s", "steps_per_s")
 """Columns that depend on the machine, not on the run; everything else is reproducible."""

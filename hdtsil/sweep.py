@@ -24,7 +24,9 @@ others; the exit status is 1 when any failed.
 At the end: ``OUT/summary.json`` and ``OUT/summary.md``, one row per group of seeds (task,
 algo, overrides): runs, final average reward (last logged row) mean and spread over seeds, and
 with ``--threshold`` the steps at which each seed's ``--metric`` first reached it (``evaluation
-reach``); and ``OUT/curves[_<group>].png`` through ``evaluation curves``.
+reach``); and ``OUT/curves[_<group>].png`` through ``evaluation curves``. A run whose
+directory another process holds fails (``hdtsil.train`` exits 2 naming it) without stopping the
+others.
 """
 
 from __future__ import annotations

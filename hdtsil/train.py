@@ -26,9 +26,11 @@ task's default method is trained.
 The run directory receives ``config.json``, ``metrics.csv`` (one row per iteration),
 ``checkpoint.pt`` and the buffer (every ``checkpoint_every`` steps and at the end; Ctrl-C
 finishes the iteration, saves and exits with status 130), and ``tb/`` when tensorboard is
-installed. An unknown task, a bad value, a directory that cannot be written, a checkpoint that
-cannot be resumed (damaged, of an unknown task) or an agent that cannot be built is reported in
-one line (naming the file where there is one) and the exit status is 2. A run that stops on a
+installed. An unknown task, a bad value, a directory that cannot be written, a directory in use
+by another run (``run.lock``: the message names its pid, host, start time and command line), a
+checkpoint that cannot be resumed (damaged, of an unknown task) or an agent that cannot be built
+is reported in one line (naming the file where there is one) and the exit status is 2; nothing
+is written into a directory in use. A run that stops on a
 non-finite loss or on a checkpoint it cannot write (disk full) says which loss or file, and
 which checkpoint is on disk, in one line, with exit status 1; ``--resume`` continues from that
 checkpoint.
@@ -56,6 +58,7 @@ from hdtsil.config import (
     leaf_fields,
     load_json,
 )
+from hdtsil.state.rundir import RunDirInUse, RunDirLock, lock_run_dir
 
 EXIT_USAGE = 2
 
@@ -165,8 +168,10 @@ def _overrides(args: argparse.Namespace) -> list[tuple[str, str]]:
     return out
 
 
-def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
-    """The run config and run directory the arguments describe (ConfigError, KeyError, OSError)."""
+def resolve(args: argparse.Namespace, check_dir: bool = True) -> tuple[RunConfig, Path]:
+    """The run config and run directory the arguments describe (ConfigError, KeyError, OSError).
+    ``check_dir``: refuse a new run in a directory that holds a checkpoint (:func:`main` checks
+    this once it holds the directory)."""
     import tasks.registry as registry
 
     overrides = _overrides(args)
@@ -207,7 +212,7 @@ def resolve(args: argparse.Namespace) -> tuple[RunConfig, Path]:
         cfg = apply_overrides(base, overrides)
         spec = registry.get(cfg.task)
         out = Path(args.out or f"runs/{cfg.task}_{cfg.agent.algo}_s{cfg.seed}")
-        if (out / "checkpoint.pt").exists():
+        if check_dir and (out / "checkpoint.pt").exists():
             raise ConfigError(
                 f"{out} already holds a run (checkpoint.pt); pass --resume to continue it or "
                 "choose another --out"
@@ -227,14 +232,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     import tasks.registry as registry
 
     try:
-        cfg, out = resolve(args)
+        # The directory is held before its contents are read (--resume) or checked.
+        if args.resume and args.out is not None:
+            out = Path(args.out)
+        else:
+            out = resolve(args, check_dir=False)[1]
         created = _check_writable(out)
     except (ConfigError, registry.UnknownTaskError) as exc:
         _fail(parser, str(exc))
     except OSError as exc:
         target = exc.filename or args.out
         _fail(parser, f"run directory {target} is not writable ({exc.strerror or exc})")
+    try:
+        lock = lock_run_dir(out)  # before anything is written into it
+    except (RunDirInUse, OSError) as exc:
+        _remove_empty(created)
+        if isinstance(exc, RunDirInUse):
+            _fail(parser, str(exc))
+        _fail(parser, f"run directory {out} cannot be locked ({exc.strerror or exc})")
+    with lock:
+        return _train(parser, args, created, lock)
 
+
+def _train(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, created: list[Path], lock: RunDirLock
+) -> int:
+    """:func:`main` once the run directory is held by ``lock``."""
+    import tasks.registry as registry
     from hdtsil import runtime
     from hdtsil.agents import agent_class
     from hdtsil.checkpoint import CheckpointError
@@ -242,6 +266,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hdtsil.finite import NonFiniteLossError
     from hdtsil.safestate import StateError
 
+    def fail(message: str) -> NoReturn:
+        lock.release()
+        _remove_empty(created)  # nothing half-made: no empty run directory is left behind
+        _fail(parser, message)
+
+    try:
+        cfg, out = resolve(args)
+    except (ConfigError, registry.UnknownTaskError) as exc:
+        fail(str(exc))
     cls = agent_class(cfg.agent.algo)
     fresh = args.resume and not (out / CHECKPOINT_FILE).is_file()
     if fresh:  # stopped before its first checkpoint: nothing was lost but the steps
@@ -260,11 +293,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         OSError,
     ) as exc:
         message = str(exc) or type(exc).__name__
-        _remove_empty(created)  # nothing half-made: no empty run directory is left behind
         if args.resume:
             path = str(out / CHECKPOINT_FILE)
-            _fail(parser, message if path in message else f"{path}: cannot resume ({message})")
-        _fail(parser, f"cannot build the {cfg.agent.algo} agent for {cfg.task}: {message}")
+            fail(message if path in message else f"{path}: cannot resume ({message})")
+        fail(f"cannot build the {cfg.agent.algo} agent for {cfg.task}: {message}")
     remaining = max(cfg.total_steps - agent.env_steps, 0)
     print(
         f"{cfg.agent.algo} on {cfg.task}, seed {cfg.seed}: {agent.env_steps} -> "

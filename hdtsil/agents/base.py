@@ -19,6 +19,7 @@ from hdtsil.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hdtsil.config import RESUMABLE, ConfigError, RunConfig, changed_fields, from_dict
 from hdtsil.fileio import atomic_write_bytes
 from hdtsil.log import Metrics
+from hdtsil.state.rundir import lock_run_dir
 
 A = TypeVar("A", bound="AgentBase")
 
@@ -115,11 +116,14 @@ class AgentBase:
     def sync_run(self, run_dir: str | os.PathLike[str], data: bytes | None = None) -> None:
         """Make a run directory's buffer file agree with this agent (restored from its
         checkpoint): rewritten unless it already holds the same bytes. ``data``: the buffer
-        bytes when the caller has them (the checkpoint's), else the buffer is serialised."""
+        bytes when the caller has them (the checkpoint's), else the buffer is serialised.
+        The directory is held meanwhile (:class:`~hdtsil.state.rundir.RunDirInUse` when
+        another process has it)."""
         path = Path(run_dir) / driver.BUFFER_FILE
         data = self.buffer.state_dict()["data"] if data is None else data
-        if not path.is_file() or path.read_bytes() != data:
-            atomic_write_bytes(path, data)
+        with lock_run_dir(run_dir):
+            if not path.is_file() or path.read_bytes() != data:
+                atomic_write_bytes(path, data)
 
     @classmethod
     def load(cls: type[A], path: str | os.PathLike[str], task: Any = None) -> A:

@@ -1,0 +1,1 @@
+"""Plain-data state, checkpoints, atomic files and run directories."""
