@@ -12,7 +12,6 @@ import json
 import os
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from hdtsil.fileio import atomic_write_text
+from hdtsil.state.provenance import git_changes, git_commit
 
 __all__ = [
     "VectorEnvRunner",
@@ -56,27 +56,6 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _git_commit(root: Path = ROOT) -> str:
-    try:
-        return subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def _git_changes(root: Path = ROOT) -> list[str] | None:
-    """Paths with uncommitted changes (``git status --porcelain`` lines, untracked files
-    included); None when git cannot say."""
-    try:
-        out = subprocess.run(
-            ["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return [line for line in out.splitlines() if line.strip()]
-
-
 def machine_info(**extra: Any) -> dict[str, Any]:
     """Where the numbers come from: CPU, platform, library versions, load, commit.
 
@@ -102,17 +81,17 @@ def machine_info(**extra: Any) -> dict[str, Any]:
         info["torch"] = torch.__version__
         info["torch_threads"] = torch.get_num_threads()
     info["load_average"] = [round(x, 2) for x in os.getloadavg()]
-    info["git_commit"] = _git_commit()
-    changes = _git_changes()
+    info["git_commit"] = git_commit(ROOT) or "unknown"
+    changes = git_changes(ROOT)
     info["git_clean"] = None if changes is None else not changes
     if changes:
         info["git_changes"] = changes[:50]
     hd = sys.modules.get("hdtsil")
     code_root = Path(hd.__file__).resolve().parents[1] if hd and hd.__file__ else ROOT
     if code_root != ROOT:
-        code_changes = _git_changes(code_root)
+        code_changes = git_changes(code_root)
         info["code_root"] = str(code_root)
-        info["code_commit"] = _git_commit(code_root)
+        info["code_commit"] = git_commit(code_root) or "unknown"
         info["code_clean"] = None if code_changes is None else not code_changes
     info.update(extra)
     return info

@@ -55,6 +55,7 @@ from hdtsil.schedules import (
 )
 from hdtsil.sil import SILConfig
 from hdtsil.sl import SLConfig
+from hdtsil.state.rundir import PROVENANCE_KEY
 from hdtsil.values import parse_scalar
 
 Algo = Literal["dtsil", "ppo", "ppo_exp", "ppo_sil", "dtra", "hdtsil"]
@@ -796,19 +797,25 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def save_json(cfg: RunConfig) -> str:
-    """The text of ``config.json``."""
-    return json.dumps(to_dict(cfg), indent=2, sort_keys=False) + "\n"
+def save_json(cfg: RunConfig, provenance: Mapping[str, Any] | None = None) -> str:
+    """The text of ``config.json``; ``provenance`` (which code wrote it,
+    :func:`hdtsil.state.rundir.provenance`) is added as a last top-level key."""
+    data = to_dict(cfg)
+    if provenance is not None:
+        data[PROVENANCE_KEY] = dict(provenance)
+    return json.dumps(data, indent=2, sort_keys=False) + "\n"
 
 
 def load_json(text: str, source: str = "config.json") -> RunConfig:
-    """Parse ``config.json`` text into a RunConfig, naming ``source`` in errors."""
+    """Parse ``config.json`` text into a RunConfig, naming ``source`` in errors; its
+    provenance, if any, is not part of the config and is ignored."""
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{source}, line {exc.lineno}: not valid JSON ({exc.msg})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a JSON object")
+    data.pop(PROVENANCE_KEY, None)
     try:
         return from_dict(RunConfig, data)
     except ConfigError as exc:

@@ -12,7 +12,7 @@ does everything around that, the same way for every agent:
 - a run directory: held for this process first (:func:`~hdtsil.state.rundir.lock_run_dir`;
   :class:`~hdtsil.state.rundir.RunDirInUse` naming the holder when another process has it,
   before anything is written); temporary files left by a write that was killed are removed;
-  ``config.json`` (atomically), ``metrics.csv`` (core columns plus
+  ``config.json`` (atomically, with the code's provenance), ``metrics.csv`` (core columns plus
   the agent's; on resume the rows after the checkpoint are dropped and the header is checked),
   a checkpoint every ``checkpoint_every`` steps and when training stops;
 - a progress bar;
@@ -55,6 +55,8 @@ from hdtsil.state.rundir import (
     CONFIG_FILE,
     METRICS_FILE,
     lock_run_dir,
+    provenance,
+    read_provenance,
 )
 
 
@@ -191,7 +193,8 @@ def _run(
     if out is not None:
         remove_stale_temp_files(out)
         resumed = agent.env_steps > 0
-        atomic_write_text(out / CONFIG_FILE, save_json(cfg))
+        previous = (read_provenance(out / CONFIG_FILE) or {}) if resumed else None
+        atomic_write_text(out / CONFIG_FILE, save_json(cfg, provenance(previous)))
         logger = MetricsLogger(
             out,
             tensorboard=cfg.tensorboard,

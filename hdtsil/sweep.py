@@ -24,9 +24,9 @@ others; the exit status is 1 when any failed.
 At the end: ``OUT/summary.json`` and ``OUT/summary.md``, one row per group of seeds (task,
 algo, overrides): runs, final average reward (last logged row) mean and spread over seeds, and
 with ``--threshold`` the steps at which each seed's ``--metric`` first reached it (``evaluation
-reach``); and ``OUT/curves[_<group>].png`` through ``evaluation curves``. A run whose
-directory another process holds fails (``hdtsil.train`` exits 2 naming it) without stopping the
-others.
+reach``), with the code's commit and clean tree (``provenance``); and
+``OUT/curves[_<group>].png`` through ``evaluation curves``. A run whose directory another
+process holds fails (``hdtsil.train`` exits 2 naming it) without stopping the others.
 """
 
 from __future__ import annotations
@@ -297,7 +297,11 @@ def summarise(out: Path, runs: Sequence[RunSpec], metric: str, threshold: float 
         if data:
             name = "curves.png" if len(groups) == 1 else f"curves_{_slug(group)}.png"
             plot_curves(data, out / name, title=group)
-    doc = {"sweep": str(out), "metric": metric, "threshold": threshold, "groups": rows}
+    from hdtsil.state.provenance import code_provenance
+
+    prov = code_provenance()
+    doc = {"sweep": str(out), "metric": metric, "threshold": threshold, "groups": rows,
+           "provenance": prov}  # fmt: skip
     (out / "summary.json").write_text(json.dumps(doc, indent=2) + "\n")
     lines = ["| group | seeds | final avg reward (mean ± std) |" + (
         f" first step {metric} >= {threshold:g} |" if threshold is not None else ""),
@@ -310,6 +314,9 @@ def summarise(out: Path, runs: Sequence[RunSpec], metric: str, threshold: float 
             reach = row[f"first_step_{metric}_ge_{threshold:g}"]
             line += " " + ", ".join("never" if x is None else str(x) for x in reach) + " |"
         lines.append(line)
+    clean = {True: "clean tree", False: "uncommitted changes", None: "tree state unknown"}
+    lines += ["", f"Written by {prov['written_by']} at commit {prov['commit'] or 'unknown'} "
+              f"({clean[prov['clean']]})."]  # fmt: skip
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     return doc
 

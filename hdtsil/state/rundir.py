@@ -1,4 +1,5 @@
-"""A run directory: its file names and the lock that gives it to one process at a time.
+"""A run directory: its file names, the lock that gives it to one process at a time, and the
+provenance its ``config.json`` records.
 
 :func:`lock_run_dir` takes an exclusive ``fcntl.flock`` on ``run.lock`` in the directory and
 writes the holder (pid, host, start time, command line) into it as JSON; a second process gets
@@ -22,15 +23,20 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from hdtsil.state.provenance import code_provenance
+
 __all__ = [
     "BUFFER_FILE",
     "CHECKPOINT_FILE",
     "CONFIG_FILE",
     "LOCK_FILE",
     "METRICS_FILE",
+    "PROVENANCE_KEY",
     "RunDirInUse",
     "RunDirLock",
     "lock_run_dir",
+    "provenance",
+    "read_provenance",
 ]
 
 CONFIG_FILE = "config.json"
@@ -38,6 +44,9 @@ CHECKPOINT_FILE = "checkpoint.pt"
 BUFFER_FILE = "buffer"
 METRICS_FILE = "metrics.csv"
 LOCK_FILE = "run.lock"
+
+PROVENANCE_KEY = "provenance"
+"""The top-level key of ``config.json`` that records which code wrote it (not a config field)."""
 
 
 class RunDirInUse(RuntimeError):
@@ -177,3 +186,26 @@ def lock_run_dir(run_dir: str | os.PathLike[str]) -> RunDirLock:
             raise
         _held[key] = _Held(fd, path, threading.get_ident(), holder)
         return RunDirLock(key)
+
+
+def read_provenance(config_path: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The provenance a ``config.json`` records; None when it records none (or cannot be
+    read)."""
+    try:
+        data = json.loads(Path(config_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    value = data.get(PROVENANCE_KEY) if isinstance(data, dict) else None
+    return dict(value) if isinstance(value, dict) else None
+
+
+def provenance(resumed_from: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """What ``config.json`` records: this code's commit, clean tree and version; for a run
+    resumed from a checkpoint also ``first_commit`` and ``first_clean``, those of the code
+    that started it (``resumed_from``: the provenance its config.json held, empty when it
+    held none: None then)."""
+    record = code_provenance()
+    if resumed_from is not None:
+        record["first_commit"] = resumed_from.get("first_commit", resumed_from.get("commit"))
+        record["first_clean"] = resumed_from.get("first_clean", resumed_from.get("clean"))
+    return record

@@ -1,4 +1,5 @@
-"""Run directories: one process at a time (run.lock)."""
+"""Run directories: one process at a time (run.lock), and the provenance config.json and sweep
+summaries record."""
 
 from __future__ import annotations
 
@@ -18,8 +19,10 @@ import pytest
 
 from hdtsil import driver
 from hdtsil.checkpoint import load_checkpoint
-from hdtsil.config import load_json
-from hdtsil.state.rundir import LOCK_FILE, RunDirInUse, lock_run_dir
+from hdtsil.config import default_config, load_json, save_json
+from hdtsil.state.provenance import code_provenance, git_changes, git_commit
+from hdtsil.state.rundir import LOCK_FILE, RunDirInUse, lock_run_dir, read_provenance
+from hdtsil.sweep import RunSpec, summarise
 from hdtsil.train import main
 from tests.hdtsil.test_seams import CountingAgent, small
 from tests.hdtsil.test_train import SMALL
@@ -106,6 +109,9 @@ def test_a_second_cli_run_exits_2_naming_the_holder_and_a_killed_holder_blocks_n
     assert resumed.returncode == 0, resumed.stderr
     assert load_checkpoint(run / "checkpoint.pt").counters["env_steps"] == steps + 64
     assert not (run / LOCK_FILE).exists()  # released at exit
+    prov = read_provenance(run / "config.json")
+    assert prov is not None and prov["commit"] == git_commit()
+    assert prov["first_commit"] == git_commit()
 
 
 def test_a_new_cli_run_in_a_held_directory_writes_nothing(tmp_path, capsys):
@@ -178,3 +184,67 @@ def test_temp_file_cleanup_never_removes_the_lock_file(tmp_path):
         removed = driver.remove_stale_temp_files(tmp_path)
         assert sorted(p.name for p in removed) == [".checkpoint.pt.abc.tmp", ".metrics.csv.def.tmp"]
         assert sorted(p.name for p in tmp_path.iterdir()) == [LOCK_FILE]
+
+
+# ----------------------------------------------------------------------------- provenance
+
+
+def test_config_json_records_the_commit_and_a_resume_keeps_the_first(tmp_path):
+    cfg = small("apple_gold", "dtsil", "checkpoint_every=64")
+    agent = CountingAgent(cfg)
+    driver.train(agent, 64, run_dir=tmp_path)
+    data = json.loads((tmp_path / "config.json").read_text())
+    changes = git_changes()
+    assert data["provenance"] == {
+        "commit": git_commit(),
+        "clean": None if changes is None else not changes,
+        "written_by": code_provenance()["written_by"],
+    }
+    assert git_commit() is not None and len(git_commit()) == 40  # the tests run in a checkout
+    assert list(data)[:-1] == list(json.loads(save_json(cfg)))  # the config, then provenance
+    assert load_json((tmp_path / "config.json").read_text()) == agent.config
+    # Started by other code: a resume records its own commit and keeps the first.
+    data["provenance"] = {"commit": "0" * 40, "clean": False, "written_by": "hdtsil 0.0.9"}
+    (tmp_path / "config.json").write_text(json.dumps(data))
+    driver.train(agent, 64, run_dir=tmp_path)
+    prov = read_provenance(tmp_path / "config.json")
+    assert prov is not None and prov["commit"] == git_commit()
+    assert (prov["first_commit"], prov["first_clean"]) == ("0" * 40, False)
+    driver.train(agent, 64, run_dir=tmp_path)  # and keeps it through later resumes
+    assert read_provenance(tmp_path / "config.json")["first_commit"] == "0" * 40
+
+
+def test_an_old_config_json_without_provenance_loads_and_resumes(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["--out", str(run), "--steps", "64", *SMALL]) == 0
+    data = json.loads((run / "config.json").read_text())
+    del data["provenance"]
+    (run / "config.json").write_text(json.dumps(data, indent=2) + "\n")  # as before provenance
+    assert load_json((run / "config.json").read_text()).total_steps == 64
+    assert read_provenance(run / "config.json") is None
+    assert main(["--out", str(run), "--resume", "--steps", "128", "--no-progress"]) == 0
+    prov = read_provenance(run / "config.json")
+    assert prov is not None and prov["commit"] == git_commit()
+    assert prov["first_commit"] is None and prov["first_clean"] is None  # unknown
+    assert load_json((run / "config.json").read_text()).total_steps == 128
+
+
+def test_outside_a_git_checkout_provenance_is_unknown(tmp_path):
+    assert git_commit(tmp_path) is None and git_changes(tmp_path) is None
+    prov = code_provenance(tmp_path)
+    assert prov["commit"] is None and prov["clean"] is None
+    assert prov["written_by"].startswith("hdtsil ")
+
+
+def test_a_sweep_summary_records_the_commit(tmp_path):
+    runs = [RunSpec("apple_gold_ppo_s0", "apple_gold", "ppo", 0, 64, group="apple_gold_ppo")]
+    doc = summarise(tmp_path, runs, "avg_reward", None)
+    assert doc["provenance"]["commit"] == git_commit()
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    assert saved["provenance"] == doc["provenance"]
+    assert f"at commit {git_commit()}" in (tmp_path / "summary.md").read_text()
+
+
+def test_default_config_round_trips_with_provenance():
+    cfg = default_config("apple_gold")
+    assert load_json(save_json(cfg, {"commit": None, "clean": None})) == cfg
