@@ -27,6 +27,7 @@ from hdtsil.buffer.schedules import (
 )
 from hdtsil.config.scalars import parse_scalar
 from hdtsil.config.schema import ConfigError, RunConfig
+from hdtsil.state.rundir import PROVENANCE_KEY
 
 
 def _hints(cls: type) -> dict[str, Any]:
@@ -197,19 +198,25 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def save_json(cfg: RunConfig) -> str:
-    """The text of ``config.json``."""
-    return json.dumps(to_dict(cfg), indent=2, sort_keys=False) + "\n"
+def save_json(cfg: RunConfig, provenance: Mapping[str, Any] | None = None) -> str:
+    """The text of ``config.json``; ``provenance`` (which code wrote it,
+    :func:`hdtsil.state.rundir.provenance`) is added as a last top-level key."""
+    data = to_dict(cfg)
+    if provenance is not None:
+        data[PROVENANCE_KEY] = dict(provenance)
+    return json.dumps(data, indent=2, sort_keys=False) + "\n"
 
 
 def load_json(text: str, source: str = "config.json") -> RunConfig:
-    """Parse ``config.json`` text into a RunConfig, naming ``source`` in errors."""
+    """Parse ``config.json`` text into a RunConfig, naming ``source`` in errors; its
+    provenance, if any, is not part of the config and is ignored."""
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{source}, line {exc.lineno}: not valid JSON ({exc.msg})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a JSON object")
+    data.pop(PROVENANCE_KEY, None)
     try:
         return from_dict(RunConfig, data)
     except ConfigError as exc:
