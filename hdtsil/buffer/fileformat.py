@@ -19,7 +19,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Self, TypeVar
 
 import numpy as np
 
@@ -29,8 +29,10 @@ from hdtsil.embedding import EmbeddingSpec, key_rows_to_bytes
 from hdtsil.state.files import atomic_write_bytes
 
 if TYPE_CHECKING:
-    from hdtsil.buffer.core import TrajectoryBuffer
     from hdtsil.buffer.table import Table
+
+_B = TypeVar("_B", bound="_FileMixin")
+"""A buffer class (the mixin is part of :class:`TrajectoryBuffer`)."""
 
 FORMAT_VERSION = 1
 """Version of the file layout written by :meth:`TrajectoryBuffer.save`."""
@@ -94,7 +96,7 @@ class _FileMixin:
         return body + hashlib.sha256(body).digest()
 
     @classmethod
-    def from_bytes(cls, data: bytes, source: str = "<bytes>") -> TrajectoryBuffer:
+    def from_bytes(cls, data: bytes, source: str = "<bytes>") -> Self:
         """Inverse of :meth:`to_bytes`; :class:`BufferFormatError` naming ``source`` if bad."""
         return _decode(cls, bytes(data), source)
 
@@ -111,7 +113,7 @@ class _FileMixin:
         path: str | os.PathLike[str],
         spec: EmbeddingSpec | None = None,
         config: BufferConfig | None = None,
-    ) -> TrajectoryBuffer:
+    ) -> Self:
         """Read a file written by :meth:`save`; refuses bad files with BufferFormatError.
 
         If ``spec`` / ``config`` are given they must equal the saved ones.
@@ -174,7 +176,7 @@ class _FileMixin:
             new._check_rows = checks[0]
         self.__dict__.update(new.__dict__)
 
-    def copy(self) -> TrajectoryBuffer:
+    def copy(self) -> Self:
         """An independent buffer equal to this one (same entries, store and generator state)."""
         new = type(self)(self.spec, self.config)  # type: ignore[call-arg]
         new.load_state_dict(self.state_dict())
@@ -212,7 +214,7 @@ def _jsonable_rng_state(state: dict[str, Any]) -> dict[str, Any]:
 
 
 def _check_same(
-    buf: TrajectoryBuffer, spec: EmbeddingSpec | None, config: BufferConfig | None, source: str
+    buf: Any, spec: EmbeddingSpec | None, config: BufferConfig | None, source: str
 ) -> None:
     if spec is not None and buf.spec != spec:
         raise BufferFormatError(f"{source}: saved spec {buf.spec} differs from {spec}")
@@ -228,9 +230,7 @@ def _check_same(
 _ALLOWED_KINDS = set("biuf")
 
 
-def _decode(
-    cls: type[TrajectoryBuffer], data: bytes, source: str, index_capacity: int = 0
-) -> TrajectoryBuffer:
+def _decode(cls: type[_B], data: bytes, source: str, index_capacity: int = 0) -> _B:
     def fail(msg: str) -> BufferFormatError:
         return BufferFormatError(f"{source}: {msg}")
 
@@ -283,7 +283,7 @@ def _decode(
 
 
 def _restore(  # type: ignore[no-untyped-def]
-    buf: TrajectoryBuffer,
+    buf: Any,
     a: dict[str, np.ndarray],
     has_act: bool,
     has_obs: bool,

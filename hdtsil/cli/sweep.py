@@ -44,9 +44,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from evaluation.sweeps import slug, summarise
 
-__all__ = ["RunSpec", "SweepSpec", "main", "parse_seeds", "plan_runs", "run_state"]
+__all__ = ["RunSpec", "SweepSpec", "main", "parse_seeds", "plan_runs", "run_state", "summarise"]
 
 EXIT_USAGE = 2
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,10 +122,6 @@ def _steps(raw: Any, where: str) -> int:
     return int(value)
 
 
-def _slug(value: str) -> str:
-    return re.sub(r"[^A-Za-z0-9.+-]+", "-", value).strip("-") or "x"
-
-
 def plan_runs(spec: SweepSpec) -> list[RunSpec]:
     """Every run of the grid, in a stable order (task, algo, overrides, seed)."""
     axes = list(spec.axes.items())
@@ -134,7 +130,7 @@ def plan_runs(spec: SweepSpec) -> list[RunSpec]:
         for combo in itertools.product(*(vals for _, vals in axes)):
             overrides = tuple((path, v) for (path, _), v in zip(axes, combo, strict=True))
             tag = "".join(
-                f"_{path.split('.')[-1]}={_slug(v)}"
+                f"_{path.split('.')[-1]}={slug(v)}"
                 for (path, vals), v in zip(axes, combo, strict=True)
                 if len(vals) > 1
             )
@@ -263,62 +259,6 @@ def _train_task(argv: list[str], log: str, cwd: str) -> tuple[int, str]:
         )  # fmt: skip
     tail = Path(log).read_text().splitlines()[-5:]
     return p.returncode, "\n".join(tail)
-
-
-def summarise(out: Path, runs: Sequence[RunSpec], metric: str, threshold: float | None) -> dict:
-    """The summary document (and the curve figures) of a finished sweep."""
-    from evaluation.curves import load_run, plot_curves, steps_to_reach
-
-    groups: dict[str, list[RunSpec]] = {}
-    for r in runs:
-        groups.setdefault(r.group, []).append(r)
-    rows = []
-    for group, members in groups.items():
-        data = [load_run(out / r.name) for r in members if (out / r.name / "metrics.csv").is_file()]
-        finals = [float(d.columns["avg_reward"][-1]) for d in data if d.steps.size]
-        row: dict[str, Any] = {
-            "group": group,
-            "task": members[0].task,
-            "algo": members[0].algo,
-            "overrides": dict(members[0].overrides),
-            "seeds": [r.seed for r in members],
-            "runs_with_metrics": len(data),
-            "final_avg_reward_mean": float(np.mean(finals)) if finals else None,
-            "final_avg_reward_std": float(np.std(finals)) if finals else None,
-        }
-        if threshold is not None:
-            reach = []
-            for d in data:
-                if metric not in d.columns:
-                    raise SweepError(f"{d.path}/metrics.csv: no column {metric!r}")
-                reach.append(steps_to_reach(d, metric, threshold))
-            row[f"first_step_{metric}_ge_{threshold:g}"] = reach
-        rows.append(row)
-        if data:
-            name = "curves.png" if len(groups) == 1 else f"curves_{_slug(group)}.png"
-            plot_curves(data, out / name, title=group)
-    from hdtsil.state.provenance import code_provenance
-
-    prov = code_provenance()
-    doc = {"sweep": str(out), "metric": metric, "threshold": threshold, "groups": rows,
-           "provenance": prov}  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(doc, indent=2) + "\n")
-    lines = ["| group | seeds | final avg reward (mean ± std) |" + (
-        f" first step {metric} >= {threshold:g} |" if threshold is not None else ""),
-        "|---|---|---|" + ("---|" if threshold is not None else "")]  # fmt: skip
-    for row in rows:
-        m, s = row["final_avg_reward_mean"], row["final_avg_reward_std"]
-        cell = "-" if m is None else f"{m:.3f} ± {s:.3f}"
-        line = f"| {row['group']} | {len(row['seeds'])} | {cell} |"
-        if threshold is not None:
-            reach = row[f"first_step_{metric}_ge_{threshold:g}"]
-            line += " " + ", ".join("never" if x is None else str(x) for x in reach) + " |"
-        lines.append(line)
-    clean = {True: "clean tree", False: "uncommitted changes", None: "tree state unknown"}
-    lines += ["", f"Written by {prov['written_by']} at commit {prov['commit'] or 'unknown'} "
-              f"({clean[prov['clean']]})."]  # fmt: skip
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
-    return doc
 
 
 def build_parser() -> argparse.ArgumentParser:

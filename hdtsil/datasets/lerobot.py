@@ -49,9 +49,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from gymnasium import spaces
 
 from hdtsil.buffer import BufferEntry, Episode, TrajectoryBuffer
 from hdtsil.buffer.fileformat import _spec_to_dict
+from hdtsil.config import ConfigError, load_json
+from hdtsil.state.rundir import BUFFER_FILE, CONFIG_FILE
 
 __all__ = [
     "FORMAT",
@@ -176,8 +180,6 @@ def _task_string(task: Any, group_dims: Sequence[int], e0: np.ndarray) -> str:
 
 
 def _action_info(task: Any) -> dict[str, Any]:
-    from gymnasium import spaces
-
     env = task.make_env()
     try:
         space = env.action_space
@@ -376,12 +378,9 @@ def export_run(
     env_state: bool = False,
 ) -> ExportSummary:
     """:func:`export_buffer` of a run directory's buffer file, for the task of its config."""
-    from hdtsil.agents import driver
-    from hdtsil.config import ConfigError, load_json
-
     run = Path(run_dir)
-    cfg_path = run / driver.CONFIG_FILE
-    buf_path = run / driver.BUFFER_FILE
+    cfg_path = run / CONFIG_FILE
+    buf_path = run / BUFFER_FILE
     for p in (cfg_path, buf_path):
         if not p.is_file():
             raise LeRobotError(f"{run}: not a run directory with a buffer ({p.name} is missing)")
@@ -527,8 +526,6 @@ def train_act(
     (``--env-state``); one action per step (chunk of 1; a discrete action as its index).
     ``act_options`` go to ``ACTConfig`` (e.g. ``dim_model``). A check that an export trains,
     not a tuned recipe: LeRobot's own training script is the tool for real training."""
-    import torch
-
     LeRobotDataset = _lerobot_dataset()
     from lerobot.configs.types import FeatureType
     from lerobot.datasets.utils import dataset_to_policy_features
