@@ -1,60 +1,9 @@
 """The Apple-Gold grid world of DTSIL (Guo et al., NeurIPS 2020; sticky actions: Appendix F).
 
-Two implementations of one set of dynamics:
-
-- :class:`AppleGoldEnv`, a single :class:`gymnasium.Env` written as plain, obvious Python over
-  one agent (registered as ``hdtsil/AppleGold-v0``);
-- :class:`AppleGoldVectorEnv`, a native numpy :class:`gymnasium.vector.VectorEnv` that steps
-  N worlds as arrays through per-structure lookup tables, with same-step autoreset.
-
-Both draw their randomness through :class:`EpisodeSampler`, so for the same seeds (sub-env i
-seeded with ``seed + i``) they give exactly the same transitions; the tests check this.
-
-Dynamics (the contract of ``docs/interfaces.md``, shared with ``maze_generator.planner``):
-
-Actions
-    ``0`` up (row - 1), ``1`` down (row + 1), ``2`` left (col - 1), ``3`` right (col + 1),
-    ``4`` noop. Moving into a wall (or off the grid) leaves the agent in place.
-
-Rewards, by the cell the agent is on after the step
-    ``+1`` on an apple not yet eaten (it is then gone); ``+10`` on the episode's gold cell, which
-    terminates the episode; ``-0.05`` on a rock cell, also when the agent stayed on the rock by
-    noop or by bumping a wall. The gold cell itself never carries the rock cost. After
-    ``structure.time_limit`` steps (45 by default) the episode is truncated, unless it
-    terminated on that very step.
-
-Randomness
-    All from the env's seeded generator and all at reset, as one block ``rng.random(K)``
-    (:class:`EpisodeSampler`), used in this order: the structure index (only when there is more
-    than one structure), the start cell (uniform over the structure's start region, or with
-    ``start_anywhere`` over all its FLOOR cells outside the gold region), the gold cell (uniform
-    over the gold region), and when ``sticky_prob > 0`` one uniform per step up to the longest
-    time limit. At step t the previously *executed* action is repeated instead of the requested
-    one when that step's uniform is below ``sticky_prob`` (sticky actions, Appendix F; the
-    previous action is noop at reset). Steps draw nothing, which lets the vector env draw a
-    sub-env's next episodes in one call and leave its generator alone in between.
-
-Observations (``obs_type``)
-    ``"vector"``: float32 ``[x / W, y / H, eaten_1 .. eaten_A, gold]`` where x is the column, y
-    the row, ``eaten_k`` is 1 once apple k (row-major order) has been eaten and ``gold`` is 1 on
-    the step that reaches the gold. A is the largest apple count over the env's structures;
-    flags of missing apples are 0. ``"rgb"``: uint8 ``(H * rgb_scale, W * rgb_scale, 3)`` image
-    of the map, one square of ``rgb_scale`` pixels per cell (colours in :data:`PALETTE`).
-
-Info
-    ``info["embedding"]``: float32 ``(x / W, y / H, cumulative positive reward)``, the
-    high-level state of the paper; with ``embed_maze_id=True`` a fourth dimension holds the
-    episode's structure index (as a float), so that the same square of two different mazes is
-    a different state (multi-structure suites need it: the trajectory buffer, the imitation
-    reward and the count bonus see only the embedding). ``info["maze_id"]``: index of the
-    episode's structure in the env's list; ``info["gold_cell"]``: (row, col) of the episode's
-    gold (int64; for a vector env (N, 2), of the episode the returned observation belongs to),
-    for evaluations that score an episode against the planner's optimum.
-
-Version history
-    v0: initial version (this project); ``info["gold_cell"]`` added; ``embed_maze_id`` option
-    added (default off, so the
-    embedding of existing uses is unchanged).
+:class:`AppleGoldEnv`, one agent in plain Python (``hdtsil/AppleGold-v0``; its docstring is the
+spec), and :class:`AppleGoldVectorEnv`, N worlds stepped as numpy arrays with same-step
+autoreset. Both draw their randomness through :class:`EpisodeSampler`, so for the same seeds
+(sub-env i seeded with ``seed + i``) they give exactly the same transitions (tested).
 """
 
 from __future__ import annotations
@@ -269,17 +218,56 @@ def _observation_space(
 
 
 class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
-    """Apple-Gold grid world, one agent (the dynamics are in this module's docstring).
+    """Apple-Gold grid world, one agent, written as plain, obvious Python: the spec.
 
-    Actions: ``Discrete(5)``: 0 up, 1 down, 2 left, 3 right, 4 noop.
-    Observations: ``Box(0, 1, (3 + A,), float32)`` for ``obs_type="vector"``
-    (``[x/W, y/H, eaten apple flags (A, padded), gold]``), or
-    ``Box(0, 255, (H*s, W*s, 3), uint8)`` for ``obs_type="rgb"`` with ``s = rgb_scale``.
-    Rewards: +1 per apple (once), +10 gold (terminates), -0.05 per step landing on rock.
-    Episode end: ``terminated`` on the gold, ``truncated`` after ``time_limit`` steps.
-    Info: ``embedding`` float32 ``(x/W, y/H, cumulative positive reward)`` (and the structure
-    index as a 4th dimension with ``embed_maze_id``), ``maze_id``.
-    Version history: v0, initial version.
+    The dynamics are the contract of ``docs/interfaces.md``, shared with
+    ``maze_generator.planner``.
+
+    Actions
+        ``Discrete(5)``: ``0`` up (row - 1), ``1`` down (row + 1), ``2`` left (col - 1), ``3``
+        right (col + 1), ``4`` noop. Moving into a wall (or off the grid) leaves the agent in
+        place.
+
+    Rewards, by the cell the agent is on after the step
+        ``+1`` on an apple not yet eaten (it is then gone); ``+10`` on the episode's gold cell,
+        which terminates the episode; ``-0.05`` on a rock cell, also when the agent stayed on
+        the rock by noop or by bumping a wall. The gold cell itself never carries the rock cost.
+        After ``structure.time_limit`` steps (45 by default) the episode is truncated, unless it
+        terminated on that very step.
+
+    Randomness
+        All from the env's seeded generator and all at reset, as one block ``rng.random(K)``
+        (:class:`EpisodeSampler`), used in this order: the structure index (only when there is
+        more than one structure), the start cell (uniform over the structure's start region, or
+        with ``start_anywhere`` over all its FLOOR cells outside the gold region), the gold cell
+        (uniform over the gold region), and when ``sticky_prob > 0`` one uniform per step up to
+        the longest time limit. At step t the previously *executed* action is repeated instead
+        of the requested one when that step's uniform is below ``sticky_prob`` (sticky actions,
+        Appendix F; the previous action is noop at reset). Steps draw nothing, which lets the
+        vector env draw a sub-env's next episodes in one call and leave its generator alone in
+        between.
+
+    Observations (``obs_type``)
+        ``"vector"``: ``Box(0, 1, (3 + A,), float32)``, ``[x / W, y / H, eaten_1 .. eaten_A,
+        gold]`` where x is the column, y the row, ``eaten_k`` is 1 once apple k (row-major
+        order) has been eaten and ``gold`` is 1 on the step that reaches the gold. A is the
+        largest apple count over the env's structures; flags of missing apples are 0.
+        ``"rgb"``: ``Box(0, 255, (H * s, W * s, 3), uint8)`` with ``s = rgb_scale``, an image of
+        the map, one square of s pixels per cell (colours in :data:`PALETTE`).
+
+    Info
+        ``info["embedding"]``: float32 ``(x / W, y / H, cumulative positive reward)``, the
+        high-level state of the paper; with ``embed_maze_id=True`` a fourth dimension holds the
+        episode's structure index (as a float), so that the same square of two different mazes
+        is a different state (multi-structure suites need it: the trajectory buffer, the
+        imitation reward and the count bonus see only the embedding). ``info["maze_id"]``: index
+        of the episode's structure in the env's list; ``info["gold_cell"]``: (row, col) of the
+        episode's gold (int64; for a vector env (N, 2), of the episode the returned observation
+        belongs to), for evaluations that score an episode against the planner's optimum.
+
+    Version history
+        v0: initial version (this project); ``info["gold_cell"]`` added; ``embed_maze_id``
+        option added (default off, so the embedding of existing uses is unchanged).
 
     Args:
         structures: a Structure, a list of Structures (one drawn per episode) or a built-in

@@ -1,29 +1,9 @@
 """Atari hard-exploration games (Appendix C.2, C.3): Montezuma's Revenge, Pitfall, Venture.
 
-Built on ``ale_py.ALEInterface`` (the ``atari`` extra; its wheel ships the ROMs, nothing is
-downloaded). One agent step:
-
-- the action (one of the full set of 18) is repeated for 4 frames; the observation is the
-  pixel-wise maximum of the last two frames' grayscale screens, resized to 84 x 84 (opencv,
-  area interpolation), and the last 4 such images are stacked: ``(4, 84, 84)`` uint8;
-- the reward is the sum over the 4 frames; the episode terminates at game over and is
-  truncated after 4,500 agent steps.
-
-Randomness (a task option): either a random initial delay of 0 to 30 no-op agent steps drawn
-per episode from the env's generator (``noop_max=30``, C.2), or sticky actions, ALE's own
-``repeat_action_probability=0.25`` (C.3).
-
-Embedding (``info["embedding"]``): ``(room, x, y, cumulative positive reward)`` read from the
-console's RAM, x and y on the 84 x 84 grid (the screen is 160 x 210 pixels; the RAM's own
-coordinate is mapped affinely onto the screen, per game, y pointing down as on the screen):
-
-- Montezuma's Revenge: room RAM[3] plus 24 x level (RAM[57]), x RAM[42], y RAM[43];
-- Pitfall: screen RAM[1], x RAM[97], y RAM[105];
-- Venture: room RAM[90], x RAM[85], y RAM[26].
-
-``tests/tasks/test_atari.py`` drives scripted actions and checks the embedding against the
-screen. Checkpoints carry each game through ALE's own state serialisation
-(``ALEState.serialize``, generator included), not pickled emulator objects.
+Built on ``ale_py.ALEInterface`` (the ``atari`` extra; its wheel ships the ROMs): the games'
+RAM maps (:data:`GAMES`), :class:`AtariEnv` (one game; its docstring is the spec) and
+:class:`AtariVectorEnv` (N emulators in one process, same-step autoreset). Checkpoints carry
+each game through ALE's own state serialisation (``ALEState.serialize``), not pickled objects.
 """
 
 from __future__ import annotations
@@ -168,9 +148,36 @@ class _Game:
 
 
 class AtariEnv(gymnasium.Env[np.ndarray, np.int64]):
-    """One game (this module's docstring). Actions ``Discrete(18)``; observations
-    ``Box(0, 255, (4, 84, 84), uint8)``; ``info["embedding"]`` (room, x, y, cumulative positive
-    reward). Version history: v0, initial version.
+    """One game: the spec.
+
+    Actions
+        ``Discrete(18)``, the full action set. One agent step repeats the action for 4 frames.
+
+    Observations
+        ``Box(0, 255, (4, 84, 84), uint8)``: the pixel-wise maximum of the last two frames'
+        grayscale screens, resized to 84 x 84 (opencv, area interpolation), the last 4 such
+        images stacked.
+
+    Rewards and episode
+        The reward is the sum over the 4 frames; the episode terminates at game over and is
+        truncated after 4,500 agent steps.
+
+    Randomness (a task option)
+        Either a random initial delay of 0 to 30 no-op agent steps drawn per episode from the
+        env's generator (``noop_max=30``, C.2), or sticky actions, ALE's own
+        ``repeat_action_probability=0.25`` (C.3).
+
+    Info
+        ``info["embedding"]``: ``(room, x, y, cumulative positive reward)`` read from the
+        console's RAM, x and y on the 84 x 84 grid (the screen is 160 x 210 pixels; the RAM's
+        own coordinate is mapped affinely onto the screen, per game, y pointing down as on the
+        screen): Montezuma's Revenge room RAM[3] plus 24 x level (RAM[57]), x RAM[42], y
+        RAM[43]; Pitfall screen RAM[1], x RAM[97], y RAM[105]; Venture room RAM[90], x RAM[85],
+        y RAM[26]. ``tests/tasks/test_atari.py`` drives scripted actions and checks the
+        embedding against the screen.
+
+    Version history
+        v0: initial version.
 
     Args:
         game: ``"montezuma"``, ``"pitfall"`` or ``"venture"``.

@@ -1,58 +1,10 @@
 """Deep Sea (Osband et al., "Deep Exploration via Randomized Value Functions"; bsuite), the
 hard-exploration chain of the DTSIL paper's Appendix C.6.
 
-Two implementations of one set of dynamics:
-
-- :class:`DeepSeaEnv`, a single :class:`gymnasium.Env` written as plain, obvious Python
-  (registered as ``hdtsil/DeepSea-v0``);
-- :class:`DeepSeaVectorEnv`, a native numpy :class:`gymnasium.vector.VectorEnv` stepping N
-  worlds as arrays, with same-step autoreset.
-
-For the same seeds (sub-env i seeded with ``seed + i``) they give exactly the same transitions;
-the tests check this.
-
-Dynamics (N = ``size``)
-    The grid has N rows and N columns; the agent starts in the top-left cell (row 0, column
-    0). Every step moves it one row down and one column left or right (the column is clipped
-    to [0, N - 1]), so an episode lasts exactly N steps: the N-th step, taken from the last
-    row, leaves the grid (row N) and ``terminated`` is set. It is never ``truncated``.
-
-Actions
-    ``Discrete(2)``. Which of the two actions moves right differs from cell to cell: in cell
-    (r, c) action ``right_actions[r, c]`` moves right and the other one left. The table is
-    drawn once, from its own generator ``numpy.random.default_rng(mapping_seed)``
-    (``integers(0, 2, (N, N))``), and is fixed for the env's life: the dynamics seed given to
-    ``reset`` never changes it, and the same ``mapping_seed`` gives the same table in every
-    env (this is the task's structure, like a maze).
-
-Rewards
-    A right move (the action that moves right, whether the move then succeeds or not) costs
-    ``0.01 / N``; the right move from the bottom-right cell (N - 1, N - 1) adds +1. Since a
-    left move (or a failed right move) leaves the column at most ``row - 1`` for the rest of
-    the episode, that cell is reached only by moving right at each of the first N - 1 steps;
-    the optimum, right at every step, is ``1 - 0.01 = 0.99``; everything else is at most 0.
-
-Stochastic variant (``stochastic=True``)
-    A right move fails with probability 1/N (the agent then keeps its column; the cost is
-    paid, and the +1 of the last step is paid too; the best expected return is
-    ``(1 - 1/N) ** (N - 1) - 0.01``). Randomness comes from the env's seeded
-    generator and only at reset, as one block ``rng.random(N)``: step t's right move fails when
-    its uniform ``u[t] < 1 / N``. The deterministic env draws nothing.
-
-Observations
-    float32 ``(N * N,)``: the one-hot of the cell ``row * N + column``; the state after the
-    last step (row N, off the grid) is all zeros (as in bsuite).
-
-Info
-    ``info["embedding"]``: float32 ``(row, column)`` as raw integers (0..N and 0..N-1), both
-    exact dimensions of the task's :class:`~hdtsil.embedding.EmbeddingSpec` (no location
-    dimensions: a cell of the buffer is one grid cell, the off-grid final state one cell per
-    column); the network sees them scaled by 1/N (``net_scale``). Integers are exact in float32,
-    and the spec compares exact dimensions after rounding to 1e-6 units, so no two cells can
-    ever be merged or one cell split by float noise.
-
-Version history
-    v0: initial version (this project).
+:class:`DeepSeaEnv`, one agent in plain Python (``hdtsil/DeepSea-v0``; its docstring is the
+spec), and :class:`DeepSeaVectorEnv`, N worlds stepped as numpy arrays with same-step
+autoreset; for the same seeds (sub-env i seeded with ``seed + i``) they give exactly the same
+transitions (tested).
 """
 
 from __future__ import annotations
@@ -110,15 +62,52 @@ def _observation_space(size: int) -> spaces.Box:
 
 
 class DeepSeaEnv(gymnasium.Env[np.ndarray, np.int64]):
-    """Deep Sea, one agent (the dynamics are in this module's docstring).
+    """Deep Sea, one agent, written as plain, obvious Python: the spec.
 
-    Actions: ``Discrete(2)``, which one moves right depends on the cell (``right_actions``).
-    Observations: ``Box(0, 1, (N * N,), float32)``, the one-hot of the cell (zeros after the
-    last step).
-    Rewards: ``-0.01 / N`` per right move, +1 for the right move from the bottom-right cell.
-    Episode end: ``terminated`` after exactly N steps; never truncated.
-    Info: ``embedding`` float32 ``(row, column)``.
-    Version history: v0, initial version.
+    Dynamics (N = ``size``)
+        The grid has N rows and N columns; the agent starts in the top-left cell (row 0, column
+        0). Every step moves it one row down and one column left or right (the column is
+        clipped to [0, N - 1]), so an episode lasts exactly N steps: the N-th step, taken from
+        the last row, leaves the grid (row N) and ``terminated`` is set. It is never
+        ``truncated``.
+
+    Actions
+        ``Discrete(2)``. Which of the two actions moves right differs from cell to cell: in cell
+        (r, c) action ``right_actions[r, c]`` moves right and the other one left. The table is
+        drawn once, from its own generator ``numpy.random.default_rng(mapping_seed)``
+        (``integers(0, 2, (N, N))``), and is fixed for the env's life: the dynamics seed given
+        to ``reset`` never changes it, and the same ``mapping_seed`` gives the same table in
+        every env (this is the task's structure, like a maze).
+
+    Rewards
+        A right move (the action that moves right, whether the move then succeeds or not) costs
+        ``0.01 / N``; the right move from the bottom-right cell (N - 1, N - 1) adds +1. Since a
+        left move (or a failed right move) leaves the column at most ``row - 1`` for the rest of
+        the episode, that cell is reached only by moving right at each of the first N - 1
+        steps; the optimum, right at every step, is ``1 - 0.01 = 0.99``; everything else is at
+        most 0.
+
+    Stochastic variant (``stochastic=True``)
+        A right move fails with probability 1/N (the agent then keeps its column; the cost is
+        paid, and the +1 of the last step is paid too; the best expected return is
+        ``(1 - 1/N) ** (N - 1) - 0.01``). Randomness comes from the env's seeded generator and
+        only at reset, as one block ``rng.random(N)``: step t's right move fails when its
+        uniform ``u[t] < 1 / N``. The deterministic env draws nothing.
+
+    Observations
+        ``Box(0, 1, (N * N,), float32)``: the one-hot of the cell ``row * N + column``; the
+        state after the last step (row N, off the grid) is all zeros (as in bsuite).
+
+    Info
+        ``info["embedding"]``: float32 ``(row, column)`` as raw integers (0..N and 0..N-1), both
+        exact dimensions of the task's :class:`~hdtsil.embedding.EmbeddingSpec` (no location
+        dimensions: a cell of the buffer is one grid cell, the off-grid final state one cell per
+        column); the network sees them scaled by 1/N (``net_scale``). Integers are exact in
+        float32, and the spec compares exact dimensions after rounding to 1e-6 units, so no two
+        cells can ever be merged or one cell split by float noise.
+
+    Version history
+        v0: initial version (this project).
 
     Args:
         size: N, the rows and columns of the grid and the steps of an episode.

@@ -1,42 +1,9 @@
 """MuJoCo key/door mazes (Appendix C.7): a point mass, coloured keys and doors, a treasure.
 
-The maze is a grid of 2 x 2 cells (11 x 11 cells: a 22 x 22 space, x to the right, y up),
-written as text: ``#`` wall, ``.`` floor, ``S`` start, ``b``/``g`` a blue / green key,
-``B``/``G`` a blue / green door, ``T`` the treasure. A point mass (a sphere of radius 0.4 on two
-slide joints, MuJoCo's contacts against frictionless wall and door boxes) is driven by a
-velocity actuator per axis: the action ``(dx, dy)`` in [-1, 1]^2 asks for velocity
-``3 * (dx, dy)`` units/s, held for one agent step of 0.1 s (10 physics steps of 0.01 s).
-
-Rules, checked after every agent step in this order:
-
-- a key is picked up when the mass's centre comes within 0.8 of the key's centre: +1, and one
-  key of that colour is held;
-- a closed door opens when the mass touches it (its surface within 0.05 of the door's box)
-  while holding a key of the door's colour: +2, the key is used up, and the door stops
-  blocking (its box leaves the plane; it is a MuJoCo mocap body, so each env has its own);
-  a closed door blocks the mass in the physics;
-- the treasure, reached within 0.8 of its centre: +6, and the episode terminates.
-
-An episode is truncated after 1,000 agent steps (not a task end: the learner bootstraps it).
-The start is the centre of the ``S`` cell plus Gaussian noise (standard deviation 0.1 per
-axis, clipped to +-0.5), drawn from the env's generator.
-
-Observation (float32, 62 values): position / 22, velocity / 3 (clipped to +-2), keys held
-(blue, green), and a range sensor of 8 rays (every 45 degrees from +x) from the centre of the
-mass: per ray the
-distance to the first wall, closed door, key or treasure it meets (/ 6, 1 when nothing within
-6), and a one-hot of what it met (wall, blue door, green door, blue key, green key, treasure).
-Embedding: ``(x, y, cumulative reward)`` (cells: ``tasks.registry.POINT_MAZE_SPEC``).
-
-``pointmaze1``: a blue key near the start; the blue door above it leads to an empty room and
-wastes the key; the treasure lies behind the blue door below (optimum 1 + 2 + 6 = 9; the
-trap, the upper door, ends at 3). ``pointmaze2``: the blue key and a green key in the start
-room, a blue door above (the trap), and below a green door then a blue door before the
-treasure (optimum 1 + 1 + 2 + 2 + 6 = 12).
-
-:class:`PointMazeEnv` is one maze with the rules written for one agent;
-:class:`PointMazeVectorEnv` steps N MuJoCo data of one model in a loop and applies the rules
-to all N at once with numpy (``tests/tasks/test_point_maze.py`` checks the two agree).
+The maze layouts (:data:`MAZES`, text), the MJCF model built from them, the range sensor,
+:class:`PointMazeEnv` (one agent; its docstring is the spec) and :class:`PointMazeVectorEnv`
+(N MuJoCo data of one model, the rules applied to all N with numpy;
+``tests/tasks/test_point_maze.py`` checks the two agree).
 """
 
 from __future__ import annotations
@@ -270,7 +237,7 @@ def observations(
     boxes: np.ndarray,
     kinds: np.ndarray,
 ) -> np.ndarray:
-    """(N, 62) float32 observations of N agents (the layout in this module's docstring):
+    """(N, 62) float32 observations of N agents (the layout in :class:`PointMazeEnv`):
     position / 22, velocity / 3 clipped to +-2, keys held, the range sensor seeing the walls,
     the closed doors, the keys left and the treasure."""
     n = qpos.shape[0]
@@ -339,12 +306,51 @@ def _door_positions(lay: Layout) -> np.ndarray:
 
 
 class PointMazeEnv(gymnasium.Env[np.ndarray, np.ndarray]):
-    """One key/door maze (the rules are in this module's docstring), written for one agent.
+    """One key/door maze, the rules written for one agent: the spec.
 
-    Actions: ``Box(-1, 1, (2,), float32)``, the asked velocity / 3. Observations: ``Box((62,),
-    float32)``. Rewards: +1 key, +2 door, +6 treasure. Episode end: ``terminated`` on the
-    treasure, ``truncated`` after 1,000 steps. Info: ``embedding`` float32 ``(x, y,
-    cumulative reward)``. Version history: v0, initial version.
+    Maze
+        A grid of 2 x 2 cells (11 x 11 cells: a 22 x 22 space, x to the right, y up), written
+        as text: ``#`` wall, ``.`` floor, ``S`` start, ``b``/``g`` a blue / green key,
+        ``B``/``G`` a blue / green door, ``T`` the treasure. ``pointmaze1``: a blue key near the
+        start; the blue door above it leads to an empty room and wastes the key; the treasure
+        lies behind the blue door below (optimum 1 + 2 + 6 = 9; the trap, the upper door, ends
+        at 3). ``pointmaze2``: the blue key and a green key in the start room, a blue door above
+        (the trap), and below a green door then a blue door before the treasure (optimum 1 + 1 +
+        2 + 2 + 6 = 12).
+
+    Actions
+        ``Box(-1, 1, (2,), float32)``. A point mass (a sphere of radius 0.4 on two slide joints,
+        MuJoCo's contacts against frictionless wall and door boxes) is driven by a velocity
+        actuator per axis: the action ``(dx, dy)`` asks for velocity ``3 * (dx, dy)`` units/s,
+        held for one agent step of 0.1 s (10 physics steps of 0.01 s).
+
+    Rewards, checked after every agent step in this order
+        A key is picked up when the mass's centre comes within 0.8 of the key's centre: +1, and
+        one key of that colour is held. A closed door opens when the mass touches it (its
+        surface within 0.05 of the door's box) while holding a key of the door's colour: +2,
+        the key is used up, and the door stops blocking (its box leaves the plane; it is a
+        MuJoCo mocap body, so each env has its own); a closed door blocks the mass in the
+        physics. The treasure, reached within 0.8 of its centre: +6, and the episode
+        terminates.
+
+    Episode
+        Truncated after 1,000 agent steps (not a task end: the learner bootstraps it). The start
+        is the centre of the ``S`` cell plus Gaussian noise (standard deviation 0.1 per axis,
+        clipped to +-0.5), drawn from the env's generator.
+
+    Observations
+        ``Box((62,), float32)``: position / 22, velocity / 3 (clipped to +-2), keys held (blue,
+        green), and a range sensor of 8 rays (every 45 degrees from +x) from the centre of the
+        mass: per ray the distance to the first wall, closed door, key or treasure it meets
+        (/ 6, 1 when nothing within 6), and a one-hot of what it met (wall, blue door, green
+        door, blue key, green key, treasure).
+
+    Info
+        ``info["embedding"]``: float32 ``(x, y, cumulative reward)`` (cells:
+        ``tasks.registry.POINT_MAZE_SPEC``).
+
+    Version history
+        v0: initial version.
 
     Args:
         maze: ``"pointmaze1"`` or ``"pointmaze2"``.
