@@ -1,28 +1,11 @@
 """Zero-shot generalisation of a trained agent to maze structures it never saw.
 
-``python -m evaluation generalization RUN_DIR --tasks test6 --episodes 100 [--mazes DIR]``
-
-Protocol: the agent of RUN_DIR (its checkpoint) runs ``--episodes`` episodes on the task's
-structures (every world the same number of episodes, start and gold drawn from each
-structure's regions as in training). For the hierarchical agent the long-term goal of every
-episode is what the observation shows: the gold's cell, and the trajectory buffer is neither
-read nor written (no entry of the evaluated structures ever exists). A flat agent (PPO,
-PPO+EXP, flat DTSIL trained on train12) runs its own evaluation: the policy as trained, flat
-DTSIL following exploitation demonstrations from a copy of its training buffer (there is
-nothing of the unseen structures in it). The networks are not updated, the buffer is
-unchanged (checked), and actions are sampled as in training (``--greedy``: the most probable ones
-of both levels; ``--greedy low`` / ``--greedy high``: of that level only, the other sampling).
-Each mode writes its own files: ``generalization_<task>.json`` for sampled actions,
-``generalization_<task>_greedy.json``, ``..._greedy_low.json``, ``..._greedy_high.json``.
-
-Per structure and overall: mean return, gold-reached rate, apple-trap rate (episodes that did
-not reach the gold and ended at or below the myopic return of their start and gold: the
-apples' local optimum) and normalised return (each episode's return divided by the exact
-planner's optimum for its start and gold, :mod:`maze_generator.scoring`). A table goes to stdout,
-``generalization_<name>.json`` and ``.csv`` into the run directory.
-
-``--mazes DIR`` evaluates on every ``*.txt`` structure file of a directory (the text format of
-``maze_generator``; a malformed file is refused with the loader's error, naming file and line).
+``python -m evaluation generalization RUN_DIR --tasks test6 --episodes 100 [--mazes DIR]
+[--greedy [low|high]]``: :func:`evaluate_run` runs the agent of RUN_DIR on the task's (or the
+directory's) structures with the networks and the buffer unchanged, and writes per structure
+and overall mean return, gold rate, apple-trap rate and return normalised by the exact
+planner's optimum (:mod:`maze_generator.scoring`). The protocol: docs/hierarchy.md,
+"Zero-shot evaluation".
 """
 
 from __future__ import annotations

@@ -1,17 +1,8 @@
-"""Process-level settings that make CPU training fast: threads and the C allocator.
+"""Process-level settings that make CPU training fast: threads, the C allocator, Ray's start.
 
-Why the allocator: a PPO minibatch of the trajectory-conditioned policy allocates and frees
-a few tensors of about 6 MB (the attention's (1024, 11, 128) intermediates) dozens of times.
-With glibc's default settings, memory freed at the top of the heap beyond 128 KB is handed
-back to the kernel, so each of those tensors lands on fresh pages and pays a page fault per
-4 KB before it is written: timed inside a PPO minibatch on the 2-core machine, a fresh
-(1024, 11, 128) outer product took 1.2 ms, against 0.3 ms with these settings.
-:func:`tune_allocator` keeps freed memory in the process (trim threshold 1 GB, 64 MB of
-padding on each heap growth, blocks up to 32 MB from the heap instead of their own
-mappings): the same reuse a caching allocator gives, at the cost of not returning up to
-about 1 GB of freed memory to the system while the process runs.
-
-On a C library other than glibc (``mallopt`` missing) it does nothing and says so.
+:func:`configure` (torch threads, and :func:`tune_allocator`: glibc keeps freed memory in the
+process, so the policy's large temporaries do not page-fault on every allocation) and
+:func:`init_ray`.
 """
 
 from __future__ import annotations
@@ -31,7 +22,19 @@ _M_MMAP_THRESHOLD = -3
 
 @functools.cache
 def tune_allocator() -> bool:
-    """Apply the glibc settings of the module docstring once per process; True if applied."""
+    """Keep freed memory in the process, once per process; True if applied.
+
+    A PPO minibatch of the trajectory-conditioned policy allocates and frees a few tensors of
+    about 6 MB (the attention's (1024, 11, 128) intermediates) dozens of times. With glibc's
+    defaults, memory freed at the top of the heap beyond 128 KB goes back to the kernel, so
+    each of those tensors lands on fresh pages and pays a page fault per 4 KB before it is
+    written: timed inside a PPO minibatch on the 2-core machine, a fresh (1024, 11, 128) outer
+    product took 1.2 ms, against 0.3 ms with these settings (trim threshold 1 GB, 64 MB of
+    padding on each heap growth, blocks up to 32 MB from the heap instead of their own
+    mappings): the reuse a caching allocator gives, at the cost of not returning up to about
+    1 GB of freed memory to the system while the process runs. On a C library other than glibc
+    (``mallopt`` missing) it does nothing and returns False.
+    """
     name = ctypes.util.find_library("c")
     try:
         mallopt = ctypes.CDLL(name).mallopt if name else None

@@ -1,38 +1,10 @@
 """Procedural Apple-Gold structures: a seeded pure generator plus the planner-backed validity check.
 
-Every generated structure has the character of the DTSIL paper's Apple-Gold maze (built in as
-``original``): a start room next to a room of apples, a wall between that home zone and a rocky
-zone whose inner walls make a long winding way to a gold region. The apples are a quick, safe
-+1 each; the gold is worth +10 but costs about -0.05 per rock step and lies so far away that an
-agent that takes any apple can no longer reach it in time: the deceptive local optimum.
-
-:func:`generate_structure` draws a candidate from separate random streams (room layout, rocky
-zone walls, start region, gold region, apples, symmetry), so changing how one part is drawn
-leaves the others as they were, and accepts the first candidate :func:`check_structure` passes
-(rejection sampling over attempt sub-seeds). The result depends on the seed only.
-
-:func:`check_structure` verifies, with the exact planner for EVERY start cell x gold cell pair
-of the structure's regions (horizon = time limit):
-
-1. the gold is reachable in time (some trajectory ends on it within the time limit);
-2. the optimum beats the myopic return (never reaching the gold) by at least
-   ``Constraints.margin``;
-3. the apples are a complete local optimum: the myopic return equals the number of apples;
-4. taking any apple makes the gold infeasible: no trajectory eats >= 1 apple and then reaches
-   the gold within the time limit (the best return of that set is -inf);
-5. the rocky region is on the optimal path: no rock-free trajectory reaches the gold in time,
-   and every trajectory reaching it in time steps on rock at least
-   ``Constraints.min_rock_steps`` times (by 4 no such trajectory eats an apple, so the best of
-   them returns ``10 - 0.05 * (fewest rock steps)`` exactly; by 2 the optimum is one of them).
-
-It also checks region sizes, that start and gold regions are disjoint, the shape, the file
-format rules (closed border, reachability) and that every free cell is connected to the start
-region (no sealed pockets, which matter for the "start anywhere" variant).
-
-Near-duplicates: :func:`difference` is the fraction of interior cells whose class (wall, floor,
-rock, apple, start, gold) differs, minimised over the four symmetries of the rectangle;
-structures closer than :data:`NEAR_DUPLICATE_THRESHOLD` are near-duplicates, and
-:func:`generate` never returns two of them.
+:func:`generate_structure` (a pure function of the seed: rejection sampling of candidates drawn
+from separate random streams), :func:`check_structure` (the exact planner on every start x gold
+pair: the gold reachable in time, the apples a deceptive local optimum, the rocks on the way),
+:func:`generate` (valid sets without near-duplicates, :func:`difference`). The constraints and
+why: docs/maze_generator.md, "Generator".
 """
 
 from __future__ import annotations
@@ -96,7 +68,8 @@ ORIGINAL = Constraints(min_start_cells=1, min_gold_cells=1, shape=None)
 
 
 def check_structure(structure: Structure, constraints: Constraints = GENERATED) -> list[str]:
-    """Problems of ``structure`` as Apple-Gold task (empty list: valid); see the module doc.
+    """Problems of ``structure`` as Apple-Gold task (empty list: valid); the checks are listed in
+    docs/maze_generator.md, "Generator".
 
     Each failing planner check gives one message naming how many start x gold pairs fail and the
     first of them.

@@ -1,36 +1,9 @@
 """Text format of Apple-Gold structures: loader, writer, and the numeric CSV of the original.
 
-Text format (UTF-8)::
-
-    ; comments start with ';' (whole lines only); blank lines are ignored
-    name: original
-    time_limit: 45
-    #################
-    #.....#~~~~~~~~~#
-    ...
-    #################
-
-Header lines ``key: value`` come first: ``name`` (required; letters, digits, ``_ . -``) and
-``time_limit`` (optional positive integer, default 45). The grid follows as one block of
-rows, each the same length, using ``#`` wall, ``.`` floor, ``~`` rock, ``a`` apple, ``S``/``s``
-start cells and ``G``/``g`` gold cells (see :mod:`maze_generator.structure`). ``S`` marks the
-canonical start (listed first), ``s`` the other cells of the start region (row-major order);
-likewise ``G``/``g``. At most one ``S`` and one ``G``; a region written with lowercase letters
-only is listed row-major. After the grid only blank and comment lines may follow.
-
-A file is refused, with a :class:`StructureFormatError` naming the file, the line and the
-problem, when: a header line is malformed, unknown, repeated or invalid; ``name`` is missing;
-the grid is missing, ragged or uses an unknown character; it has no start or no gold cell (or
-more than one ``S``/``G``); a cell of the outer ring is not a wall (open border); or some gold
-cell cannot be reached from some start cell at all (walls only; the time limit is the
-generator's concern, see :func:`maze_generator.generator.check_structure`).
-
-The CSV layout of the original DTSIL release has one grid row per line, comma-separated codes
-``0`` floor, ``1`` wall, ``2`` start, ``3`` apple, ``4`` gold, ``5`` rock; the first start and the
-first gold cell in row-major order are the canonical ones. It gets the same checks.
-
-Writing is atomic (temporary file in the same directory, fsync, ``os.replace``; see
-:mod:`hdtsil.state.files`).
+:func:`load` / :func:`loads`, :func:`save` / :func:`dumps` (atomic writes, through
+:mod:`hdtsil.state.files`'s rule: temporary file, fsync, ``os.replace``) and :func:`load_csv`;
+a refused file raises :class:`StructureFormatError` naming the file, the line and the problem.
+The format and every refusal: docs/maze_generator.md, "Structure and text format".
 """
 
 from __future__ import annotations

@@ -1,28 +1,10 @@
 """Exact planner for Apple-Gold: best returns by backward dynamic programming.
 
-Dynamics (docs/interfaces.md, "Apple-Gold dynamics"; ``tasks/apple_gold.py`` implements the
-same rules): actions 0 up (row-1), 1 down (row+1), 2 left (col-1), 3 right (col+1), 4 noop;
-moving into a wall leaves the agent in place. The reward of a step depends on the cell the agent
-is on after it: an apple not yet eaten gives +1 (then it is gone); the gold gives +10 and ends
-the episode; a rock costs -0.05, also when the agent stayed on it (noop or bumping a wall); the
-gold cell carries no rock cost. An episode lasts at most ``horizon`` steps (the structure's time
-limit unless given). For one episode the gold is one cell of the gold region; the other cells of
-the region are plain floor.
-
-The state of the decision problem is (time, cell, set of apples eaten); the planner solves it
-backwards over all cells and all apple subsets at once, with numpy arrays of shape
-(golds, subsets, cells) per time step, so one solve gives the value of every start cell for every
-gold cell of a batch.
-
-Exactness: rewards are integers in units of 0.05 (apple 20, gold 200, rock -1), so values are
-exact and ties are exact. Among trajectories of equal return the planner prefers the shortest
-episode (a secondary key, ``value * L - length`` with ``L > horizon``), which makes
-:func:`optimal_actions` return the shortest optimal action sequence.
-
-Constrained questions (:class:`Query`) reuse the same recursion: forbid the gold ("myopic": the
-best return of an agent that never reaches it), require the gold (trajectories that do not end
-on it within the horizon are infeasible), require a number of apples before the gold, or forbid
-rock. An infeasible question has return ``-inf``.
+The dynamics are those of docs/interfaces.md, "Apple-Gold dynamics" (``tasks/apple_gold.py``
+implements the same rules). The state is (time, cell, set of apples eaten), solved backwards
+over all cells and apple subsets at once; rewards are integers in units of 0.05 (apple 20,
+gold 200, rock -1), so values and ties are exact, and among equal returns the shortest episode
+wins. Queries, costs and checks: docs/maze_generator.md, "Planner".
 """
 
 from __future__ import annotations

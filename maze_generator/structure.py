@@ -1,17 +1,10 @@
 """Apple-Gold structures: the grid plus a start region and a gold region.
 
-A structure holds terrain only. Start and gold cells are floor underneath; which start and which
-gold cell an episode uses is drawn by the environment from its own seeded generator.
-
-Terrain codes (``Structure.grid``, ``uint8``)::
-
-    WALL  0   '#'   impassable; moving into it leaves the agent in place
-    FLOOR 1   '.'   free
-    ROCK  2   '~'   -0.05 for every step that lands on it
-    APPLE 3   'a'   +1 the first time the agent enters it
-
-Text characters that are not terrain: ``S``/``s`` start cells (``S`` is the canonical start, ``s``
-an extra start cell), ``G``/``g`` gold cells (``G`` canonical, ``g`` extra). All four are floor.
+A structure holds terrain only (``Structure.grid``, ``uint8``): WALL 0 ``#`` (moving into it
+leaves the agent in place), FLOOR 1 ``.``, ROCK 2 ``~`` (-0.05 for every step that lands on
+it), APPLE 3 ``a`` (+1 the first time the agent enters it). Start cells ``S``/``s`` and gold
+cells ``G``/``g`` (the capital one canonical) are floor underneath; which of them an episode
+uses is drawn by the environment from its own seeded generator.
 """
 
 from __future__ import annotations

@@ -1,18 +1,8 @@
 """The append-only episode store and its compaction (methods of TrajectoryBuffer).
 
-Finished episodes go into flat tables (:func:`~hdtsil.buffer.table.row_table`: embeddings,
-actions, rewards per stored state; :func:`~hdtsil.buffer.table.obs_table`: observations;
-:func:`~hdtsil.buffer.table.episode_table`: offset and length of every stored episode in
-both). An entry points at (episode, step): its trajectory is the prefix ``e_0 .. e_step`` of
-that episode. Only the prefix some entry needs is written. When the store has doubled since
-the last check, the rows entries still point into are counted; if that is less than half the
-store, it is compacted (live prefixes copied, episodes renumbered), so stored rows stay within
-a small constant of the live steps, amortised O(1) per step. Observations are large (28 KB a
-step on Atari) and held more tightly: once they pass 16 MB, every update counts the ones the
-entries holding observations still need (cheap: only rarely visited entries hold any) and
-compacts when more than a fifth are dead (entries that crossed ``obs_max_visits`` or moved to
-better trajectories); their table grows by 1.25. Each dead row pays for at most four copies of
-a live one: amortised O(1) per stored observation.
+An entry points at (episode, step) of the store; only the prefixes some entry needs are
+written, and dead rows and observations are compacted away, amortised O(1) per stored step
+(the thresholds: docs/buffer.md, "What is stored" and "Observations").
 """
 
 from __future__ import annotations

@@ -1,14 +1,7 @@
 """Export command line: a run's discovered demonstrations as a LeRobot dataset.
 
-::
-
-    python -m hdtsil.cli.export lerobot RUN_DIR --out DIR [--top K | --all] [--repo-id local/NAME]
-                                     [--fps N] [--env-state]
-
-Writes the run's buffer trajectories (all of them by default, or the K best by total reward)
-through LeRobot's own API (:mod:`hdtsil.datasets.lerobot` documents the features); ``DIR`` must not
-exist and is either written whole or not at all. Needs the LeRobot environment
-(``bash scripts/setup_lerobot.sh``, then ``.venv-lerobot/bin/python -m hdtsil.cli.export ...``).
+``python -m hdtsil.cli.export lerobot RUN_DIR --out DIR [--top K | --all] [--repo-id
+local/NAME] [--fps N] [--env-state]``, in the LeRobot environment (docs/lerobot.md, "Export").
 A missing or malformed run directory, an existing ``DIR`` or a missing LeRobot is reported in
 one line and the exit status is 2.
 """

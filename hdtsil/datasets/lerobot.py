@@ -1,38 +1,10 @@
 """LeRobot datasets: a run's buffer trajectories out, a dataset's episodes in as seed demos.
 
-Runs in the LeRobot environment (``bash scripts/setup_lerobot.sh`` builds ``.venv-lerobot``;
-the main environment has no LeRobot and every function here says so). Datasets are written
-and read through LeRobot's own API (``LeRobotDataset.create`` / ``add_frame`` /
-``save_episode`` / ``finalize``, and ``LeRobotDataset(repo_id, root=DIR)``), never from the
-hub: ``HF_HUB_OFFLINE`` is set before LeRobot is imported.
-
-One LeRobot episode per stored trajectory e_0 .. e_T, a_0 .. a_{T-1}, r_0 .. r_{T-1}: T
-frames, frame t holding:
-
-- ``observation.state``: e_t, the embedding (float32, D);
-- ``next.observation.state``: e_{t+1} (the last frame carries the end state);
-- ``action``: a_t, int64 (1,) on a discrete task, float32 (A,) on a continuous one;
-- ``next.reward``: r_t (float32, 1);
-- ``next.done``: true on the trajectory's last step (the end of the demonstration, which may
-  be a prefix of the episode the agent ran);
-- ``observation.image``: o_t as an RGB image, where the buffer kept observations of every
-  exported trajectory;
-- ``observation.environment_state``: e_t again, with ``env_state`` (``--env-state``);
-- ``task``: the task's description, or ``"<task>: maze structure <id>"`` on suites of mazes
-  (the structure id is part of the cell).
-
-``meta/hdtsil.json`` beside LeRobot's own metadata records the task, the embedding spec, the
-action space, the source run and, per episode, its cell, visit count and total reward.
-
-Seeding (``--set buffer.seed_dataset=DIR``): each episode becomes an :class:`Episode` handed
-to the buffer's ordinary update (Alg. 3, and in random-initial mode Alg. 5's grafts), so a
-seeded buffer is what the buffer would hold had the agent run those trajectories. An hdtsil
-export is offered without grafting again (its trajectories include the source buffer's grafts)
-and in the order its trajectories were stored: it rebuilds the exported buffer's cells and
-trajectories exactly. ``observation.state`` must be the task's embedding
-(same width; for a dataset not written here, its states are taken as embeddings). Without
-``next.observation.state`` the end state is unknown: the episode's last frame then gives the
-last state and its action and reward are dropped. Seeded trajectories carry no observations.
+:func:`export_buffer` / :func:`export_run` (one LeRobot episode per stored trajectory),
+:func:`read_episodes` / :func:`seed_buffer` (episodes through the buffer's ordinary update) and
+:func:`train_act` (the check that an export trains). Runs in the LeRobot environment
+(``bash scripts/setup_lerobot.sh``); datasets go through LeRobot's own API, never the hub
+(``HF_HUB_OFFLINE`` is set before LeRobot is imported). Features and rules: docs/lerobot.md.
 """
 
 from __future__ import annotations

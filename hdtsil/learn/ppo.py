@@ -1,21 +1,9 @@
 """Recurrent PPO: GAE, the clipped-surrogate loss, minibatching by environment, the update.
 
-The math is pure and shape-checked: :func:`gae` works on numpy arrays, :func:`ppo_loss` on
-tensors, and :func:`ppo_update` only glues them to a policy and an optimiser. Defaults
-(:class:`PPOConfig`) are those of the DTSIL paper's Table 1 and its official release
-(OpenAI baselines' PPO2): gamma 0.99, lambda 0.95, clip 0.1, 4 epochs x 4 minibatches,
-entropy 0.01, value 0.5, max grad norm 0.5, Adam (eps 1e-5) with lr 2.5e-4, 32 envs x 128
-steps.
-
-Time conventions (same-step autoreset, see docs/interfaces.md): at step t the policy sees
-observation s_t with ``values[t] = V(s_t)``, the env returns ``rewards[t]``, ``terminated[t]``
-and ``truncated[t]``; where either is set, the returned observation s_{t+1} already belongs to
-the next episode, so there is no bootstrap across that step.
-
-Recurrent minibatching: the rollout's hidden state at its first step ``h0`` (carried across
-rollout boundaries by the collector) plus the ``reset`` flags reproduce every hidden state of
-the rollout, so minibatches are whole environment sequences (T steps of a subset of envs),
-re-run from ``h0`` with the current parameters (the CleanRL / baselines recurrent scheme).
+The math is pure and shape-checked: :func:`gae` works on numpy arrays (same-step autoreset:
+no bootstrap across a done step), :func:`ppo_loss` on tensors, and :func:`ppo_update` only
+glues them to a policy and an optimiser. Defaults (:class:`PPOConfig`) are those of the DTSIL
+paper's Table 1 and its official release (OpenAI baselines' PPO2).
 """
 
 from __future__ import annotations
@@ -379,7 +367,12 @@ def ppo_update(
     """``config.epochs`` passes over ``batch``, each in ``config.minibatches`` minibatches of
     whole environment sequences (drawn with ``rng``), one clipped-gradient step each. A
     non-finite loss or gradient norm raises :class:`~hdtsil.learn.guards.NonFiniteLossError` naming
-    ``loss_name`` before any parameter changes in that step."""
+    ``loss_name`` before any parameter changes in that step.
+
+    Recurrent minibatching: the rollout's hidden state at its first step ``h0`` (carried across
+    rollout boundaries by the collector) plus the ``reset`` flags reproduce every hidden state
+    of the rollout, so a minibatch is T steps of a subset of envs re-run from ``h0`` with the
+    current parameters (the CleanRL / baselines recurrent scheme)."""
     batch.check()
     n = batch.emb.shape[1]
     params = [p for group in optimizer.param_groups for p in group["params"]]

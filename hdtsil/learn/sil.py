@@ -1,29 +1,13 @@
 """Self-imitation learning (Oh et al., 2018), the PPO+SIL baseline of the DTSIL paper.
 
-A replay buffer keeps the transitions of finished episodes with their discounted Monte-Carlo
-returns ``R_t = sum_k gamma^k r_{t+k}`` (to the episode's end; truncation counts as the end).
-After every PPO update, ``M`` SIL updates sample replayed transitions and minimise
+After every PPO update, ``M`` SIL updates replay transitions of finished episodes with their
+discounted Monte-Carlo returns ``R_t = sum_k gamma^k r_{t+k}`` and minimise
 
     L_sil = E[ -log pi(a|s) * max(R - V(s), 0) ] + value_coef * E[ 0.5 * max(R - V(s), 0)^2 ]
 
 so the agent imitates only its past actions that did better than it now expects
-(``value_coef`` = beta^sil = 0.01 by default). The clipped advantage ``max(R - V, 0)`` is
-detached in the policy term. Sampling is prioritised by the clipped advantage (priority
-``(max(R - V, 0) + eps)^alpha``, importance weights with exponent ``beta`` normalised by
-their maximum in the batch; ``alpha = 0`` is uniform), priorities refreshed after each use;
-new transitions enter with the largest priority seen. Both terms are averaged over the
-transitions whose clipped advantage is positive (the others contribute zero), so the step
-size does not fade as fewer replayed returns beat V.
-
-Recurrent policy. A transition is replayed as one step from the GRU state that was fed into
-it at collection (``hidden``, after resets; zeros if not given), i.e. pi(a_t | e_t, h_{t-1})
-with the stored h_{t-1}. The stored state comes from an older policy (stale, as R2D2's
-stored-state strategy without burn-in); the alternatives were a zero state (which would
-train the policy at a state it only has at episode starts) or replaying whole sequences
-(which breaks per-transition prioritisation). The buffer stores no demonstrations: SIL is
-for the demonstration-free baselines (``use_demo=False``).
-
-Storage is a ring of numpy arrays of ``capacity`` transitions (oldest overwritten first).
+(``value_coef`` = beta^sil = 0.01 by default). :class:`SILBuffer` is the prioritised replay,
+:func:`sil_loss` and :func:`sil_update` the updates.
 """
 
 from __future__ import annotations
@@ -116,7 +100,16 @@ class SILBatch(NamedTuple):
 
 
 class SILBuffer:
-    """Ring buffer of finished episodes' transitions with clipped-advantage priorities."""
+    """Ring buffer of finished episodes' transitions with clipped-advantage priorities.
+
+    A ring of numpy arrays of ``capacity`` transitions (oldest overwritten first), each with
+    its return to the episode's end (a truncation counts as the end). Sampling is prioritised
+    by the clipped advantage: priority ``(max(R - V, 0) + eps)^alpha``, importance weights
+    with exponent ``beta`` normalised by their maximum in the batch (``alpha = 0`` is
+    uniform); priorities are refreshed after each use, and new transitions enter with the
+    largest priority seen. No demonstrations are stored: SIL is for the demonstration-free
+    baselines (``use_demo=False``).
+    """
 
     def __init__(
         self,
@@ -307,7 +300,18 @@ class SILStats(NamedTuple):
 
 
 def sil_loss(policy: TrajectoryPolicy, batch: SILBatch, config: SILConfig) -> SILTerms:
-    """L_sil on replayed transitions, each one step from its stored hidden state."""
+    """L_sil on replayed transitions, each one step from its stored hidden state.
+
+    The clipped advantage ``max(R - V, 0)`` is detached in the policy term. Both terms are
+    averaged over the transitions whose clipped advantage is positive (the others contribute
+    zero), so the step size does not fade as fewer replayed returns beat V.
+
+    A transition is replayed as pi(a_t | e_t, h_{t-1}) with the GRU state fed into it at
+    collection (``hidden``, after resets; zeros if not given). That state comes from an older
+    policy (stale, as R2D2's stored-state strategy without burn-in); the alternatives were a
+    zero state (which would train the policy at a state it only has at episode starts) or
+    replaying whole sequences (which breaks per-transition prioritisation).
+    """
     if policy.use_demo:
         raise ValueError(
             "sil_loss: SIL replays no demonstrations; use a policy with use_demo=False"

@@ -1,24 +1,9 @@
 """Supervised imitation of buffer trajectories (Eq. 3) with the adaptive J of Table 1.
 
-Besides the PPO objective on the imitation reward, DTSIL trains the policy to reproduce the
-actions of the trajectories in its buffer, each conditioned on itself as the demonstration
-(Section 3.3, Eq. 3): ``L_SL = -E log pi(a_t | e_{<=t}, g)``. A training sample is a segment
-of ``m`` consecutive steps ``start .. start+m-1`` of a stored trajectory ``g``; the policy is
-shown the part the DemoFollower would show an agent that has just reached ``g[start]`` and
-switched parts there: ``g[start .. start+m]`` (zero-padded, masked past ``g[L]``), with its
-recurrent state reset at the segment's first step. ``start`` is uniform over
-``0 .. max(L - m, 0)``, so every segment is full unless the trajectory is shorter than m
-(the official release samples the same way). Padded steps (past ``L``) carry no loss.
-
-J, the number of SL updates per PPO update, adapts (Table 1): 10 while the action accuracy
-of the previous SL update was below 0.75 (or none has run), else 1; ``updates_below = 0``
-switches SL off. One update draws ``num_segments`` segments (from demos picked uniformly with
-replacement) and takes one gradient step per minibatch of ``num_segments / num_minibatches``
-segments, as the release does (32 segments, 4 minibatches of 8, lr 1e-4).
-
-Batching is vectorised: the chosen demos are concatenated once and every segment's states,
-actions and demo part are gathered with one fancy index into a time-major ``(m, B, ...)``
-batch.
+Besides PPO on the imitation reward, DTSIL trains the policy to reproduce the actions of its
+buffer's trajectories, each conditioned on itself as the demonstration (Section 3.3, Eq. 3):
+``L_SL = -E log pi(a_t | e_{<=t}, g)``. :func:`sample_segments` draws the segments,
+:func:`num_sl_updates` gives J, :func:`sl_update` runs the J updates.
 """
 
 from __future__ import annotations
@@ -145,7 +130,16 @@ def sample_segments(
     frame_stack: int = 0,
 ) -> SLBatch:
     """``batch_size`` segments of ``part_len`` steps from demos picked uniformly (with
-    replacement) among those with at least one step; see the module docstring.
+    replacement) among those with at least one step.
+
+    A segment is ``m`` consecutive steps ``start .. start+m-1`` of a stored trajectory ``g``;
+    the policy is shown the part the DemoFollower would show an agent that has just reached
+    ``g[start]`` and switched parts there: ``g[start .. start+m]`` (zero-padded, masked past
+    ``g[L]``), with its recurrent state reset at the segment's first step. ``start`` is uniform
+    over ``0 .. max(L - m, 0)``, so every segment is full unless the trajectory is shorter than
+    m (the official release samples the same way); padded steps (past ``L``) carry no loss.
+    The chosen demos are concatenated once and every segment's states, actions and demo part
+    gathered with one fancy index into the time-major ``(m, B, ...)`` batch.
     ``frame_stack`` K > 1: demos holding (L + 1, 1, H, W) newest frames give segments of the
     (K, H, W) stacks rebuilt from them (:mod:`hdtsil.nets.framestack`); demos holding whole stacks
     (a buffer written before frames were kept) are used as they are."""
@@ -242,7 +236,9 @@ def sl_update(
     frame_stack: int = 0,
 ) -> SLStats:
     """J = :func:`num_sl_updates` (last_accuracy) SL updates on segments of ``demos``
-    (``frame_stack``: see :func:`sample_segments`).
+    (``frame_stack``: see :func:`sample_segments`). One update draws ``num_segments`` segments
+    and takes one gradient step per minibatch of ``num_segments / num_minibatches`` of them,
+    as the release does (32 segments, 4 minibatches of 8).
 
     Nothing runs (NaN loss and accuracy, 0 updates) when J is 0 or fewer than
     ``config.min_demos`` of ``demos`` have at least one step. That count is over the list as

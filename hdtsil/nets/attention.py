@@ -1,28 +1,14 @@
 """Additive (Bahdanau) attention over shared demo parts, with a hand-written backward pass.
 
-N queries (one per step of a batch) attend over demo parts; parts repeat over many steps, so
-each distinct part is encoded once (K parts of M states) and ``ids`` (N,) says which part a
-step shows. For query n and state j of its part k = ids[n]::
+N queries (one per step of a batch) attend over K distinct parts of M states; ``ids`` (N,)
+says which part a step shows. For query n and state j of its part k = ids[n]::
 
     score[n, j] = v . tanh(keys[k, j] + query[n])
     w[n] = softmax over the valid j (mask[n, j]) of score[n], all zero where none is valid
     readout[n] = sum_j w[n, j] * values[k, j]
 
-Why by hand: the (N, M, A) tensor ``tanh(keys[ids] + query)`` is by far the largest of the
-policy (1024 x 11 x 128 floats in a PPO minibatch), and autograd's version of these few lines
-makes about twenty passes over tensors of that size, some through slow broadcasting loops (a
-multiply by an (N, M, 1) tensor in place took several times as long as one by an (N, M, A)
-tensor on the 2-core machine). This one makes twelve, each with the fastest operation measured
-for it: a matrix-vector product for the scores and for the gradient of ``v``, batched products
-for the readout, the tanh derivative from its output with the score gradient broadcast
-as a view, and ``v`` multiplied in after the reductions over M (queries) and over N (keys)
-instead of before them. The parts are made contiguous first: gathering rows of the transposed
-encodings the GRU returns took ten times as long. The queries are taken in chunks small enough
-for the cache (:data:`QUERY_CHUNK`), and the backward pass recomputes each chunk's tanh instead
-of keeping it.
-
-:func:`additive_attention_reference` is the plain autograd version; ``tests/hdtsil/test_nets.py``
-checks one against the other and with ``torch.autograd.gradcheck``.
+:func:`additive_attention_reference` is the plain autograd version (the tests compare the
+two); why by hand: docs/training.md, "The GRU and the attention by hand".
 """
 
 from __future__ import annotations

@@ -1,25 +1,9 @@
 """Observation encoders, selected by name: none, MLP (vectors), CNN (image frames).
 
-Every encoder maps a flat batch ``(N, *obs_shape)`` to features ``(N, out_dim)``. The policy
-concatenates these features with the recurrent state and the attention readout before its
-heads (Appendix B.2). The flat Apple-Gold policy uses ``"none"``: it sees only embeddings.
-
-The CNN has two torsos (:data:`CNN_TORSOS`), each three ReLU convolutions before the FC layer:
-
-- ``"nature"`` (Nature DQN, 84x84 Atari frames): 32x8x8 stride 4, 64x4x4/2, 64x3x3/1; fits
-  frames of at least 36x36 (84x84 -> 7x7x64).
-- ``"small"`` (map-sized images such as Apple-Gold's 13x17 RGB map, one pixel per cell):
-  32x3x3 stride 1 padding 1, 64x3x3/2, 64x3x3/1; fits frames of at least 7x7
-  (13x17 -> 4x6x64, 7x7 -> 1x1x64).
-
-``torso="auto"`` (``NetConfig.cnn_torso``) takes the Nature torso when the frame fits it and
-the small one otherwise; a frame under 7x7 fits neither and is refused with a ValueError.
-
-``dtype="bfloat16"`` (``NetConfig.cnn_dtype``) runs the CNN's convolutions and FC layer under
-autocast to bfloat16, the parameters and the returned features staying float32: on the 2-core
-machine (AVX512-BF16 / AMX) one forward + backward of the Nature torso on 256 Atari frames
-took 0.090 s against 0.166 s in float32 (both channels-last), with parameter gradients within
-0.61 % (relative norm) of float32's (``bench/bench_cnn.py``, ``bench/results/cnn_encoder.json``).
+Every encoder maps a flat batch ``(N, *obs_shape)`` to features ``(N, out_dim)``, which the
+policy concatenates with its recurrent state and attention readout before its heads (Appendix
+B.2); the flat Apple-Gold policy uses ``"none"`` and sees only embeddings. The CNN's torsos and
+its bfloat16 mode: docs/interfaces.md, "GRU backends and CNN torsos".
 """
 
 from __future__ import annotations
@@ -76,7 +60,9 @@ CNN_TORSOS: dict[str, tuple[ConvSpec, ...]] = {
     "nature": ((32, 8, 4, 0), (64, 4, 2, 0), (64, 3, 1, 0)),
     "small": ((32, 3, 1, 1), (64, 3, 2, 0), (64, 3, 1, 0)),
 }
-"""The CNN encoder's torsos (module docstring), largest frames first."""
+"""The CNN encoder's torsos, largest frames first: ``"nature"`` (Nature DQN, for 84x84 Atari
+frames; frames of at least 36x36) and ``"small"`` (map-sized images such as Apple-Gold's 13x17
+RGB map; at least 7x7)."""
 
 
 def _conv_out(size: int, convs: Sequence[ConvSpec]) -> int:

@@ -1,48 +1,14 @@
 """A GRU unrolled over time with per-step resets, with a hand-written backward pass.
 
-Same equations and parameter layout as ``torch.nn.GRUCell`` (gates in the order reset r,
-update z, new n)::
+Same equations and parameter layout as ``torch.nn.GRUCell`` (gates reset r, update z, new n)::
 
     r = sigmoid(W_ir x + b_ir + W_hr h + b_hr)
     z = sigmoid(W_iz x + b_iz + W_hz h + b_hz)
     n = tanh(W_in x + b_in + r * (W_hn h + b_hn))
     h' = (1 - z) * n + z * h
 
-with ``h`` set to zero before every step t where ``reset[t]``.
-
-Why by hand: recurrent PPO spends most of its time unrolling the GRU over 128 steps of small
-minibatches, where the cost of each step is the fixed cost of a handful of small operations,
-not arithmetic. Three things cut the number of sequential steps and operations:
-
-1. Segment packing. A reset cuts an environment's sequence into independent segments (each
-   starts from zero, or from ``h0`` for the first). All segments are unrolled together,
-   longest first, in the packed layout of variable-length sequences: position p of every
-   segment still running, then position p+1, ... So the loop takes P steps (P the longest
-   segment) instead of T, over exactly the T*B rows there are, with no padding. Apple-Gold
-   episodes end within 45 steps, so a 128-step rollout needs at most 45.
-2. The input projections of all steps are one matrix product, outside the loop, under
-   autograd; the loop does one product per step.
-3. The backward loop only carries the gradient through time; every gradient that does not
-   depend on it, and the recurrent weight's gradient (one product over all steps), are
-   computed outside the loop, from the per-step gate gradients the loop writes into one
-   buffer (no stacked or cloned temporaries; ``tests/hdtsil/test_speed_gru_backward.py``
-   checks that this gives the same bits as the earlier, simpler version).
-
-``tests/hdtsil/test_nets.py`` checks it against an ``nn.GRUCell`` loop (with resets) and with
-``torch.autograd.gradcheck``.
-
-Backends (``backend=`` of :func:`gru_unroll_many` / :func:`gru_unroll`, the policy's
-``NetConfig.gru_backend``), used only where gradients are needed or resets fall in
-mid-sequence (otherwise both run torch's fused kernels on the unpacked sequence):
-
-- ``"packed"``: the hand-written recurrence above (:class:`_GRUUnroll`).
-- ``"torch"``: the same segment packing handed to torch's own GRU over a packed sequence
-  (``torch.gru(data, batch_sizes, hx, params, ...)``, what ``nn.GRU`` calls for a
-  ``PackedSequence``), with torch's autograd for the backward.
-
-Both give the same values and gradients to float rounding
-(``tests/hdtsil/test_gru_backends.py``); ``bench/bench_learning.py --mode gru`` times them
-(``bench/results/gru_backends.json``).
+with ``h`` zeroed before every step t where ``reset[t]``. Why by hand and the segment packing:
+docs/training.md, "The GRU and the attention by hand"; the backends: docs/interfaces.md.
 """
 
 from __future__ import annotations
@@ -245,7 +211,7 @@ def _torch_gru_packed(
 
 GRUBackend = Literal["packed", "torch"]
 GRU_BACKENDS: tuple[str, ...] = ("packed", "torch")
-"""Names of the GRU backends (module docstring)."""
+"""Names of the GRU backends (``NetConfig.gru_backend``; :func:`gru_unroll_many`)."""
 
 
 GRUGroup = tuple[Tensor, Tensor, "Tensor | None"]
@@ -263,8 +229,11 @@ def gru_unroll_many(
     """:func:`gru_unroll` of several groups of sequences (each its own T and B) through the
     same GRU, as one packed unroll: one loop over the longest segment of any group, not one
     per group (the policy's agent sequences and its demo-part encodings). ``backend``:
-    ``"packed"`` (hand-written recurrence) or ``"torch"`` (torch's GRU on the same packing);
-    see the module docstring."""
+    ``"packed"`` (hand-written recurrence, :class:`_GRUUnroll`) or ``"torch"`` (torch's GRU
+    over the same packed sequence, ``torch.gru(data, batch_sizes, hx, params, ...)``, what
+    ``nn.GRU`` runs on a ``PackedSequence``, with autograd). Both are used only where
+    gradients are needed or resets fall in mid-sequence; otherwise both run torch's fused
+    kernels on the unpacked sequence."""
     if backend not in GRU_BACKENDS:
         raise ValueError(f"GRU backend {backend!r} is not one of {GRU_BACKENDS}")
     params = (weight_ih, weight_hh, bias_ih, bias_hh)

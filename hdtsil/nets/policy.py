@@ -1,40 +1,9 @@
 """The trajectory-conditioned policy of DTSIL (Appendix B.2 of Guo et al. 2020).
 
-Inputs per step t: the agent's own state embedding e_t, the current demonstration part
-g = (g_0 .. g_m) (m+1 embeddings, padded and masked past the demo's end), and optionally an
-observation o_t. The network:
-
-1. every embedding (the agent's and each demo state) -> fully-connected 64 units, ReLU;
-2. the agent's features -> GRU(128), hidden state h_t carried between steps;
-3. the demo part's features -> encoder outputs: the same GRU run over g_0 .. g_m from a zero
-   state (``demo_encoder="gru"``, as the official release does) or the features themselves
-   (``"fc"``);
-4. additive (Bahdanau) attention of h_t over the valid encoder outputs:
-   ``score_j = v . tanh(W h_t + U enc_j)``, softmax over valid j, ``readout = sum_j w_j enc_j``
-   (:mod:`hdtsil.nets.attention`, with a hand-written backward pass);
-5. ``[readout, h_t, obs features]`` -> linear policy head (categorical or Gaussian) and linear
-   value head.
-
-Demo offsets (``demo_offset_scale > 0``, a departure from B.2 for the point mazes): step 1
-sees each demo state as its offset from the agent's own embedding at that step, times the
-scale, through a separate FC layer (``demo_embed``): "where the demonstration goes from here"
-instead of "where it is", so moving toward it is nearly a linear function of the input.
-
-``use_demo=False`` drops steps 3-4 (same network otherwise): the recurrent PPO, PPO+EXP and
-PPO+SIL baselines.
-
-Recurrent state is reset explicitly: ``reset[t]`` zeroes h before step t (episode starts and
-demo-part switches, Section 3.2), so a reset in mid-sequence gives exactly a fresh start.
-
-Efficiency: the FC layers, attention and heads run batched over all T*B steps; only the GRU
-recurrence loops, over the longest segment between resets rather than all T steps
-(:mod:`hdtsil.nets.gru`). Demo parts repeat over many consecutive steps of an environment
-(they change only at part switches and episode starts) and environments often show the same
-part (the empty part, or the best trajectory when exploiting), so each distinct part of a
-batch is encoded once and its encoding shared by the steps that show it; during a rollout
-(:meth:`TrajectoryPolicy.act`, :meth:`TrajectoryPolicy.value` inside
-:meth:`TrajectoryPolicy.demo_cache`) the encodings are kept between calls and only the
-environments whose part changed are re-encoded.
+:class:`TrajectoryPolicy` (its docstring gives the network) and the records it returns
+(:class:`PolicyOutput`, :class:`EvalOutput`, :class:`ActOutput`). Recurrent state is reset
+explicitly: ``reset[t]`` zeroes h before step t (episode starts and demo-part switches,
+Section 3.2), so a reset in mid-sequence gives exactly a fresh start.
 """
 
 from __future__ import annotations
@@ -105,7 +74,37 @@ class _DemoCache(NamedTuple):
 
 
 class TrajectoryPolicy(nn.Module):
-    """Recurrent actor-critic conditioned on a demonstration part (see the module docstring).
+    """Recurrent actor-critic conditioned on a demonstration part.
+
+    Inputs per step t: the agent's own state embedding e_t, the current demonstration part
+    g = (g_0 .. g_m) (m+1 embeddings, padded and masked past the demo's end), and optionally an
+    observation o_t. The network:
+
+    1. every embedding (the agent's and each demo state) -> fully-connected 64 units, ReLU;
+    2. the agent's features -> GRU(128), hidden state h_t carried between steps;
+    3. the demo part's features -> encoder outputs: the same GRU run over g_0 .. g_m from a
+       zero state (``demo_encoder="gru"``, as the official release does) or the features
+       themselves (``"fc"``);
+    4. additive (Bahdanau) attention of h_t over the valid encoder outputs:
+       ``score_j = v . tanh(W h_t + U enc_j)``, softmax over valid j, ``readout = sum_j w_j
+       enc_j`` (:mod:`hdtsil.nets.attention`);
+    5. ``[readout, h_t, obs features]`` -> linear policy head (categorical or Gaussian) and
+       linear value head.
+
+    ``use_demo=False`` drops steps 3-4 (same network otherwise): the recurrent PPO, PPO+EXP
+    and PPO+SIL baselines. Demo offsets (``demo_offset_scale > 0``, a departure from B.2 for
+    the point mazes): step 1 sees each demo state as its offset from the agent's own embedding
+    at that step, times the scale, through a separate FC layer (``demo_embed``): "where the
+    demonstration goes from here" instead of "where it is", so moving toward it is nearly a
+    linear function of the input.
+
+    The FC layers, attention and heads run batched over all T*B steps; only the GRU
+    recurrence loops (:mod:`hdtsil.nets.gru`). Demo parts repeat over consecutive steps (they
+    change only at part switches and episode starts) and across environments (the empty part,
+    the best trajectory when exploiting), so each distinct part of a batch is encoded once;
+    inside :meth:`demo_cache` (a rollout) the encodings are kept between calls of
+    :meth:`act` and :meth:`value` and only the environments whose part changed are re-encoded
+    (docs/training.md, "Throughput").
 
     Args:
         embed_dim: embedding dimensions D.
@@ -443,7 +442,7 @@ class TrajectoryPolicy(nn.Module):
         reset: Tensor | np.ndarray,
         h0: Tensor | np.ndarray,
     ) -> PolicyOutput:
-        """Distribution and values over a (T, B) sequence; see the module docstring.
+        """Distribution and values over a (T, B) sequence; see the class docstring.
 
         Shapes: obs (T, B, *obs_shape) or None, emb (T, B, D), demo (T, B, m+1, D),
         demo_mask (T, B, m+1) bool (both None when ``use_demo`` is False), reset (T, B) bool

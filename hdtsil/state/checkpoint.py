@@ -1,19 +1,10 @@
-"""Training checkpoints.
+"""Training checkpoints: :class:`Checkpoint`, its atomic writer and checked reader, and the
+random generators' states.
 
-A checkpoint is everything a run needs to continue as if it had never stopped: the policy and
-optimiser state, the state of the collector (vector environment, demonstration follower,
-unfinished episodes, recurrent state), the trajectory buffer, every random generator and the
-counters. Same seed, same run: a run of N steps equals a run of N/2 steps, a resume, and N/2
-more (tests/hdtsil/test_checkpoint.py and test_train.py check this).
-
-A checkpoint holds plain data only (:mod:`hdtsil.state.plain`): each component gives an explicit
-state of arrays and plain values with its kind and version, and the file is read with
-``torch.load(weights_only=True)``, so loading a checkpoint or a shared agent file never runs
-code from it. A file that is not a checkpoint, is truncated, of another version or crafted is
-refused with a :class:`CheckpointError` naming it.
-
-A checkpoint file is written atomically (:func:`hdtsil.state.files.atomic_write`), so a crash leaves
-either the old file or the new one, never half of one.
+A checkpoint holds plain data only (:mod:`hdtsil.state.plain`): loading a checkpoint or a
+shared agent file never runs code from it, and a file that is not a checkpoint, is truncated,
+of another version or crafted is refused with a :class:`CheckpointError` naming it. What it
+holds and guarantees: docs/training.md, "What a checkpoint holds".
 """
 
 from __future__ import annotations
@@ -71,7 +62,14 @@ def set_torch_rng_state(gen: torch.Generator, state: torch.Tensor) -> None:
 
 @dataclass
 class Checkpoint:
-    """What a training run saves; see the module docstring."""
+    """What a training run saves: everything it needs to continue as if it had never stopped.
+
+    The policy and optimiser state, the state of the collector (vector environment,
+    demonstration follower, unfinished episodes, recurrent state), the trajectory buffer,
+    every random generator and the counters. Same seed, same run: a run of N steps equals a
+    run of N/2 steps, a resume, and N/2 more (tests/hdtsil/test_checkpoint.py and
+    test_train.py).
+    """
 
     config: dict[str, Any]
     """The run's configuration as JSON-ready data (``hdtsil.config.to_dict``)."""
@@ -94,7 +92,8 @@ class Checkpoint:
 
 
 def save_checkpoint(path: str | os.PathLike[str], ckpt: Checkpoint) -> None:
-    """Write a checkpoint atomically; a component state that is not plain data is refused
+    """Write a checkpoint atomically (a crash leaves the old file or the new one, never half of
+    one); a component state that is not plain data is refused
     (:class:`CheckpointError` naming where) before anything is written."""
     payload = {name: getattr(ckpt, name) for name in Checkpoint.__dataclass_fields__}
     payload["format"] = CHECKPOINT_FORMAT
@@ -106,8 +105,9 @@ def save_checkpoint(path: str | os.PathLike[str], ckpt: Checkpoint) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
-    """Read a checkpoint written by :func:`save_checkpoint` (plain data only, see the module
-    docstring); any other file is refused with a :class:`CheckpointError` naming it."""
+    """Read a checkpoint written by :func:`save_checkpoint` (plain data only,
+    :func:`hdtsil.state.plain.from_bytes`); any other file is refused with a
+    :class:`CheckpointError` naming it."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no checkpoint there")

@@ -1,25 +1,11 @@
 """Plain-data state: what checkpoints and agent files hold, and the only way they are read.
 
-Every component of a run (vector envs, the demonstration follower, running episodes, the
-buffer, SIL replay, random generators, metric windows) gives its state as a tree of plain
-values: ``dict`` (str or int keys), ``list``, ``tuple``, ``str``, ``bytes``, ``int``, ``float``,
-``bool``, ``None``, numpy arrays and torch tensors. Nothing else is accepted: :func:`encode`
-names the path of any other object (``state.collector.env: cannot store a Foo``), so a new
-component cannot slip an object graph into a file.
-
-On disk a tree is written with ``torch.save`` after numpy arrays (and ``bytes``) are turned
-into tagged records of a uint8 tensor of their raw bytes, dtype and shape (tensors are
-stored as records of their own, fast to write and read), and read back with
-``torch.load(weights_only=True)``: PyTorch's restricted unpickler, which rebuilds only
-containers, primitive values and tensors and refuses every other global, so a crafted file
-cannot run code when it is read (tests/hdtsil/test_safestate.py loads a file whose payload
-would create a directory on unpickling: it is refused and nothing appears). Arrays of object
-or structured dtype are refused in both directions.
-
-Components stamp their state with :func:`stamp` (a kind and a version) and check it with
-:func:`check_stamp`, so a state of another component or another version is refused with a
-message naming both; those checks and the generator ones live in :mod:`hdtsil.state.check`
-(numpy only, so ``tasks/`` uses them without importing torch) and are re-exported here.
+A state is a tree of ``dict`` (str or int keys), ``list``, ``tuple``, ``str``, ``bytes``,
+``int``, ``float``, ``bool``, ``None``, numpy arrays and torch tensors; :func:`encode` names the
+path of anything else (``state.collector.env: cannot store a Foo``). Files are read with
+``torch.load(weights_only=True)``, so a crafted file cannot run code (docs/training.md, "What a
+checkpoint holds"). The stamps and generator checks live in :mod:`hdtsil.state.check` (numpy
+only, so ``tasks/`` uses them without torch) and are re-exported here.
 """
 
 from __future__ import annotations
@@ -76,7 +62,9 @@ def _raw(data: bytes | np.ndarray) -> torch.Tensor:
 
 def encode(obj: Any, where: str = "state") -> Any:
     """``obj`` with every numpy array and ``bytes`` replaced by a tagged record around a uint8
-    tensor of its raw bytes; refuses every other kind of object."""
+    tensor of its raw bytes (with dtype and shape; torch stores each tensor as a record of its
+    own, fast to write and read); refuses every other kind of object, and arrays of object or
+    structured dtype (as :func:`decode` does)."""
     if obj is None or isinstance(obj, bool | int | float | str | torch.Tensor):
         return obj
     if isinstance(obj, bytes):
@@ -161,7 +149,10 @@ def to_bytes(tree: Any, where: str = "state") -> bytes:
 
 def from_bytes(data: bytes, source: str) -> Any:
     """Read what :func:`to_bytes` wrote; anything but plain data is refused (``source`` names
-    the file in the message)."""
+    the file in the message). ``torch.load(weights_only=True)`` is PyTorch's restricted
+    unpickler: it rebuilds only containers, primitive values and tensors and refuses every
+    other global (tests/hdtsil/test_safestate.py: a payload that would create a directory on
+    unpickling is refused and nothing appears)."""
     if not zipfile.is_zipfile(io.BytesIO(data)):
         raise StateError(f"{source}: not a readable state file (not a zip archive)")
     try:
@@ -187,7 +178,7 @@ def save_file(path: str | os.PathLike[str], tree: Any) -> None:
 
 
 def load_file(path: str | os.PathLike[str]) -> Any:
-    """Read a file written by :func:`save_file` (refusing anything else, see the module doc)."""
+    """Read a file written by :func:`save_file` (refusing anything else, see :func:`from_bytes`)."""
     p = Path(path)
     try:
         data = p.read_bytes()

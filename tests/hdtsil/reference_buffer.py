@@ -3,7 +3,7 @@
 A list of entries found by linear scan; every stored trajectory is a copied prefix; prefixes
 are offered one at a time in stream order (Alg. 3), and grafts (Alg. 5) are found by trying
 every (junction entry, junction step, end step) triple. It implements the rules written in
-the hdtsil.buffer package docstring and nothing else.
+docs/buffer.md and nothing else.
 """
 
 from __future__ import annotations
