@@ -151,7 +151,7 @@ class AgentConfig:
     """Everything that defines an agent and how it learns (but not the run around it)."""
 
     algo: Algo = "dtsil"
-    """Method: dtsil, ppo, ppo_exp, ppo_sil or dtra (all one loop, see agents/baselines.py)."""
+    """Method: dtsil, ppo, ppo_exp, ppo_sil or dtra (all one loop, see config/algos.py)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO and rollout: envs, steps per rollout, GAE, clipping, optimiser."""
     net: NetConfig = field(default_factory=NetConfig)
