@@ -11,6 +11,17 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from evaluation.curves import (
+    DEFAULT_PANELS,
+    HIERARCHY_PANELS,
+    load_run,
+    plot_curves,
+    steps_to_reach,
+    sustained,
+)
+from evaluation.generalization import evaluate_run, format_table
+from evaluation.trajectories import plot_run_trajectories
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m evaluation", description=__doc__)
@@ -82,8 +93,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "curves":
-            from evaluation.curves import DEFAULT_PANELS, HIERARCHY_PANELS, load_run, plot_curves
-
             titles = {**dict(HIERARCHY_PANELS), **dict(DEFAULT_PANELS)}
             panels = [(c, titles.get(c, c.replace("_", " "))) for c in args.panels.split(",")]
             runs = [load_run(d, args.group_by) for d in args.runs]
@@ -96,13 +105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             print(f"wrote {out}")
         elif args.command == "trajectories":
-            from evaluation.trajectories import plot_run_trajectories
-
             out = plot_run_trajectories(args.run, args.out, maze=args.maze, limit=args.max)
             print(f"wrote {out}")
         elif args.command == "generalization":
-            from evaluation.generalization import evaluate_run, format_table
-
             doc = evaluate_run(
                 args.run,
                 task=args.tasks,
@@ -115,8 +120,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             print(format_table(doc))
         else:
-            from evaluation.curves import load_run, steps_to_reach, sustained
-
             for d in args.runs:
                 run = load_run(d)
                 if args.metric not in run.columns:

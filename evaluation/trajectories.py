@@ -16,8 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+import tasks.registry as registry
+from evaluation.curves import save_figure
 from hdtsil.buffer import Demo, TrajectoryBuffer
 from hdtsil.config import load_json
+from maze_generator.render import structure_image
 
 BUFFER_FILE = "buffer"
 
@@ -47,8 +50,6 @@ def plot_trajectories(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib import cm, colors
-
-    from evaluation.curves import save_figure
 
     rng = np.random.default_rng(seed)
     fig, ax = plt.subplots(figsize=(7, 5.5))
@@ -94,7 +95,6 @@ def plot_run_trajectories(
     run_dir: str | os.PathLike[str], out: str | os.PathLike[str], maze: int = 0, limit: int = 64
 ) -> Path:
     """Figure 17 for a run directory: its buffer's trajectories on its task's map."""
-    import tasks.registry as registry
 
     run = Path(run_dir)
     cfg_path, buf_path = run / "config.json", run / BUFFER_FILE
@@ -114,7 +114,6 @@ def plot_run_trajectories(
     if structures:
         if not 0 <= maze < len(structures):
             raise ValueError(f"--maze {maze}: task {cfg.task!r} has {len(structures)} structures")
-        from maze_generator.render import structure_image
 
         background = structure_image(structures[maze])
         grid = structures[maze].shape

@@ -12,6 +12,9 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from hdtsil.buffer import BufferFormatError
+from hdtsil.datasets.lerobot import LeRobotError, _summary_line, export_run
+
 EXIT_USAGE = 2
 
 
@@ -39,8 +42,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from hdtsil.buffer import BufferFormatError
-    from hdtsil.datasets.lerobot import LeRobotError, _summary_line, export_run
 
     try:
         summary = export_run(args.run_dir, args.out, top=args.top, repo_id=args.repo_id,

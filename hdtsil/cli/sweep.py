@@ -45,6 +45,9 @@ from pathlib import Path
 from typing import Any
 
 from evaluation.sweeps import slug, summarise
+from hdtsil.config import ALGOS, ConfigError, apply_overrides, default_config_for
+from hdtsil.runtime import init_ray
+from tasks import registry
 
 __all__ = ["RunSpec", "SweepSpec", "main", "parse_seeds", "plan_runs", "run_state", "summarise"]
 
@@ -196,13 +199,9 @@ def _spec_from_args(args: argparse.Namespace) -> SweepSpec:
         axes[path.strip()] = [v.strip() for v in raw.split(",") if v.strip()]
         if not axes[path.strip()]:
             raise SweepError(f"--set {item!r}: no value")
-    from hdtsil.config import ALGOS
-
     for algo in algos:
         if algo not in ALGOS:
             raise SweepError(f"--algos: unknown algo {algo!r}; known: {', '.join(ALGOS)}")
-    import tasks.registry as registry
-
     for task in tasks:
         if task not in registry.REGISTRY:
             raise SweepError(
@@ -213,11 +212,8 @@ def _spec_from_args(args: argparse.Namespace) -> SweepSpec:
 
 def _check_overrides(runs: Sequence[RunSpec]) -> None:
     """Every run's config resolves (a bad --set fails before anything starts)."""
-    from hdtsil.config import ConfigError, apply_overrides, default_config_for
-    from tasks.registry import get
-
     for r in runs:
-        t = get(r.task)
+        t = registry.get(r.task)
         base = default_config_for(t, r.algo)
         try:
             cfg = apply_overrides(base, list(r.overrides))
@@ -305,8 +301,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     todo = [r for r in runs if states[r.name] != "finished"]
     failed: list[str] = []
     if todo:
-        from hdtsil.runtime import init_ray
-
         ray = init_ray(args.address, args.num_cpus)
         try:
             remote = ray.remote(num_cpus=args.cpus_per_run, max_retries=0)(_train_task)

@@ -5,10 +5,9 @@ unknown (None)."""
 from __future__ import annotations
 
 import subprocess
+from importlib import metadata
 from pathlib import Path
 from typing import Any
-
-from hdtsil import __version__
 
 __all__ = ["ROOT", "code_provenance", "git_changes", "git_commit"]
 
@@ -25,6 +24,14 @@ def _git(root: Path, *args: str) -> str | None:
         ).stdout
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def _version() -> str:
+    """The installed hdtsil's version (``unknown`` where it is not installed)."""
+    try:
+        return metadata.version("hdtsil")
+    except metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def git_commit(root: Path = ROOT) -> str | None:
@@ -46,5 +53,5 @@ def code_provenance(root: Path = ROOT) -> dict[str, Any]:
     return {
         "commit": git_commit(root),
         "clean": None if changes is None else not changes,
-        "written_by": f"hdtsil {__version__}",
+        "written_by": f"hdtsil {_version()}",
     }
