@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hdtsil.config.algos import ALGO_SPECS
 from hdtsil.state.files import atomic_write_bytes
 from hdtsil.state.metrics import METRICS_FILE, read_metrics
 
@@ -40,14 +41,8 @@ ALGO_COLOURS = {
     "dtra": "#9467bd",
     "hdtsil": "#8c564b",
 }
-ALGO_LABELS = {
-    "dtsil": "DTSIL",
-    "ppo": "PPO",
-    "ppo_sil": "PPO+SIL",
-    "ppo_exp": "PPO+EXP",
-    "dtra": "DTRA",
-    "hdtsil": "hierarchical DTSIL",
-}
+ALGO_LABELS = {name: spec.label for name, spec in ALGO_SPECS.items()}
+"""Each method's name in figures (``AlgoSpec.label``)."""
 
 HIERARCHY_PANELS: tuple[tuple[str, str], ...] = (
     ("avg_reward", "training average reward"),

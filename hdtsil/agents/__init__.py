@@ -16,9 +16,11 @@ from hdtsil.agents.hierarchical import HierarchicalDTSIL, ZeroShotResult
 from hdtsil.agents.learner import EpisodeWindow, Learner, LearnStats
 from hdtsil.config.algos import ALGO_SPECS, AlgoSpec, algo_spec
 
-AGENTS: dict[str, type] = {name: FlatDTSIL for name in ALGO_SPECS}
-AGENTS["hdtsil"] = HierarchicalDTSIL
-"""The agent class of each method (``--algo``)."""
+AGENTS: dict[str, type] = {
+    name: HierarchicalDTSIL if spec.agent == "hierarchical" else FlatDTSIL
+    for name, spec in ALGO_SPECS.items()
+}
+"""The agent class of each method (``--algo``), from :data:`hdtsil.config.ALGO_SPECS`."""
 
 
 def agent_class(algo: str) -> type:

@@ -26,6 +26,8 @@ class AlgoSpec:
     """Supervised imitation of buffer trajectories after each PPO update (Eq. 3)."""
     sil: bool
     """Self-imitation updates from a replay of past transitions (Oh et al. 2018)."""
+    label: str
+    """Its name in figures and tables (the paper's)."""
     agent: Literal["flat", "hierarchical"] = "flat"
     """The agent that trains it: :class:`FlatDTSIL` or :class:`HierarchicalDTSIL`."""
 
@@ -43,13 +45,22 @@ class AlgoSpec:
 ALGO_SPECS: dict[str, AlgoSpec] = {
     spec.name: spec
     for spec in (
-        AlgoSpec("dtsil", True, "imitation", "policy", sl=True, sil=False),
-        AlgoSpec("ppo", False, "env", "policy", sl=False, sil=False),
-        AlgoSpec("ppo_exp", False, "env_count", "policy", sl=False, sil=False),
-        AlgoSpec("ppo_sil", False, "env", "policy", sl=False, sil=True),
-        AlgoSpec("dtra", True, "env", "replay_random", sl=False, sil=False),
+        AlgoSpec("dtsil", True, "imitation", "policy", sl=True, sil=False, label="DTSIL"),
+        AlgoSpec("ppo", False, "env", "policy", sl=False, sil=False, label="PPO"),
+        AlgoSpec("ppo_exp", False, "env_count", "policy", sl=False, sil=False, label="PPO+EXP"),
+        AlgoSpec("ppo_sil", False, "env", "policy", sl=False, sil=True, label="PPO+SIL"),
+        AlgoSpec("dtra", True, "env", "replay_random", sl=False, sil=False, label="DTRA"),
         # the two-level agent: long-term goals from the buffer, not demonstrations to follow
-        AlgoSpec("hdtsil", False, "env", "policy", sl=True, sil=False, agent="hierarchical"),
+        AlgoSpec(
+            "hdtsil",
+            False,
+            "env",
+            "policy",
+            sl=True,
+            sil=False,
+            label="hierarchical DTSIL",
+            agent="hierarchical",
+        ),  # fmt: skip
     )
 }
 """Every method, by its ``algo`` name (the CLI's ``--algo``)."""
