@@ -1,0 +1,91 @@
+"""Stein variational gradient descent over K parameter vectors (SVPG's update, Liu et al. 2017).
+
+For particles theta_1..theta_K with objective gradients g_j (ascent directions), each particle
+moves along ``phi_i = 1/K sum_j [k(theta_j, theta_i) g_j / alpha + grad_{theta_j}
+k(theta_j, theta_i)]``: a kernel-weighted average of the gradients (the temperature alpha
+scales the objective against the repulsion) plus a term that pushes particles apart. The kernel
+is RBF, ``k(x, y) = exp(-|x - y|^2 / h)``, with the median heuristic ``h = med / log K``
+(``med``: the median squared distance over the K (K - 1) / 2 pairs).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["flat_grads", "flat_params", "median_bandwidth", "rbf_kernel", "set_flat_grads",
+           "svgd_direction"]  # fmt: skip
+
+
+def median_bandwidth(sq_dists: Tensor) -> float:
+    """``h`` of the median heuristic from the (K, K) squared distances; 1 where it is not
+    defined (one particle, or all particles equal)."""
+    k = sq_dists.shape[0]
+    if k < 2:
+        return 1.0
+    i, j = torch.triu_indices(k, k, offset=1)
+    med = float(sq_dists[i, j].median())
+    h = med / math.log(k)
+    return h if h > 0 else 1.0
+
+
+def rbf_kernel(params: Tensor, bandwidth: float | None = None) -> tuple[Tensor, float]:
+    """(K, K) kernel ``k[j, i] = exp(-|theta_j - theta_i|^2 / h)`` of (K, P) particles and the
+    ``h`` used (the median heuristic when ``bandwidth`` is None)."""
+    if params.dim() != 2:
+        raise ValueError(f"params must be (K, P), got {tuple(params.shape)}")
+    sq = torch.cdist(params, params).pow(2)
+    h = median_bandwidth(sq) if bandwidth is None else float(bandwidth)
+    if not h > 0:
+        raise ValueError(f"bandwidth must be positive, got {h}")
+    return torch.exp(-sq / h), h
+
+
+def svgd_direction(
+    params: Tensor, grads: Tensor, temperature: float, bandwidth: float | None = None
+) -> tuple[Tensor, float]:
+    """(K, P) ascent directions ``phi`` of (K, P) particles with (K, P) objective gradients, and
+    the bandwidth used (module docstring)."""
+    if grads.shape != params.shape:
+        raise ValueError(f"grads {tuple(grads.shape)} and params {tuple(params.shape)} differ")
+    if not temperature > 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    kern, h = rbf_kernel(params, bandwidth)
+    k = params.shape[0]
+    driving = kern.T @ grads / temperature  # row i: sum_j k[j, i] g_j / alpha
+    # sum_j grad_{theta_j} k(theta_j, theta_i) = 2 / h sum_j k[j, i] (theta_i - theta_j)
+    repulsive = (2.0 / h) * (kern.sum(dim=0)[:, None] * params - kern.T @ params)
+    return (driving + repulsive) / k, h
+
+
+def flat_params(modules: Sequence[nn.Module]) -> Tensor:
+    """(K, P) the parameters of K modules of one architecture, each flattened."""
+    return torch.stack([torch.cat([p.detach().reshape(-1) for p in m.parameters()])
+                        for m in modules])  # fmt: skip
+
+
+def flat_grads(modules: Sequence[nn.Module]) -> Tensor:
+    """(K, P) the ``.grad`` of each module's parameters, flattened (zeros where None)."""
+    rows = []
+    for m in modules:
+        rows.append(torch.cat([
+            (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
+            for p in m.parameters()
+        ]))  # fmt: skip
+    return torch.stack(rows)
+
+
+def set_flat_grads(modules: Sequence[nn.Module], grads: Tensor) -> None:
+    """Write row k of (K, P) ``grads`` into module k's ``.grad`` (the inverse of
+    :func:`flat_grads`)."""
+    for m, row in zip(modules, grads, strict=True):
+        at = 0
+        for p in m.parameters():
+            n = p.numel()
+            p.grad = row[at : at + n].reshape(p.shape).clone()
+            at += n
+        if at != row.numel():
+            raise ValueError(f"gradient row of {row.numel()} values for {at} parameters")
