@@ -19,7 +19,7 @@ from hdtsil.config import RESUMABLE, ConfigError, RunConfig, changed_fields, fro
 from hdtsil.state.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hdtsil.state.files import atomic_write_bytes
 from hdtsil.state.metrics import Metrics
-from hdtsil.state.rundir import lock_run_dir
+from hdtsil.state.rundir import SNAPSHOT_DIR, lock_run_dir
 
 A = TypeVar("A", bound="AgentBase")
 
@@ -113,6 +113,23 @@ class AgentBase:
                     f"{path}: cannot write at {self.env_steps} steps ({exc.strerror or exc})",
                     checkpoint_written=path.name != driver.CHECKPOINT_FILE,
                 ) from exc
+
+    def snapshot_buffers(self) -> dict[str, Any]:
+        """The buffers a snapshot writes, by file-name stem (``buffer``; an agent with more
+        buffers adds its own)."""
+        return {driver.BUFFER_FILE: self.buffer}
+
+    def save_snapshot(self, run_dir: str | os.PathLike[str]) -> list[Path]:
+        """Write every buffer of :meth:`snapshot_buffers` to ``snapshots/<name>_<env_steps>``
+        in a run directory (atomically); returns the paths."""
+        directory = Path(run_dir) / SNAPSHOT_DIR
+        directory.mkdir(exist_ok=True)
+        paths = []
+        for name, buffer in self.snapshot_buffers().items():
+            path = directory / f"{name}_{self.env_steps}"
+            buffer.save(path)
+            paths.append(path)
+        return paths
 
     def sync_run(self, run_dir: str | os.PathLike[str], data: bytes | None = None) -> None:
         """Make a run directory's buffer file agree with this agent (restored from its

@@ -14,7 +14,9 @@ does everything around that, the same way for every agent:
   before anything is written); temporary files left by a write that was killed are removed;
   ``config.json`` (atomically, with the code's provenance), ``metrics.csv`` (core columns plus
   the agent's; on resume the rows after the checkpoint are dropped and the header is checked),
-  a checkpoint every ``checkpoint_every`` steps and when training stops;
+  a checkpoint every ``checkpoint_every`` steps and when training stops; with
+  ``snapshot_every``, the buffer after the first iteration past each multiple of it
+  (``snapshots/buffer_<steps>``, :meth:`~hdtsil.agents.base.AgentBase.save_snapshot`);
 - a progress bar;
 - stop handling: Ctrl-C (SIGINT, main thread) lets the current iteration finish, writes the
   checkpoint and raises KeyboardInterrupt; a second Ctrl-C aborts at once without saving. Any
@@ -207,6 +209,9 @@ def _run(
     bar = Progress(total=end, initial=agent.env_steps, enabled=show)
     rows: list[Metrics] = []
     last_ckpt = agent.env_steps
+    last_snapshot = agent.env_steps // cfg.snapshot_every if cfg.snapshot_every else 0
+    if cfg.snapshot_every and out is not None and not hasattr(agent, "save_snapshot"):
+        raise TypeError(f"snapshot_every is set but {type(agent).__name__} has no save_snapshot")
 
     def kept() -> str:
         if out is None:
@@ -245,6 +250,10 @@ def _run(
                     bar.update(m)
                 if callback is not None:
                     callback(m)
+                every = cfg.snapshot_every
+                if out is not None and every and agent.env_steps // every > last_snapshot:
+                    last_snapshot = agent.env_steps // every
+                    agent.save_snapshot(out)
                 if out is not None and agent.env_steps - last_ckpt >= cfg.checkpoint_every:
                     save()
                     last_ckpt = agent.env_steps

@@ -158,6 +158,7 @@ RESUMABLE = frozenset(
     {
         "total_steps",
         "checkpoint_every",
+        "snapshot_every",
         "log_every",
         "tensorboard",
         "progress",

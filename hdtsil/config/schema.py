@@ -202,6 +202,9 @@ class RunConfig:
     """Environment steps between checkpoints (one is also written at exit)."""
     log_every: int = 1
     """Iterations between rows of metrics.csv."""
+    snapshot_every: int = 0
+    """Environment steps between snapshots of the buffer (``snapshots/buffer_<steps>`` in the
+    run directory: pictures of the buffer over training); 0: none."""
     window: int = 40
     """Episodes averaged by the reward and success-ratio metrics."""
     task_options: dict[str, Any] = field(default_factory=dict)
@@ -246,6 +249,7 @@ class RunConfig:
             self.checkpoint_every > 0, c, "checkpoint_every", "must be > 0", self.checkpoint_every
         )
         _require(self.log_every >= 1, c, "log_every", "must be >= 1", self.log_every)
+        _require(self.snapshot_every >= 0, c, "snapshot_every", "must be >= 0", self.snapshot_every)
         _require(self.window >= 1, c, "window", "must be >= 1", self.window)
         _require(self.torch_threads >= 1, c, "torch_threads", "must be >= 1", self.torch_threads)
         _require(

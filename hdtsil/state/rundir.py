@@ -32,6 +32,7 @@ __all__ = [
     "LOCK_FILE",
     "METRICS_FILE",
     "PROVENANCE_KEY",
+    "SNAPSHOT_DIR",
     "RunDirInUse",
     "RunDirLock",
     "lock_run_dir",
@@ -44,6 +45,8 @@ CHECKPOINT_FILE = "checkpoint.pt"
 BUFFER_FILE = "buffer"
 METRICS_FILE = "metrics.csv"
 LOCK_FILE = "run.lock"
+SNAPSHOT_DIR = "snapshots"
+"""Where buffer snapshots go (``RunConfig.snapshot_every``): ``<name>_<steps>`` files."""
 
 PROVENANCE_KEY = "provenance"
 """The top-level key of ``config.json`` that records which code wrote it (not a config field)."""
