@@ -56,6 +56,13 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="figure file")
     t.add_argument("--maze", type=int, default=0, help="structure index for multi-maze tasks")
     t.add_argument("--max", type=int, default=64, help="draw at most this many trajectories")
+    t.add_argument(
+        "--snapshot",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="draw the buffer snapshot at STEPS (snapshots/buffer_STEPS) instead of the last",
+    )
 
     r = sub.add_parser("reach", help="steps each run needed for a metric to reach a value")
     r.add_argument("runs", nargs="+", help="run directories")
@@ -105,7 +112,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
             print(f"wrote {out}")
         elif args.command == "trajectories":
-            out = plot_run_trajectories(args.run, args.out, maze=args.maze, limit=args.max)
+            out = plot_run_trajectories(
+                args.run, args.out, maze=args.maze, limit=args.max, snapshot=args.snapshot
+            )
             print(f"wrote {out}")
         elif args.command == "generalization":
             doc = evaluate_run(

@@ -20,9 +20,8 @@ import tasks.registry as registry
 from evaluation.curves import save_figure
 from hdtsil.buffer import Demo, TrajectoryBuffer
 from hdtsil.config import load_json
+from hdtsil.state.rundir import BUFFER_FILE, CONFIG_FILE, SNAPSHOT_DIR
 from maze_generator.render import structure_image
-
-BUFFER_FILE = "buffer"
 
 
 def select_trajectories(demos: Sequence[Demo], limit: int) -> list[Demo]:
@@ -92,12 +91,19 @@ def plot_trajectories(
 
 
 def plot_run_trajectories(
-    run_dir: str | os.PathLike[str], out: str | os.PathLike[str], maze: int = 0, limit: int = 64
+    run_dir: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    maze: int = 0,
+    limit: int = 64,
+    snapshot: int | None = None,
 ) -> Path:
-    """Figure 17 for a run directory: its buffer's trajectories on its task's map."""
+    """Figure 17 for a run directory: its buffer's trajectories on its task's map (the
+    snapshot at ``snapshot`` steps, ``RunConfig.snapshot_every``, instead of the last)."""
 
     run = Path(run_dir)
-    cfg_path, buf_path = run / "config.json", run / BUFFER_FILE
+    cfg_path, buf_path = run / CONFIG_FILE, run / BUFFER_FILE
+    if snapshot is not None:
+        buf_path = run / SNAPSHOT_DIR / f"{BUFFER_FILE}_{snapshot}"
     for p in (cfg_path, buf_path):
         if not p.is_file():
             raise FileNotFoundError(f"{p}: missing (is {run} a run directory with a checkpoint?)")
@@ -117,8 +123,9 @@ def plot_run_trajectories(
 
         background = structure_image(structures[maze])
         grid = structures[maze].shape
+    at = f" at {snapshot} steps" if snapshot is not None else ""
     title = (
-        f"{cfg.task}, {cfg.agent.algo}, seed {cfg.seed}: {len(demos)} of {len(buffer)} "
+        f"{cfg.task}, {cfg.agent.algo}, seed {cfg.seed}{at}: {len(demos)} of {len(buffer)} "
         "stored trajectories"
     )
     return plot_trajectories(demos, dims, out, background, grid, title)

@@ -36,7 +36,13 @@ def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
     cfg = apply_overrides(
         default_config("apple_gold", "dtra"),
-        ["ppo.num_envs=4", "ppo.num_steps=32", "tensorboard=false", "progress=false"],
+        [
+            "ppo.num_envs=4",
+            "ppo.num_steps=32",
+            "tensorboard=false",
+            "progress=false",
+            "snapshot_every=256",
+        ],  # fmt: skip
     )
     FlatDTSIL("apple_gold", cfg).train(512, run_dir=out)
     return out
@@ -47,6 +53,15 @@ def test_plot_run_trajectories_writes_a_png(run_dir, tmp_path):
     assert out.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match="has 1 structures"):
         plot_run_trajectories(run_dir, tmp_path / "u.png", maze=3)
+
+
+def test_a_snapshot_is_drawn_by_its_steps(run_dir, tmp_path, capsys):
+    assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["buffer_256", "buffer_512"]
+    args = ["trajectories", str(run_dir), "--out", str(tmp_path / "s.png"), "--snapshot", "256"]
+    assert main(args) == 0
+    assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(FileNotFoundError, match="buffer_300"):
+        plot_run_trajectories(run_dir, tmp_path / "x.png", snapshot=300)
 
 
 def test_cli(run_dir, tmp_path, capsys):
