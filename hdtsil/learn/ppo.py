@@ -356,6 +356,19 @@ def _normalised(adv: Tensor, acted: Tensor | None) -> Tensor:
     return (adv - mean) / (std + 1e-8)
 
 
+def minibatch_loss(policy: SequencePolicy, mb: RolloutBatch, config: PPOConfig) -> LossTerms:
+    """The PPO loss of one minibatch of whole environment sequences under the current
+    parameters (advantages normalised over the minibatch when ``config.norm_adv``)."""
+    ev = policy.evaluate_actions(mb.obs, mb.emb, mb.demo, mb.demo_mask, mb.reset, mb.h0, mb.actions)
+    adv = mb.advantages
+    if config.norm_adv:
+        adv = _normalised(adv, mb.acted)
+    return ppo_loss(
+        ev.log_prob, mb.log_probs, adv, ev.value, mb.values, mb.returns, ev.entropy,
+        config, mb.acted,
+    )  # fmt: skip
+
+
 def ppo_update(
     policy: SequencePolicy,
     optimizer: torch.optim.Optimizer,
@@ -380,17 +393,7 @@ def ppo_update(
     steps = 0
     for _ in range(config.epochs):
         for idx in env_minibatches(n, config.minibatches, rng):
-            mb = batch.select_envs(idx)
-            ev = policy.evaluate_actions(
-                mb.obs, mb.emb, mb.demo, mb.demo_mask, mb.reset, mb.h0, mb.actions
-            )
-            adv = mb.advantages
-            if config.norm_adv:
-                adv = _normalised(adv, mb.acted)
-            terms = ppo_loss(
-                ev.log_prob, mb.log_probs, adv, ev.value, mb.values, mb.returns, ev.entropy,
-                config, mb.acted,
-            )  # fmt: skip
+            terms = minibatch_loss(policy, batch.select_envs(idx), config)
             grad_norm = guarded_step(
                 optimizer, terms.total, params, config.max_grad_norm,
                 f"{loss_name} (policy + value - entropy)",
