@@ -12,12 +12,24 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
-__all__ = ["flat_grads", "flat_params", "median_bandwidth", "rbf_kernel", "set_flat_grads",
-           "svgd_direction"]  # fmt: skip
+from hdtsil.learn.guards import check_finite
+from hdtsil.learn.ppo import (
+    PPOConfig,
+    RolloutBatch,
+    UpdateStats,
+    env_minibatches,
+    explained_variance,
+    minibatch_loss,
+)
+
+__all__ = ["flat_grads", "flat_params", "median_bandwidth", "member_gradients", "rbf_kernel",
+           "set_flat_grads", "svgd_direction", "svpg_update"]  # fmt: skip
 
 
 def median_bandwidth(sq_dists: Tensor) -> float:
@@ -89,3 +101,75 @@ def set_flat_grads(modules: Sequence[nn.Module], grads: Tensor) -> None:
             at += n
         if at != row.numel():
             raise ValueError(f"gradient row of {row.numel()} values for {at} parameters")
+
+
+def _member_batches(batch: RolloutBatch, k: int) -> list[RolloutBatch]:
+    n = batch.emb.shape[1]
+    if n % k:
+        raise ValueError(f"{n} envs cannot be split evenly among {k} policies")
+    size = n // k
+    return [batch.select_envs(np.arange(i * size, (i + 1) * size)) for i in range(k)]
+
+
+def member_gradients(
+    members: Sequence[nn.Module],
+    batches: Sequence[RolloutBatch],
+    config: PPOConfig,
+    loss_name: str = "PPO loss",
+) -> list[Any]:
+    """Each member's PPO loss on its own minibatch, backpropagated into its ``.grad`` (the
+    members share no parameter, so one backward pass of the sum gives each its own gradient);
+    returns the loss terms."""
+    terms = []
+    for i, (member, mb) in enumerate(zip(members, batches, strict=True)):
+        t = minibatch_loss(member, mb, config)
+        check_finite(t.total, f"{loss_name} of policy {i} (policy + value - entropy)")
+        terms.append(t)
+    torch.stack([t.total for t in terms]).sum().backward()
+    return terms
+
+
+def svpg_update(
+    policy: Any,
+    optimizer: torch.optim.Optimizer,
+    batch: RolloutBatch,
+    config: PPOConfig,
+    rng: np.random.Generator,
+    loss_name: str = "PPO loss",
+    temperature: float = 10.0,
+) -> UpdateStats:
+    """PPO for the K members of a :class:`~hdtsil.nets.ensemble.PolicyEnsemble`, each on the
+    envs it acted for, their gradients combined by SVGD before every step (Stein variational
+    policy gradient with the PPO objective as J): ``config.epochs`` passes, each in
+    ``config.minibatches`` minibatches per member (at most its N/K envs), drawn per member
+    with ``rng``; each member's direction ``phi_k`` clipped to ``config.max_grad_norm``.
+    Statistics are means over members and minibatches."""
+    batch.check()
+    members = list(policy.members)
+    k = len(members)
+    batches = _member_batches(batch, k)
+    size = batches[0].emb.shape[1]
+    per = min(config.minibatches, size)
+    sums = np.zeros(6)
+    steps = 0
+    for _ in range(config.epochs):
+        splits = [env_minibatches(size, per, rng) for _ in range(k)]
+        for b in range(per):
+            optimizer.zero_grad(set_to_none=True)
+            mbs = [batches[i].select_envs(splits[i][b]) for i in range(k)]
+            terms = member_gradients(members, mbs, config, loss_name)
+            # SVGD on ascent directions: the gradient of -loss
+            phi, _ = svgd_direction(flat_params(members), -flat_grads(members), temperature)
+            set_flat_grads(members, -phi)
+            norms = torch.stack([nn.utils.clip_grad_norm_(m.parameters(), config.max_grad_norm)
+                                 for m in members])  # fmt: skip
+            check_finite(norms.sum(), f"{loss_name}'s SVGD direction norm")
+            optimizer.step()
+            for t in terms:
+                sums[:5] += [float(t.policy.detach()), float(t.value.detach()),
+                             float(t.entropy.detach()), float(t.approx_kl),
+                             float(t.clip_fraction)]  # fmt: skip
+            sums[5] += float(norms.mean()) * k
+            steps += k
+    means = sums / steps
+    return UpdateStats(*means.tolist(), explained_variance(batch.values, batch.returns))

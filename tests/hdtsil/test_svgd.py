@@ -1,22 +1,32 @@
 """SVGD over policy parameters: a hand-computed two-particle case, the bandwidth, a slow
-reference, flattening round trips."""
+reference, flattening round trips; the policy ensemble and the SVPG update."""
 
 from __future__ import annotations
 
 import math
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from torch import nn
 
+from hdtsil.learn.ppo import PPOConfig, make_optimizer, minibatch_loss
 from hdtsil.learn.svgd import (
     flat_grads,
     flat_params,
     median_bandwidth,
+    member_gradients,
     rbf_kernel,
     set_flat_grads,
     svgd_direction,
+    svpg_update,
 )
+from hdtsil.nets import NetConfig, TrajectoryPolicy
+from hdtsil.nets.ensemble import PolicyEnsemble
+from tests.hdtsil.test_ppo import collect, make_batch
+
+TINY = NetConfig(embed_units=8, hidden_size=16, attention_units=8, use_demo=False)
 
 
 def test_two_particles_by_hand():
@@ -91,3 +101,75 @@ def test_flatten_round_trip():
     assert torch.equal(nets[2][2].bias.grad, g[2, -2:])
     with pytest.raises(ValueError, match="parameters"):
         set_flat_grads(nets, torch.zeros(3, p.shape[1] + 1))
+
+
+def _ensemble(k: int = 2) -> PolicyEnsemble:
+    return PolicyEnsemble([TrajectoryPolicy(3, gym.spaces.Discrete(4), config=TINY, seed=i)
+                           for i in range(k)])  # fmt: skip
+
+
+def test_each_member_acts_for_its_own_block_of_envs():
+    ens = _ensemble(2)
+    g = torch.Generator().manual_seed(0)
+    emb, reset = torch.rand(6, 3, generator=g), torch.ones(6, dtype=torch.bool)
+    h = ens.initial_state(6)
+    out = ens.act(None, emb, None, None, reset, h, deterministic=True)
+    for k, s in enumerate(ens.blocks(6)):
+        alone = ens.members[k].act(None, emb[s], None, None, reset[s], h[s], deterministic=True)
+        assert torch.equal(out.action[s], alone.action) and torch.equal(out.value[s], alone.value)
+        assert torch.equal(ens.value(None, emb, None, None, reset, h)[s], alone.value)
+    assert ens.member_of(np.array([0, 2, 3, 5]), 6).tolist() == [0, 0, 1, 1]
+    with pytest.raises(ValueError, match="evenly"):
+        ens.blocks(5)
+
+
+def _rollout(ens: PolicyEnsemble, n: int = 4, t_len: int = 6):
+    fields, _ = collect(ens, t_len, n, ens.initial_state(n), seed=1)
+    fields.update(demo=None, demo_mask=None)
+    return make_batch(fields, seed=2)
+
+
+def test_each_members_gradient_comes_from_its_own_rollouts_only():
+    ens = _ensemble(2)
+    batch = _rollout(ens)
+    cfg = PPOConfig(num_envs=4, num_steps=6, minibatches=1)
+    halves = [batch.select_envs(np.arange(0, 2)), batch.select_envs(np.arange(2, 4))]
+    member_gradients(list(ens.members), halves, cfg)
+    together = flat_grads(list(ens.members))
+    for k, m in enumerate(ens.members):
+        m.zero_grad(set_to_none=True)
+        minibatch_loss(m, halves[k], cfg).total.backward()
+        assert torch.allclose(together[k], flat_grads([m])[0])
+    # another member's rewards change nothing of this member's gradient
+    ens.zero_grad(set_to_none=True)
+    other = halves[1]._replace(advantages=halves[1].advantages + 5.0 * torch.randn(6, 2))
+    member_gradients(list(ens.members), [halves[0], other], cfg)
+    assert torch.allclose(flat_grads(list(ens.members))[0], together[0])
+
+
+def test_svpg_update_moves_each_member_along_its_svgd_direction():
+    # one epoch, one minibatch, plain SGD with lr 1: the step is exactly -(-phi) = phi
+    ens = _ensemble(2)
+    batch = _rollout(ens)
+    cfg = PPOConfig(num_envs=4, num_steps=6, minibatches=1, epochs=1, max_grad_norm=1e9,
+                    norm_adv=False)  # fmt: skip
+    before = flat_params(list(ens.members))
+    halves = [batch.select_envs(np.arange(0, 2)), batch.select_envs(np.arange(2, 4))]
+    member_gradients(list(ens.members), halves, cfg)
+    phi, _ = svgd_direction(before, -flat_grads(list(ens.members)), temperature=3.0)
+    ens.zero_grad(set_to_none=True)
+    opt = torch.optim.SGD(ens.parameters(), lr=1.0)
+    stats = svpg_update(ens, opt, batch, cfg, np.random.default_rng(0), temperature=3.0)
+    assert torch.allclose(flat_params(list(ens.members)) - before, phi, atol=1e-6)
+    assert np.isfinite(stats.policy_loss) and stats.grad_norm > 0
+
+
+def test_svpg_update_is_deterministic():
+    out = []
+    for _ in range(2):
+        ens = _ensemble(2)
+        batch = _rollout(ens)
+        cfg = PPOConfig(num_envs=4, num_steps=6, minibatches=2, epochs=2)
+        svpg_update(ens, make_optimizer(ens, cfg), batch, cfg, np.random.default_rng(3))
+        out.append(flat_params(list(ens.members)))
+    assert torch.equal(out[0], out[1])
