@@ -48,18 +48,9 @@ from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.learner import EpisodeWindow, Learner, LearnStats
 from hdtsil.buffer import TrajectoryBuffer
+from hdtsil.collect.build import build_collector, build_policy, collector_options, make_follower
 from hdtsil.collect.collector import Collector
-from hdtsil.collect.control import (
-    CountBonusReward,
-    DemoSource,
-    EnvReward,
-    ImitationReward,
-    LearningReward,
-    PolicyController,
-    RandomAfterDemoController,
-    ReplayRandomController,
-)
-from hdtsil.collect.imitation import DemoFollower, atari_reward, identity
+from hdtsil.collect.imitation import DemoFollower
 from hdtsil.collect.remote import RemoteCollector
 from hdtsil.collect.subgoals import cells_from_embedding
 from hdtsil.config import (
@@ -71,7 +62,6 @@ from hdtsil.config import (
     to_dict,
 )
 from hdtsil.config.algos import AlgoSpec, algo_spec
-from hdtsil.embedding import EmbeddingSpec
 from hdtsil.learn.ppo import make_optimizer
 from hdtsil.learn.sil import SILBuffer
 from hdtsil.nets import TrajectoryPolicy
@@ -81,8 +71,6 @@ from hdtsil.state.metrics import Metrics
 CHECKPOINT_FILE = driver.CHECKPOINT_FILE
 CONFIG_FILE = driver.CONFIG_FILE
 BUFFER_FILE = driver.BUFFER_FILE
-
-_REWARD_FNS = {"identity": identity, "atari": atari_reward}
 
 
 class EvalResult(NamedTuple):
@@ -149,138 +137,6 @@ def resolve_task(task: Any) -> Any:
         if not hasattr(task, attr):
             raise TypeError(f"task must be a TaskSpec or a task name, got {type(task).__name__}")
     return task
-
-
-def learning_reward(algo: AlgoSpec, spec: EmbeddingSpec, count_coef: float) -> LearningReward:
-    """The learning-reward component of a method."""
-    if algo.reward == "imitation":
-        return ImitationReward()
-    if algo.reward == "env_count":
-        return CountBonusReward(spec, count_coef)
-    return EnvReward()
-
-
-def build_collector(
-    env: Any,
-    spec: EmbeddingSpec,
-    algo: AlgoSpec,
-    buffer: TrajectoryBuffer,
-    policy: TrajectoryPolicy | None,
-    follower: DemoFollower | None,
-    num_steps: int,
-    count_coef: float = 0.0,
-    obs_input: bool = False,
-    bootstrap_truncated: bool = False,
-    env_seed: int = 0,
-    action_seed: int = 0,
-    random_seed: int = 0,
-    record_obs: bool | None = None,
-    deterministic: bool = False,
-    frame_stack: int = 0,
-    random_after_demo: bool = False,
-    random_hold: int = 1,
-) -> Collector:
-    """The collector of a flat method: its controller, demo source and learning reward.
-
-    The policy acts for every method that learns (conditioned on the demo part when the method
-    is demo-conditioned; with ``random_after_demo``, uniform random actions once the
-    demonstration is completed, each draw held for ``random_hold`` steps); DTRA replays the
-    demo's actions, then acts at random. Every method hands its finished episodes to the
-    buffer.
-    """
-    if algo.uses_demo and follower is None:
-        raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
-    if algo.actor == "policy":
-        if policy is None:
-            raise ValueError(f"algo {algo.name} acts with a policy: none given")
-        kw = {
-            "use_obs": obs_input,
-            "sees_condition": algo.policy_sees_demo,
-            "deterministic": deterministic,
-        }
-        if random_after_demo and algo.uses_demo:
-            controller: Any = RandomAfterDemoController(
-                policy, action_seed, action_space=env.single_action_space,
-                random_seed=random_seed, hold=random_hold, **kw,
-            )  # fmt: skip
-        else:
-            controller = PolicyController(policy, action_seed, **kw)
-    else:
-        controller = ReplayRandomController(env.single_action_space, random_seed)
-    demos = DemoSource(buffer, follower) if algo.uses_demo and follower is not None else None
-    col = Collector(
-        env,
-        spec,
-        controller,
-        learning_reward(algo, spec, count_coef),
-        demos,
-        sinks=[buffer],
-        num_steps=num_steps,
-        obs_input=obs_input,
-        bootstrap_truncated=bootstrap_truncated,
-        env_seed=env_seed,
-        record_obs=record_obs,
-        frame_stack=frame_stack,
-    )
-    if algo.sil:
-        col.record_hidden()
-    return col
-
-
-def collector_options(task: Any, agent: AgentConfig, algo: AlgoSpec) -> dict[str, Any]:
-    """The :func:`build_collector` arguments a run's task and agent config decide (the same
-    in the learner's process and in every collector worker): rollout length, count bonus,
-    truncation bootstrap, what the policy sees and what finished episodes keep."""
-    obs_input = agent.net.encoder != "none"
-    return {
-        "num_steps": agent.rollout_steps,
-        "count_coef": agent.exploration.coef,
-        "obs_input": obs_input,
-        "bootstrap_truncated": agent.ppo.bootstrap_truncated,
-        # observations kept in finished episodes only where they are used: by the buffer
-        # (store_obs) for supervised imitation, or by the SIL replay
-        "record_obs": obs_input and (agent.buffer.store_obs or algo.sil),
-        "frame_stack": int(getattr(task, "frame_stack", 0) or 0),
-        "random_after_demo": agent.imitation.after_demo == "random",
-        "random_hold": agent.imitation.random_hold,
-    }
-
-
-def build_policy(
-    spec: EmbeddingSpec,
-    env: Any,
-    agent: AgentConfig,
-    algo: AlgoSpec,
-    seed: int,
-    device: torch.device | str = "cpu",
-) -> TrajectoryPolicy:
-    """The trajectory-conditioned policy of a flat method for ``env``'s spaces (the encoder
-    sees observations unless ``net.encoder`` is ``none``)."""
-    obs_space = env.single_observation_space
-    obs_shape = None if agent.net.encoder == "none" else tuple(obs_space.shape)
-    return TrajectoryPolicy(
-        spec.dim,
-        env.single_action_space,
-        obs_shape=obs_shape,
-        config=replace(agent.net, use_demo=algo.policy_sees_demo),
-        seed=seed,
-        input_dims=spec.net_dims,
-        input_scale=spec.net_scale,
-    ).to(device)
-
-
-def make_follower(spec: EmbeddingSpec, agent: AgentConfig, num_envs: int) -> DemoFollower:
-    """The DemoFollower of ``num_envs`` envs with the agent's imitation settings."""
-    im = agent.imitation
-    return DemoFollower(
-        spec,
-        num_envs,
-        part_len=im.part_len,
-        lookahead=im.lookahead,
-        r_im=im.r_im,
-        reward_fn=_REWARD_FNS[im.reward_fn],
-        switch_margin=im.switch_margin,
-    )
 
 
 def _resolve_config(

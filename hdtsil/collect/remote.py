@@ -53,9 +53,12 @@ import numpy as np
 import torch
 
 from hdtsil.buffer import Episode, TrajectoryBuffer
+from hdtsil.collect.build import build_collector, build_policy, collector_options, make_follower
 from hdtsil.collect.collector import CollectResult, FinishedEpisode, Rollout
 from hdtsil.collect.control import CellCounter, CountBonusReward
 from hdtsil.config import ConfigError, RunConfig, component_seeds
+from hdtsil.config.algos import algo_spec
+from hdtsil.runtime import configure, init_ray
 
 _ENV_AXIS = {"h0": 0, "last_values": 0}
 """Rollout fields whose env axis is 0 (every other field is time-major, env axis 1)."""
@@ -104,16 +107,7 @@ class CollectorWorker:
     def __init__(
         self, task: Any, config: RunConfig, index: int, buffer_state: dict[str, Any]
     ) -> None:
-        from hdtsil import runtime
-        from hdtsil.agents.flat import (
-            build_collector,
-            build_policy,
-            collector_options,
-            make_follower,
-        )
-        from hdtsil.config.algos import algo_spec
-
-        runtime.configure(1, config.tune_allocator)  # one CPU per worker
+        configure(1, config.tune_allocator)  # one CPU per worker
         a = config.agent
         self.index = int(index)
         self.num_envs = n = a.num_envs // config.collectors
@@ -227,8 +221,6 @@ class _RayWorkers:
     """The workers as Ray actors of one CPU each (a local Ray unless an address is given)."""
 
     def __init__(self, num_workers: int, address: str | None) -> None:
-        from hdtsil.runtime import init_ray
-
         try:
             self.ray = init_ray(address, max(num_workers, os.cpu_count() or 1))
         except ImportError:
@@ -296,8 +288,6 @@ class RemoteCollector:
         t, c, state = (self.workers.shared(x) for x in (task, config, replica_state(buffer)))
         self.workers.start([(t, c, w, state) for w in range(k)])
         self.observation_space, self.action_space = self.workers.call("spaces", [()] * k)[0]
-        from hdtsil.config.algos import algo_spec
-
         self.counter: CellCounter | None = None
         """The learner's visit counts (methods with a count bonus): every worker's summed."""
         if algo_spec(config.agent.algo).reward == "env_count":

@@ -19,9 +19,9 @@ from hypothesis import strategies as st
 
 import tasks.registry as registry
 from hdtsil import FlatDTSIL, TrajectoryBuffer
-from hdtsil.agents.flat import build_collector
 from hdtsil.buffer import BufferConfig, Episode
 from hdtsil.buffer.schedules import ConstantSchedule
+from hdtsil.collect.build import build_collector
 from hdtsil.collect.collector import EpisodeRecorder
 from hdtsil.collect.control import CellCounter
 from hdtsil.collect.imitation import DemoFollower

@@ -18,9 +18,10 @@ import torch
 import hdtsil
 import tasks
 from hdtsil.agents import driver
-from hdtsil.agents.flat import FlatDTSIL, build_collector
+from hdtsil.agents.flat import FlatDTSIL
 from hdtsil.buffer import BufferConfig, TrajectoryBuffer
 from hdtsil.cli.train import main
+from hdtsil.collect.build import build_collector
 from hdtsil.collect.imitation import DemoFollower
 from hdtsil.config import ConfigError, RunConfig, apply_overrides, default_config, load_json
 from hdtsil.config.algos import algo_spec
