@@ -1,7 +1,8 @@
 """The two-level decision process of the hierarchical agent as a PettingZoo ``ParallelEnv``.
 
 Agents ``manager`` and ``worker`` act in one Apple-Gold world of a maze task (``train12`` by
-default), under the sub-goal mechanics the hierarchical agent's collector uses
+default), through the pieces the hierarchical agent's collector uses: its zero-shot goal source
+(:class:`hdtsil.collect.hierarchy.GoalSource`) and the sub-goal mechanics it keeps
 (:class:`hdtsil.collect.subgoals.SubgoalMechanics`: same proposal window, reaching test and
 rewards):
 
@@ -30,7 +31,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from hdtsil.collect.hierarchy import GOLD_COLOR, visible_cells
+from hdtsil.collect.control import EpisodeStarts
+from hdtsil.collect.hierarchy import GOLD_COLOR, GoalSource
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import HierConfig
 
@@ -68,7 +70,9 @@ class HierarchyParallelEnv(ParallelEnv):
         structures = tuple(task.structures)
         self.height, self.width = structures[0].shape
         self.geometry = SubgoalGeometry(structures, horizon)
-        self.mech = SubgoalMechanics(self.geometry, 1, goal_bonus, reach_reward, env_reward_scale)
+        mech = SubgoalMechanics(self.geometry, 1, goal_bonus, reach_reward, env_reward_scale)
+        self.goals = GoalSource(None, mech, GOLD_COLOR, _AGENT.gold_reward, zero_shot=True)
+        self.mech = mech
         self.possible_agents = ["manager", "worker"]
         self.agents: list[str] = []
         self._rng = np.random.default_rng()
@@ -132,12 +136,13 @@ class HierarchyParallelEnv(ParallelEnv):
         self.structure = np.asarray(info["maze_id"], dtype=np.int64)
         self.cells = cells_from_embedding(info["embedding"], self.height, self.width)
         goal = (options or {}).get("goal")
-        g = (
-            np.asarray([goal], dtype=np.int64)
-            if goal is not None
-            else visible_cells(obs, GOLD_COLOR, self.height, self.width)
-        )
-        self.mech.set_goals(np.array([0]), g, (g >= 0).all(axis=1))
+        ids = np.array([0])
+        if goal is None:  # the gold the map shows, as in the agent's zero-shot evaluation
+            emb = np.asarray(info["embedding"], dtype=np.float32)
+            self.goals.start(EpisodeStarts(ids, emb, obs, self.structure), 1.0)
+        else:
+            g = np.asarray([goal], dtype=np.int64)
+            self.goals.set_goals(ids, g, (g >= 0).all(axis=1), np.ones(1, dtype=bool))
         self.agents = list(self.possible_agents)
         infos = {a: {"embedding": info["embedding"][0].copy()} for a in self.agents}
         return self._observe(), infos
@@ -158,8 +163,9 @@ class HierarchyParallelEnv(ParallelEnv):
             np.array([int(actions["worker"])], dtype=np.int64)
         )
         done = np.logical_or(terminated, truncated)
-        final = cells_from_embedding(info["final_embedding"], self.height, self.width)
-        st = self.mech.step(final, np.asarray(reward, dtype=np.float32), done)
+        final_emb = np.asarray(info["final_embedding"], dtype=np.float32)
+        st = self.goals.step(final_emb, np.asarray(reward, dtype=np.float32), done)
+        final = cells_from_embedding(final_emb, self.height, self.width)
         rewards = {"manager": float(st.high_reward[0]), "worker": float(st.low_reward[0])}
         for a in self.agents:
             infos[a].update(

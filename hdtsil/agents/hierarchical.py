@@ -58,19 +58,15 @@ from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.flat import _resolve_config, resolve_task
 from hdtsil.agents.learner import EpisodeWindow
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.collect.hierarchy import (
-    GOLD_COLOR,
-    GoalSource,
-    HighBatch,
-    LowRollout,
-    TwoLevelCollector,
-)
-from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
+from hdtsil.collect.build import build_hierarchy_collector, build_levels
+from hdtsil.collect.collector import Collector, Rollout
+from hdtsil.collect.hierarchy import Decisions, decision_gae, from_two_level_state
+from hdtsil.collect.subgoals import SubgoalGeometry, cells_from_embedding
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
 from hdtsil.learn.guards import guarded_step
 from hdtsil.learn.ppo import RolloutBatch, gae, make_optimizer, ppo_update
 from hdtsil.learn.sl import num_sl_updates
-from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
+from hdtsil.nets.hier import COND_DIM
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
 from hdtsil.state.plain import restore_generator
@@ -172,17 +168,8 @@ class HierarchicalDTSIL(AgentBase):
         self.height, self.width = self.structures[0].shape
         self.geometry = SubgoalGeometry(self.structures, h.horizon)
         env = self._make_env(self.task, a.num_envs)
-        obs_shape = tuple(env.single_observation_space.shape)
-        self.obs_shape = obs_shape
-        n_actions = int(env.single_action_space.n)
-        high = SubgoalNet(
-            self.height, self.width, h.horizon, h.iterations, h.channels, obs_shape,
-            seed=seeds.policy_init, reward_floor=h.reward_floor,
-        ).to(self.device)  # fmt: skip
-        low = ReachNet(
-            self.height, self.width, h.horizon, n_actions, h.low_units, obs_shape,
-            seed=seeds.policy_init + 1,
-        ).to(self.device)  # fmt: skip
+        self.obs_shape = tuple(env.single_observation_space.shape)
+        high, low = build_levels(env, self.geometry, h, seeds.policy_init, self.device)
         self.high = _Level("high-level", high, make_optimizer(high, a.ppo))
         self.low = _Level("low-level", low, make_optimizer(low, a.ppo))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
@@ -229,32 +216,21 @@ class HierarchicalDTSIL(AgentBase):
         learn: bool,
         geometry: SubgoalGeometry | None = None,
         deterministic: bool | str = False,
-    ) -> TwoLevelCollector:
+    ) -> Collector:
         a = self.config.agent
-        h = a.hier
-        geometry = self.geometry if geometry is None else geometry
-        mech = SubgoalMechanics(
-            geometry, env.num_envs, h.goal_bonus, h.reach_reward, h.env_reward_scale
-        )
-        goals = GoalSource(
-            buffer, self.height, self.width, GOLD_COLOR, h.gold_reward, zero_shot=buffer is None
-        )
-        return TwoLevelCollector(
+        return build_hierarchy_collector(
             env,
             self.spec,
-            geometry,
-            mech,
+            self.geometry if geometry is None else geometry,
             self.high.net,
             self.low.net,
-            goals,
-            sinks=[buffer] if buffer is not None else [],
+            buffer,
+            a.hier,
             num_steps=a.rollout_steps,
             record_obs=learn and a.buffer.store_obs,
             learn=learn,
             seed=seed,
             deterministic=deterministic,
-            gamma=a.ppo.gamma,
-            lam=a.ppo.lam,
         )
 
     # ------------------------------------------------------------------ training
@@ -263,8 +239,8 @@ class HierarchicalDTSIL(AgentBase):
         """One collect-then-update iteration; returns its metrics row."""
         t0 = time.perf_counter()
         res = self.collector.collect(self.progress)
-        low_stats = self._ppo_low(res.low)
-        high_stats = self._ppo_high(res.high)
+        low_stats = self._ppo_low(res.rollout)
+        high_stats = self._ppo_high(res.decisions)
         sl = self._sl()
         for fe in res.episodes:
             sid = self.structure_ids[fe.structure]
@@ -272,10 +248,11 @@ class HierarchicalDTSIL(AgentBase):
         self.window.add(res.episodes)
         self.env_steps += res.steps
         self.updates += 1
+        dec = res.decisions
         extra: dict[str, float] = {
-            "subgoal_success": res.subgoals_reached / res.subgoals if res.subgoals else NAN,
+            "subgoal_success": dec.subgoals_reached / dec.subgoals if dec.subgoals else NAN,
             "goal_success": self.window.avg_success,
-            "high_decisions": 0 if res.high is None else len(res.high.actions),
+            "high_decisions": len(dec.actions),
             "high_policy_loss": high_stats[0],
             "high_value_loss": high_stats[1],
             "high_entropy": high_stats[2],
@@ -323,20 +300,20 @@ class HierarchicalDTSIL(AgentBase):
         s = ppo_update(level.net, level.opt, batch, cfg, self.ppo_rng, f"{level.name} PPO loss")
         return (s.policy_loss, s.value_loss, s.entropy, s.approx_kl, s.clip_fraction)
 
-    def _ppo_low(self, r: LowRollout | None) -> tuple[float, ...]:
+    def _ppo_low(self, r: Rollout | None) -> tuple[float, ...]:
         if r is None:
             return (NAN,) * 5
         ppo = self.config.agent.ppo
         t, n = r.rewards.shape
         adv, ret = gae(
-            r.rewards, r.values, r.terminated, np.zeros_like(r.terminated), r.last_values,
+            r.rewards, r.values, r.subgoal_done, np.zeros_like(r.subgoal_done), r.last_values,
             ppo.gamma, ppo.lam,
         )  # fmt: skip
         dev = self.device
         batch = RolloutBatch(
             obs=_tensor(r.obs, dev),
             emb=torch.zeros(t, n, 1, device=dev),
-            demo=_tensor(r.cond, dev),
+            demo=_tensor(r.subgoal, dev),
             demo_mask=None,
             reset=torch.zeros(t, n, dtype=torch.bool, device=dev),
             h0=torch.zeros(n, 0, device=dev),
@@ -348,11 +325,15 @@ class HierarchicalDTSIL(AgentBase):
         )
         return self._ppo(self.low, batch, n)
 
-    def _ppo_high(self, b: HighBatch | None) -> tuple[float, ...]:
-        if b is None or len(b.actions) < self.config.agent.ppo.minibatches:
+    def _ppo_high(self, b: Decisions | None) -> tuple[float, ...]:
+        ppo = self.config.agent.ppo
+        if b is None or len(b.actions) < ppo.minibatches:
             return (NAN,) * 5
         k = len(b.actions)
         dev = self.device
+        adv, ret = decision_gae(
+            b.env, b.rewards, b.values, b.durations, b.terminal, b.next_values, ppo.gamma, ppo.lam
+        )
 
         def one(x: np.ndarray) -> torch.Tensor:
             return _tensor(x[None], dev)
@@ -360,15 +341,15 @@ class HierarchicalDTSIL(AgentBase):
         batch = RolloutBatch(
             obs=one(b.obs),
             emb=torch.zeros(1, k, 1, device=dev),
-            demo=one(b.cond),
+            demo=one(b.goal),
             demo_mask=one(b.mask),
             reset=torch.zeros(1, k, dtype=torch.bool, device=dev),
             h0=torch.zeros(k, 0, device=dev),
             actions=one(b.actions),
             log_probs=one(b.log_probs),
             values=one(b.values),
-            advantages=one(b.advantages),
-            returns=one(b.returns),
+            advantages=one(adv),
+            returns=one(ret),
         )
         return self._ppo(self.high, batch, k)
 
@@ -551,13 +532,13 @@ class HierarchicalDTSIL(AgentBase):
         per: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
         while any(len(p) < per_env for p in per):
             res = col.collect(1.0)
-            for fe, goal in zip(res.episodes, col.finished_goals, strict=True):
+            for fe in res.episodes:
                 if len(per[fe.env_id]) < per_env:
                     ep = fe.episode
                     start = cells_from_embedding(ep.embeddings[0], self.height, self.width)
                     per[fe.env_id].append((
                         fe.env_return, ids[fe.structure], len(ep.actions),
-                        bool(fe.success_ratio == 1.0), start, goal, fe.structure,
+                        bool(fe.success_ratio == 1.0), start, fe.goal, fe.structure,
                     ))  # fmt: skip
         rows = [r for p in per for r in p]
         c = list(zip(*rows, strict=True))
@@ -625,7 +606,10 @@ class HierarchicalDTSIL(AgentBase):
             )
             level.opt.load_state_dict(ckpt.optimizer[name])
         self.buffer.load_state_dict(state["buffer"])  # the collector and goal source hold it
-        self.collector.load_state_dict(state["collector"])
+        collector = state["collector"]
+        if "cells" in collector:  # written by the former two-level collector
+            collector = from_two_level_state(collector, self.geometry.num_actions)
+        self.collector.load_state_dict(collector)
         restore_generator(self.ppo_rng, state["ppo_rng"], "ppo_rng")
         restore_generator(self.sl_rng, state["sl_rng"], "sl_rng")
         self.sl_accuracy = dict(state["sl_accuracy"])

@@ -1,5 +1,6 @@
-"""Builders of a run's collection pieces, shared by the agents and the collector workers:
-the policy, the demo follower, the learning reward and the collector of a flat method.
+"""Builders of a run's collection pieces, shared by the agents and the collector workers: the
+flat agent's policy, demo follower, learning reward and collector; the hierarchical agent's
+levels and collector.
 """
 
 from __future__ import annotations
@@ -21,11 +22,14 @@ from hdtsil.collect.control import (
     RandomAfterDemoController,
     ReplayRandomController,
 )
+from hdtsil.collect.hierarchy import GOLD_COLOR, GoalSource, SubgoalReward, TwoLevelController
 from hdtsil.collect.imitation import DemoFollower, atari_reward, identity
-from hdtsil.config import AgentConfig
+from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics
+from hdtsil.config import AgentConfig, HierConfig
 from hdtsil.config.algos import AlgoSpec
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets import TrajectoryPolicy
+from hdtsil.nets.hier import ReachNet, SubgoalNet
 
 REWARD_FNS = {"identity": identity, "atari": atari_reward}
 """The imitation reward's f(r) by ``imitation.reward_fn``."""
@@ -160,4 +164,71 @@ def make_follower(spec: EmbeddingSpec, agent: AgentConfig, num_envs: int) -> Dem
         r_im=im.r_im,
         reward_fn=REWARD_FNS[im.reward_fn],
         switch_margin=im.switch_margin,
+    )
+
+
+# ----------------------------------------------------------------------------- the hierarchy
+
+
+def build_levels(
+    env: Any,
+    geometry: SubgoalGeometry,
+    hier: HierConfig,
+    seed: int,
+    device: torch.device | str = "cpu",
+) -> tuple[SubgoalNet, ReachNet]:
+    """The hierarchical agent's high and low level for ``env``'s spaces (seeds ``seed`` and
+    ``seed + 1``)."""
+    obs_shape = tuple(env.single_observation_space.shape)
+    h, w = geometry.height, geometry.width
+    high = SubgoalNet(
+        h, w, hier.horizon, hier.iterations, hier.channels, obs_shape, seed=seed,
+        reward_floor=hier.reward_floor,
+    ).to(device)  # fmt: skip
+    low = ReachNet(
+        h, w, hier.horizon, int(env.single_action_space.n), hier.low_units, obs_shape,
+        seed=seed + 1,
+    ).to(device)  # fmt: skip
+    return high, low
+
+
+def build_hierarchy_collector(
+    env: Any,
+    spec: EmbeddingSpec,
+    geometry: SubgoalGeometry,
+    high: Any,
+    low: Any,
+    buffer: TrajectoryBuffer | None,
+    hier: HierConfig,
+    num_steps: int,
+    record_obs: bool,
+    learn: bool,
+    seed: int,
+    deterministic: bool | str = False,
+) -> Collector:
+    """The collector of the hierarchical agent: the two-level controller, the long-term goal
+    source (the buffer's, or zero-shot when ``buffer`` is None: the gold the observation
+    shows) and the sub-goal reward. Env i is reset with ``seed + i``; the levels sample with
+    ``seed + 1`` (torch), the uniform sub-goals use ``seed + 2``. Finished episodes go to the
+    buffer (none without one)."""
+    mech = SubgoalMechanics(
+        geometry, env.num_envs, hier.goal_bonus, hier.reach_reward, hier.env_reward_scale
+    )
+    goals = GoalSource(buffer, mech, GOLD_COLOR, hier.gold_reward, zero_shot=buffer is None)
+    controller = TwoLevelController(
+        high, low, geometry, mech, env.single_observation_space, seed + 1, seed + 2,
+        learns=learn, deterministic=deterministic,
+    )  # fmt: skip
+    return Collector(
+        env,
+        spec,
+        controller,
+        SubgoalReward(),
+        goals,
+        sinks=[buffer] if buffer is not None else [],
+        num_steps=num_steps,
+        obs_input=True,
+        bootstrap_truncated=False,
+        env_seed=seed,
+        record_obs=record_obs,
     )

@@ -46,8 +46,9 @@ from hdtsil.buffer import Episode
 from hdtsil.collect.control import (
     NO_CONDITION,
     CellCounter,
+    ConditionSource,
     Controller,
-    DemoSource,
+    EpisodeStarts,
     LearningReward,
     StepOutcome,
     action_layout,
@@ -110,6 +111,12 @@ class Rollout(NamedTuple):
     acted: np.ndarray | None = None
     """(T, N) bool: the policy chose a_t (PPO's policy loss counts only those steps); None
     when it chose every action (see ``ControlStep.acted``)."""
+    subgoal: np.ndarray | None = None
+    """(T, N, 5) float32 the low level's condition at step t (two-level controller: agent
+    cell, sub-goal cell, 1); None for a one-level controller."""
+    subgoal_done: np.ndarray | None = None
+    """(T, N) bool the low level's sub-goal ended on step t (every sub-goal is an episode of
+    the low level); None for a one-level controller."""
 
 
 class FinishedEpisode(NamedTuple):
@@ -131,6 +138,8 @@ class FinishedEpisode(NamedTuple):
     """Index of the vector env's sub-env the episode ran in."""
     structure: int = -1
     """``info["maze_id"]`` of the episode (index of its structure in the env), -1 if none."""
+    goal: np.ndarray | None = None
+    """(2,) int64 long-term goal cell the episode started with (a goal source), else None."""
 
 
 @dataclass
@@ -143,6 +152,10 @@ class CollectResult:
     """Episodes that finished in this rollout, in order of finishing (env id within a step)."""
     steps: int
     """Environment steps taken (T * N)."""
+    decisions: Any = None
+    """The high level's decisions that finished in this rollout
+    (:class:`hdtsil.collect.hierarchy.Decisions`, two-level controller while learning), else
+    None."""
 
 
 class EpisodeRecorder:
@@ -322,7 +335,7 @@ class Collector:
         spec: EmbeddingSpec,
         controller: Controller,
         reward: LearningReward,
-        demos: DemoSource | None,
+        demos: ConditionSource | None,
         sinks: Sequence[EpisodeSink],
         num_steps: int,
         obs_input: bool = False,
@@ -378,7 +391,7 @@ class Collector:
         controller.start(n)
         all_ids = np.arange(n)
         self.recorder.start(all_ids, self.emb, self._kept(obs) if record_obs else None)
-        self._new_demos(all_ids, self.emb)
+        self._new_demos(all_ids, self.emb, obs)
 
     def _kept(self, obs: np.ndarray) -> np.ndarray:
         """What finished episodes keep of a batch of observations."""
@@ -394,12 +407,13 @@ class Collector:
 
     # ------------------------------------------------------------------ demonstrations
 
-    def _new_demos(self, ids: np.ndarray, start_emb: np.ndarray) -> None:
-        """Sample demonstrations for the episodes starting in envs ``ids``."""
+    def _new_demos(self, ids: np.ndarray, start_emb: np.ndarray, start_obs: np.ndarray) -> None:
+        """Sample demonstrations (or goals) for the episodes starting in envs ``ids``."""
         if self.demos is None or ids.size == 0:
             return
-        demos = self.demos.start(ids, start_emb, self.progress)
-        self.controller.on_new_demos(ids, demos)
+        starts = EpisodeStarts(ids, start_emb, start_obs, self.structure[ids])
+        demos = self.demos.start(starts, self.progress)
+        self.controller.on_new_demos(starts, demos)
 
     def resample_demos(self, progress: float) -> None:
         """Replace every env's demonstration by a fresh sample at ``progress`` (the episodes
@@ -412,7 +426,7 @@ class Collector:
         self.progress = float(progress)
         if self.demos is None:
             return
-        self._new_demos(np.arange(self.num_envs), self.emb)
+        self._new_demos(np.arange(self.num_envs), self.emb, self.obs)
         self.reset[:] = True
 
     # ------------------------------------------------------------------ the loop
@@ -433,7 +447,7 @@ class Collector:
         ctrl = self.controller
         learns = ctrl.learns
         sees = ctrl.sees_condition and self.demos is not None
-        m1 = self.demos.part_len + 1 if self.demos is not None else 0
+        m1 = self.demos.part_len + 1 if sees else 0  # type: ignore[union-attr]
         d = self.spec.dim
         obs_in = self.obs_input
         obs_rec = self.record_obs
@@ -456,6 +470,8 @@ class Collector:
         trunc_buf = np.empty((T, n), dtype=bool)
         final_val_buf = np.zeros((T, n), dtype=np.float32) if self.bootstrap_truncated else None
         acted_buf: np.ndarray | None = None
+        subgoal_buf: np.ndarray | None = None
+        subgoal_done_buf: np.ndarray | None = None
         h0 = ctrl.hidden.clone()
         finished: list[FinishedEpisode] = []
         record_hidden = self.recorder.hidden is not None
@@ -482,19 +498,29 @@ class Collector:
                     if acted_buf is None:
                         acted_buf = np.ones((T, n), dtype=bool)
                     acted_buf[t] = step.acted
+                if step.subgoal is not None:
+                    if subgoal_buf is None:
+                        subgoal_buf = np.empty((T, *step.subgoal.shape), dtype=np.float32)
+                    subgoal_buf[t] = step.subgoal
             act_buf[t] = actions
 
             obs, reward, terminated, truncated, info = self.env.step(self._env_actions(actions))
             reward = np.asarray(reward, dtype=np.float32)
             final_emb = np.asarray(info["final_embedding"], dtype=np.float32)
-            scored = self.demos.step(final_emb, reward) if self.demos is not None else None
+            done = np.logical_or(terminated, truncated)
+            scored = self.demos.step(final_emb, reward, done) if self.demos is not None else None
             switched = scored.reset_hidden if scored is not None else None
-            rew_buf[t] = self.reward(StepOutcome(reward, final_emb, scored))
+            outcome = StepOutcome(reward, final_emb, done, scored)
+            rew_buf[t] = self.reward(outcome)
+            ended = ctrl.observe(outcome)
+            if learns and ended is not None:
+                if subgoal_done_buf is None:
+                    subgoal_done_buf = np.zeros((T, n), dtype=bool)
+                subgoal_done_buf[t] = ended
             env_rew_buf[t] = reward
             term_buf[t] = terminated
             trunc_buf[t] = truncated
 
-            done = np.logical_or(terminated, truncated)
             final_obs = (
                 info.get("final_obs", obs)
                 if (obs_in or obs_rec or final_val_buf is not None)
@@ -521,16 +547,15 @@ class Collector:
                 if "maze_id" in info:
                     self.structure[ids] = np.asarray(info["maze_id"])[ids]
                 self.recorder.start(ids, emb[ids], self._kept(obs[ids]) if obs_rec else None)
-                self._new_demos(ids, emb[ids])
+                self._new_demos(ids, emb[ids], obs[ids])
             self.reset = done if switched is None else (done | switched)
             self.obs = obs
             self.emb = emb
 
-        rollout = None
+        rollout = decisions = None
         if learns:
-            last_values = ctrl.value(
-                self.obs if obs_in else None, self.emb, self._condition(), self.reset
-            )
+            cond = self._condition()
+            last_values = ctrl.value(self.obs if obs_in else None, self.emb, cond, self.reset)
             rollout = Rollout(
                 obs=obs_buf,
                 emb=emb_buf,
@@ -548,8 +573,11 @@ class Collector:
                 last_values=np.asarray(last_values, dtype=np.float32),
                 final_values=final_val_buf,
                 acted=acted_buf,
+                subgoal=subgoal_buf,
+                subgoal_done=subgoal_done_buf,
             )
-        return CollectResult(rollout=rollout, episodes=finished, steps=T * n)
+            decisions = ctrl.decisions(self.obs if obs_in else None, self.emb, cond)
+        return CollectResult(rollout, finished, T * n, decisions)
 
     def rollouts(self, progress: Callable[[], float]) -> Iterator[CollectResult]:
         """An endless stream of :meth:`collect` results; ``progress()`` is read before each."""
@@ -564,8 +592,9 @@ class Collector:
 
     def _finish(self, ids: np.ndarray) -> Sequence[FinishedEpisode]:
         """Close the episodes of envs ``ids``: to the sinks, and out as FinishedEpisode."""
+        goals = None
         if self.demos is not None:
-            lengths, ratios, exploit = self.demos.finished(ids)
+            lengths, ratios, exploit, goals = self.demos.finished(ids)
         else:
             lengths = np.zeros(ids.size, dtype=np.int64)
             ratios = np.zeros(ids.size)
@@ -584,6 +613,7 @@ class Collector:
                     success_ratio=float(ratios[k]) if length > 0 else float("nan"),
                     env_id=int(i),
                     structure=int(self.structure[i]),
+                    goal=None if goals is None else goals[k].copy(),
                 )
             )
         # One vectorised update per sink for all episodes that ended on this step.

@@ -38,15 +38,46 @@ from hdtsil.state.plain import StateError, restore_generator
 
 
 class Condition(NamedTuple):
-    """What a step is conditioned on, for all N envs: a demonstration part (or nothing)."""
+    """What a step is conditioned on, for all N envs: a demonstration part (a demo source), a
+    long-term goal (a goal source), or nothing."""
 
     demo: np.ndarray | None
     """(N, m+1, D) float32 demo part shown to the policy, or None."""
     mask: np.ndarray | None
     """(N, m+1) bool mask of ``demo``."""
+    goal: np.ndarray | None = None
+    """(N, 2) int64 long-term goal cells (row, col), or None."""
+    goal_active: np.ndarray | None = None
+    """(N,) bool the goal is set and not reached yet in the episode, or None."""
 
 
 NO_CONDITION = Condition(None, None)
+
+
+class EpisodeStarts(NamedTuple):
+    """The episodes starting in k envs, as a demo source and a controller see them."""
+
+    ids: np.ndarray
+    """(k,) indices of the envs."""
+    emb: np.ndarray
+    """(k, D) float32 first embeddings e_0."""
+    obs: np.ndarray
+    """(k, ...) first observations o_0."""
+    structure: np.ndarray
+    """(k,) int64 ``info["maze_id"]`` (the structure's index in the env), -1 without one."""
+
+
+class Followed(NamedTuple):
+    """What a demo source says of the episodes ending in k envs."""
+
+    length: np.ndarray
+    """(k,) int64 L of the demonstration followed (a goal source: 1 with a goal, 0 without)."""
+    success: np.ndarray
+    """(k,) float64 fraction u / L followed (a goal source: 1.0 if the goal was reached)."""
+    exploit: np.ndarray
+    """(k,) bool the demonstration (or goal) was an exploitation draw."""
+    goal: np.ndarray | None = None
+    """(k, 2) int64 long-term goal cell each episode started with (a goal source), else None."""
 
 
 class ControlStep(NamedTuple):
@@ -61,6 +92,9 @@ class ControlStep(NamedTuple):
     acted: np.ndarray | None = None
     """(N,) bool: the policy chose the action (the PPO policy loss counts the step); None
     when it chose every one."""
+    subgoal: np.ndarray | None = None
+    """(N, 5) float32 the low level's condition at this step (two-level controller: agent
+    cell, sub-goal cell, 1); None for a one-level controller."""
 
 
 # ----------------------------------------------------------------------------- controllers
@@ -86,8 +120,19 @@ class Controller(Protocol):
     def value(
         self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
     ) -> np.ndarray: ...
-    def on_new_demos(self, ids: np.ndarray, demos: Sequence[Any]) -> None: ...
+    def on_new_demos(self, starts: EpisodeStarts, demos: Sequence[Any]) -> None: ...
     def on_step(self, t_in_episode: np.ndarray) -> None: ...
+    def observe(self, outcome: StepOutcome) -> np.ndarray | None:
+        """After the env step: returns (N,) bool where the learning level's episode ended
+        although the env's goes on (the low level's sub-goals), None when it ends with the
+        env's."""
+        ...
+
+    def decisions(self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition) -> Any:
+        """At the end of a rollout: the upper level's finished decisions (two-level
+        controller), None for a one-level controller."""
+        ...
+
     @property
     def hidden(self) -> torch.Tensor: ...
     def state_dict(self) -> dict[str, Any]: ...
@@ -166,11 +211,17 @@ class PolicyController:
         o, demo, mask = self._inputs(obs, cond)
         return self.policy.value(o, emb, demo, mask, reset, self.h).cpu().numpy()
 
-    def on_new_demos(self, ids: np.ndarray, demos: Sequence[Any]) -> None:
+    def on_new_demos(self, starts: EpisodeStarts, demos: Sequence[Any]) -> None:
         pass
 
     def on_step(self, t_in_episode: np.ndarray) -> None:
         pass
+
+    def observe(self, outcome: StepOutcome) -> np.ndarray | None:
+        return None
+
+    def decisions(self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition) -> None:
+        return None
 
     def state_dict(self) -> dict[str, Any]:
         return {"h": self.h.detach().cpu().clone(), "generator": self.generator.get_state()}
@@ -297,7 +348,14 @@ class ReplayRandomController:
     def on_step(self, t_in_episode: np.ndarray) -> None:
         self._t = t_in_episode
 
-    def on_new_demos(self, ids: np.ndarray, demos: Sequence[Any]) -> None:
+    def observe(self, outcome: StepOutcome) -> np.ndarray | None:
+        return None
+
+    def decisions(self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition) -> None:
+        return None
+
+    def on_new_demos(self, starts: EpisodeStarts, demos: Sequence[Any]) -> None:
+        ids = starts.ids
         longest = max(len(d.actions) for d in demos)
         if longest > self._demo_actions.shape[1]:
             grown = np.zeros(
@@ -354,14 +412,33 @@ def action_layout(space: spaces.Space) -> tuple[tuple[int, ...], np.dtype]:
     raise ValueError(f"unsupported action space {space}; need Discrete or a 1-D Box")
 
 
-# ----------------------------------------------------------------------------- demo source
+# ----------------------------------------------------------------------------- demo sources
+
+
+class ConditionSource(Protocol):
+    """What conditions each episode: a demonstration to follow (:class:`DemoSource`) or a
+    long-term goal (:class:`hdtsil.collect.hierarchy.GoalSource`). It draws one for every
+    episode that starts, shows the step's :class:`Condition`, accounts each step (the
+    imitation reward and part switches; the sub-goal mechanics) and reports on the episodes
+    that end."""
+
+    def start(self, starts: EpisodeStarts, progress: float) -> Any: ...
+    def condition(self) -> Condition: ...
+    def step(self, final_emb: np.ndarray, env_reward: np.ndarray, ended: np.ndarray) -> Any:
+        """The account of one env step (``StepOutcome.scored``); it has ``reset_hidden``,
+        (N,) bool: the recurrent state resets before the next step."""
+        ...
+
+    def finished(self, ids: np.ndarray) -> Followed: ...
+    def state_dict(self) -> dict[str, Any]: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 class DemoSource:
     """Demonstrations for every starting episode, tracked by a :class:`DemoFollower`.
 
-    ``start(ids, start_emb, progress)`` samples from the buffer (Alg. 2 / Alg. 4: explore or
-    exploit by the schedule at ``progress``) and hands the demos to the follower;
+    ``start(starts, progress)`` samples from the buffer (Alg. 2 / Alg. 4: explore or exploit by
+    the schedule at ``progress``) and hands the demos to the follower;
     :meth:`condition` is the part the policy sees; :meth:`step` scores the state a step
     arrived at (Eq. 1) and says which envs' parts changed.
     """
@@ -375,8 +452,9 @@ class DemoSource:
     def part_len(self) -> int:
         return self.follower.part_len
 
-    def start(self, ids: np.ndarray, start_emb: np.ndarray, progress: float) -> list[Any]:
-        demos = self.buffer.sample(int(ids.size), progress, start_embeddings=start_emb)
+    def start(self, starts: EpisodeStarts, progress: float) -> list[Any]:
+        ids = starts.ids
+        demos = self.buffer.sample(int(ids.size), progress, start_embeddings=starts.emb)
         self.follower.set_demo(ids, demos)
         self.exploit[ids] = [bool(d.exploit) for d in demos]
         return demos
@@ -384,12 +462,12 @@ class DemoSource:
     def condition(self) -> Condition:
         return Condition(self.follower.part(), self.follower.part_mask)
 
-    def step(self, final_emb: np.ndarray, env_reward: np.ndarray) -> StepResult:
+    def step(self, final_emb: np.ndarray, env_reward: np.ndarray, ended: np.ndarray) -> StepResult:
         return self.follower.step(final_emb, env_reward)
 
-    def finished(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(demo lengths, success ratios, exploit flags) of the episodes ending in ``ids``."""
-        return (
+    def finished(self, ids: np.ndarray) -> Followed:
+        """Demo lengths, success ratios and exploit flags of the episodes ending in ``ids``."""
+        return Followed(
             self.follower.length[ids].copy(),
             self.follower.success_ratio[ids].copy(),
             self.exploit[ids].copy(),
@@ -410,14 +488,18 @@ class DemoSource:
 
 
 class StepOutcome(NamedTuple):
-    """What a learning reward may look at for one step of N envs."""
+    """What a learning reward (and the controller) may look at for one step of N envs."""
 
     env_reward: np.ndarray
     """(N,) float32 environment rewards r_t."""
     final_emb: np.ndarray
     """(N, D) embedding of the state the step arrived at (also where an episode ended)."""
-    imitation: StepResult | None
-    """The demo source's scoring of the step (None without one)."""
+    ended: np.ndarray
+    """(N,) bool the episode ended on this step (terminated or truncated)."""
+    scored: Any
+    """The demo source's account of the step: the DemoFollower's
+    :class:`~hdtsil.collect.imitation.StepResult` (imitation reward, part switch) or a goal
+    source's :class:`~hdtsil.collect.subgoals.SubgoalStep`; None without a demo source."""
 
 
 class LearningReward(Protocol):
@@ -445,9 +527,9 @@ class ImitationReward:
     """Eq. 1's imitation reward, f(r) + r_im on reaching a demo state (DTSIL)."""
 
     def __call__(self, step: StepOutcome) -> np.ndarray:
-        if step.imitation is None:
+        if not isinstance(step.scored, StepResult):
             raise ValueError("ImitationReward needs a demo source (no imitation scoring given)")
-        return step.imitation.reward
+        return step.scored.reward
 
     def state_dict(self) -> dict[str, Any]:
         return {}

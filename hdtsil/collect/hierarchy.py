@@ -1,57 +1,37 @@
-"""Collection for the hierarchical agent: two policies at two time scales over one vector env.
-
-:class:`TwoLevelCollector` steps a vector env of maze worlds with the high-level
-:class:`~hdtsil.nets.hier.SubgoalNet` and the low-level :class:`~hdtsil.nets.hier.ReachNet`,
-through the shared sub-goal mechanics (:mod:`hdtsil.collect.subgoals`), and returns per rollout:
-
-- the low level's time-major rollout (T steps x N worlds, every step, whatever proposed the
-  sub-goal): its reward is the sub-goal reward, and every sub-goal is an episode of its own
-  (it ends when reached, after c steps, or with the world's episode);
-- the high level's finished decisions: one sample per sub-goal the high-level policy proposed
-  (while the long-term goal is active), with the sum of its steps' high-level rewards, its
-  duration and whether it ended the high level's episode (goal reached, world episode over).
-  A decision belongs to the rollout in which it ends; GAE over each world's decisions
-  discounts by ``gamma ** duration`` (:func:`decision_gae`);
-- the finished episodes (already handed to the sinks, the trajectory buffer), as
-  :class:`~hdtsil.collect.collector.FinishedEpisode` records (``demo_len`` 1 and ``success_ratio``
-  1 or
-  0 when the episode had a long-term goal and reached it).
-
-Long-term goals come from a :class:`GoalSource` at every episode start: from the trajectory
-buffer, grouped by structure (explore by 1/sqrt(n), exploit the best, Alg. 2), or zero-shot
-(the gold the observation shows, for evaluation on unseen structures, where the buffer is never
-read nor written).
+"""The hierarchical agent's pieces for the one collector (:mod:`hdtsil.collect.collector`): the
+long-term goal source, the two-level controller, the sub-goal reward and the high level's
+decisions. The design is in docs/hierarchy.md.
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from gymnasium import spaces
 
-from hdtsil.buffer import Episode
-from hdtsil.collect.collector import (
-    EpisodeRecorder,
-    EpisodeSink,
-    FinishedEpisode,
-    env_state,
-    load_env_state,
+from hdtsil.collect.control import Condition, ControlStep, EpisodeStarts, Followed, StepOutcome
+from hdtsil.collect.subgoals import (
+    SubgoalGeometry,
+    SubgoalMechanics,
+    SubgoalStep,
+    cells_from_embedding,
 )
-from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets.hier import COND_DIM
-from hdtsil.state.plain import StateError, restore_generator
+from hdtsil.state.plain import StateError, check_stamp, restore_generator, stamp
 
 __all__ = [
     "GOLD_COLOR",
+    "Decisions",
     "GoalSource",
-    "HighBatch",
-    "LowRollout",
-    "TwoLevelCollector",
-    "TwoLevelResult",
+    "SubgoalReward",
+    "TwoLevelController",
     "decision_gae",
+    "greedy_levels",
+    "greedy_mode",
     "visible_cells",
 ]
 
@@ -75,31 +55,55 @@ def visible_cells(obs: np.ndarray, color: Sequence[int], height: int, width: int
     return out
 
 
+def goal_condition(cells: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(N, 5) float32 condition of a level: agent cells, target cells (the long-term goal or
+    the sub-goal), 1."""
+    c = np.empty((len(cells), COND_DIM), dtype=np.float32)
+    c[:, 0:2] = cells
+    c[:, 2:4] = targets
+    c[:, 4] = 1.0
+    return c
+
+
+# ----------------------------------------------------------------------------- goal source
+
+
 class GoalSource:
-    """Long-term goals for starting episodes: from the buffer, or what the observation shows.
+    """Long-term goals of the episodes and the sub-goal mechanics of the N worlds (a
+    :class:`~hdtsil.collect.control.ConditionSource`).
 
     ``zero_shot``: every goal is the gold's cell as the observation shows it (evaluation on
-    unseen structures). Otherwise the buffer draws, within the episode's structure group, an
-    entry by the exploit/explore rule of Alg. 2 at ``progress``; the goal is its end cell, but
-    an exploitation draw of a trajectory that found the gold (total >= ``gold_reward``) aims at
-    this episode's gold, which the observation shows (the gold's cell changes per episode). No
+    unseen structures; the buffer is never read). Otherwise the buffer draws, within the
+    episode's structure group, an entry by the exploit/explore rule of Alg. 2 at ``progress``;
+    the goal is its end cell, but an exploitation draw of a trajectory that found the gold
+    (total >= ``gold_reward``) aims at this episode's gold, which the observation shows. No
     entry yet for the structure: no goal (the hierarchy explores).
+
+    Each env step is accounted by the :class:`SubgoalMechanics` (its ``SubgoalStep`` is the
+    step's ``StepOutcome.scored``); the two-level controller proposes the sub-goals into the
+    same mechanics.
     """
 
     def __init__(
         self,
         buffer: Any,
-        height: int,
-        width: int,
+        mechanics: SubgoalMechanics,
         gold_color: Sequence[int],
         gold_reward: float,
         zero_shot: bool = False,
     ) -> None:
         self.buffer = buffer
-        self.height, self.width = int(height), int(width)
+        self.mech = mechanics
+        self.height, self.width = mechanics.geometry.height, mechanics.geometry.width
         self.gold_color = tuple(int(c) for c in gold_color)
         self.gold_reward = float(gold_reward)
         self.zero_shot = bool(zero_shot)
+        n = mechanics.num_envs
+        self.exploit = np.zeros(n, dtype=bool)
+        self.had_goal = np.zeros(n, dtype=bool)
+        self.goal_hit = np.zeros(n, dtype=bool)
+        self.episode_goal = np.zeros((n, 2), dtype=np.int64)
+        """(N, 2) the long-term goal each running episode started with."""
 
     def draw(
         self, start_emb: np.ndarray, obs: np.ndarray, progress: float
@@ -124,51 +128,205 @@ class GoalSource:
             has[i] = True
         return goals, has, exploit
 
+    def start(self, starts: EpisodeStarts, progress: float) -> np.ndarray:
+        """Goals for the episodes starting in ``starts.ids``; returns their cells (k, 2)."""
+        ids = starts.ids
+        goals, has, exploit = self.draw(starts.emb, starts.obs, progress)
+        self.set_goals(ids, goals, has, exploit)
+        return goals
 
-class LowRollout(NamedTuple):
-    """The low level's rollout, time-major (T, N, ...) (the layout of hdtsil.learn.ppo)."""
+    def set_goals(
+        self, ids: np.ndarray, goals: np.ndarray, has: np.ndarray, exploit: np.ndarray
+    ) -> None:
+        """Give the episodes of worlds ``ids`` these goals (k, 2) (``has``: (k,) bool)."""
+        self.mech.set_goals(ids, goals, has)
+        self.episode_goal[ids] = goals
+        self.exploit[ids] = exploit
+        self.had_goal[ids] = has
+        self.goal_hit[ids] = False
 
-    obs: np.ndarray
-    cond: np.ndarray
-    """(T, N, 5) agent cell, sub-goal cell, 1."""
-    actions: np.ndarray
-    log_probs: np.ndarray
-    values: np.ndarray
-    rewards: np.ndarray
-    """(T, N) sub-goal reward."""
-    terminated: np.ndarray
-    """(T, N) the sub-goal ended on this step (every sub-goal is a low-level episode)."""
-    last_values: np.ndarray
-    """(N,) V of the state after the rollout under its current sub-goal."""
+    def condition(self) -> Condition:
+        return Condition(None, None, goal=self.mech.goal, goal_active=self.mech.goal_active)
+
+    def step(self, final_emb: np.ndarray, env_reward: np.ndarray, ended: np.ndarray) -> SubgoalStep:
+        """Account for one env step (``final_emb``: where it arrived, also where an episode
+        ended)."""
+        cells = cells_from_embedding(final_emb, self.height, self.width)
+        st = self.mech.step(cells, env_reward, ended)
+        self.goal_hit |= st.goal_reached
+        return st
+
+    def finished(self, ids: np.ndarray) -> Followed:
+        """Goal (1) or none (0), reached (1.0) or not, exploit flags and goal cells of the
+        episodes ending in ``ids``."""
+        return Followed(
+            self.had_goal[ids].astype(np.int64),
+            self.goal_hit[ids].astype(np.float64),
+            self.exploit[ids].copy(),
+            self.episode_goal[ids].copy(),
+        )
+
+    _FIELDS = ("exploit", "had_goal", "goal_hit", "episode_goal")
+
+    def state_dict(self) -> dict[str, Any]:
+        return stamp(
+            "GoalSource", 1, mech=self.mech.state_dict(),
+            **{k: getattr(self, k).copy() for k in self._FIELDS},
+        )  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        state = check_stamp(state, "GoalSource", 1, "goals")
+        self.mech.load_state_dict(state["mech"])
+        for k in self._FIELDS:
+            mine, theirs = getattr(self, k), np.asarray(state[k])
+            if theirs.shape != mine.shape:
+                raise StateError(f"goals.{k}: shape {theirs.shape}, expected {mine.shape}")
+            setattr(self, k, theirs.astype(mine.dtype).copy())
 
 
-class HighBatch(NamedTuple):
-    """Finished high-level decisions (K of them) with GAE advantages and returns."""
+class SubgoalReward:
+    """The low level's learning reward: ``reach_reward`` on the step that reaches its sub-goal
+    (the goal source's ``SubgoalStep.low_reward``)."""
 
+    def __call__(self, step: StepOutcome) -> np.ndarray:
+        if not isinstance(step.scored, SubgoalStep):
+            raise ValueError("SubgoalReward needs a goal source (no sub-goal step given)")
+        return step.scored.low_reward
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------- decisions
+
+
+class Decisions(NamedTuple):
+    """The high level's decisions that finished in a rollout, K of them in the order they
+    started; a decision belongs to the rollout in which it ends."""
+
+    env: np.ndarray
+    """(K,) int64 world of each decision."""
     obs: np.ndarray
     """(K, H*s, W*s, 3) map at the decision."""
-    cond: np.ndarray
-    """(K, 5) agent cell, long-term goal cell, 1."""
+    goal: np.ndarray
+    """(K, 5) float32 the high level's condition: agent cell, long-term goal cell, 1."""
     mask: np.ndarray
-    """(K, W2) valid sub-goals."""
+    """(K, W2) bool valid sub-goals."""
     actions: np.ndarray
+    """(K,) int64 window actions (the sub-goals proposed)."""
     log_probs: np.ndarray
+    """(K,) float32 log pi(a) under the policy that proposed."""
     values: np.ndarray
-    advantages: np.ndarray
-    returns: np.ndarray
-
-
-class TwoLevelResult(NamedTuple):
-    """What :meth:`TwoLevelCollector.collect` returns."""
-
-    low: LowRollout | None
-    high: HighBatch | None
-    episodes: list[FinishedEpisode]
-    steps: int
-    subgoals: int
-    """Sub-goals that ended in this rollout."""
-    subgoals_reached: int
+    """(K,) float32 V at the decision."""
+    rewards: np.ndarray
+    """(K,) float64 sum of the high-level rewards of the decision's steps."""
+    durations: np.ndarray
+    """(K,) int64 steps the sub-goal lasted."""
+    terminal: np.ndarray
+    """(K,) bool the decision ended the high level's episode (goal reached, episode over)."""
+    next_values: np.ndarray
+    """(K,) float32 V of the decision after each world's last finished one (its pending
+    successor's, or V of the state after the rollout; 0 after a terminal one and elsewhere)."""
+    subgoals: int = 0
+    """Sub-goals that ended in the rollout, whoever proposed them."""
+    subgoals_reached: int = 0
     """Of them, reached."""
+
+
+class DecisionLog:
+    """The high level's decisions in flight (at most one per world) and finished, as arrays."""
+
+    _LIVE = ("live", "seq", "obs", "goal", "mask", "action", "log_prob", "value", "reward",
+             "duration")  # fmt: skip
+
+    def __init__(
+        self, num_envs: int, obs_shape: tuple[int, ...], obs_dtype: Any, num_actions: int
+    ) -> None:
+        n = int(num_envs)
+        self.live = np.zeros(n, dtype=bool)
+        self.seq = np.zeros(n, dtype=np.int64)
+        """Start order of each world's decision in flight."""
+        self.obs = np.zeros((n, *obs_shape), dtype=obs_dtype)
+        self.goal = np.zeros((n, COND_DIM), dtype=np.float32)
+        self.mask = np.zeros((n, int(num_actions)), dtype=bool)
+        self.action = np.zeros(n, dtype=np.int64)
+        self.log_prob = np.zeros(n, dtype=np.float32)
+        self.value = np.zeros(n, dtype=np.float32)
+        self.reward = np.zeros(n, dtype=np.float64)
+        self.duration = np.zeros(n, dtype=np.int64)
+        self.next_seq = 0
+        self.done: list[dict[str, np.ndarray]] = []
+        """Decisions finished since the last :meth:`take`, in chunks (one per step)."""
+
+    def start(
+        self,
+        envs: np.ndarray,
+        obs: np.ndarray,
+        goal: np.ndarray,
+        mask: np.ndarray,
+        actions: np.ndarray,
+        log_probs: np.ndarray,
+        values: np.ndarray,
+    ) -> None:
+        """Decisions taken in worlds ``envs`` (k,), in that order."""
+        self.live[envs] = True
+        self.seq[envs] = self.next_seq + np.arange(len(envs))
+        self.next_seq += len(envs)
+        self.obs[envs] = obs
+        self.goal[envs] = goal
+        self.mask[envs] = mask
+        self.action[envs] = actions
+        self.log_prob[envs] = log_probs
+        self.value[envs] = values
+        self.reward[envs] = 0.0
+        self.duration[envs] = 0
+
+    def step(self, rewards: np.ndarray, ended: np.ndarray, terminal: np.ndarray) -> None:
+        """One env step of every world: the decisions in flight add their reward and a step;
+        those whose sub-goal ``ended`` finish (``terminal``: they end the high level's
+        episode)."""
+        live = self.live
+        self.reward[live] += rewards[live]
+        self.duration[live] += 1
+        fin = np.flatnonzero(live & ended)
+        if fin.size:
+            chunk = {k: getattr(self, k)[fin] for k in self._LIVE[1:]}
+            chunk["env"] = fin
+            chunk["terminal"] = np.asarray(terminal, dtype=bool)[fin]
+            self.done.append(chunk)
+            self.live[fin] = False
+
+    def take(self) -> dict[str, np.ndarray]:
+        """The finished decisions (removed), in start order, as arrays of K rows."""
+        none = {k: getattr(self, k)[:0] for k in self._LIVE[1:]}
+        none["env"] = np.zeros(0, dtype=np.int64)
+        none["terminal"] = np.zeros(0, dtype=bool)
+        rows = {k: np.concatenate([v, *(c[k] for c in self.done)]) for k, v in none.items()}
+        self.done = []
+        order = np.argsort(rows["seq"], kind="stable")
+        return {k: v[order] for k, v in rows.items()}
+
+    def state_dict(self) -> dict[str, Any]:
+        return stamp(
+            "DecisionLog", 1, next_seq=int(self.next_seq), done=[dict(c) for c in self.done],
+            **{k: getattr(self, k).copy() for k in self._LIVE},
+        )  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        state = check_stamp(state, "DecisionLog", 1, "decisions")
+        for k in self._LIVE:
+            mine, theirs = getattr(self, k), np.asarray(state[k])
+            if theirs.shape != mine.shape or theirs.dtype != mine.dtype:
+                raise StateError(
+                    f"decisions.{k}: {theirs.dtype} {theirs.shape} in the state, expected "
+                    f"{mine.dtype} {mine.shape}"
+                )
+            setattr(self, k, theirs.copy())
+        self.next_seq = int(state["next_seq"])
+        self.done = [{k: np.asarray(v).copy() for k, v in c.items()} for c in state["done"]]
 
 
 def decision_gae(
@@ -204,69 +362,7 @@ def decision_gae(
     return adv.astype(np.float32), ret
 
 
-class _Decisions:
-    """High-level decisions in flight and finished, as growing lists of per-decision arrays."""
-
-    def __init__(self, num_envs: int) -> None:
-        self.pending = np.full(num_envs, -1, dtype=np.int64)
-        self.rows: list[dict[str, Any]] = []
-
-    def start(
-        self,
-        envs: np.ndarray,
-        obs: np.ndarray,
-        cond: np.ndarray,
-        mask: np.ndarray,
-        actions: np.ndarray,
-        log_probs: np.ndarray,
-        values: np.ndarray,
-    ) -> None:
-        for k, e in enumerate(envs.tolist()):
-            self.pending[e] = len(self.rows)
-            self.rows.append({
-                "env": e, "obs": obs[k].copy(), "cond": cond[k].copy(), "mask": mask[k].copy(),
-                "action": int(actions[k]), "log_prob": float(log_probs[k]),
-                "value": float(values[k]), "reward": 0.0, "duration": 0, "ended": False,
-                "terminal": False,
-            })  # fmt: skip
-
-    def step(self, rewards: np.ndarray, ended: np.ndarray, terminal: np.ndarray) -> None:
-        live = np.flatnonzero(self.pending >= 0)
-        for e in live.tolist():
-            row = self.rows[self.pending[e]]
-            row["reward"] += float(rewards[e])
-            row["duration"] += 1
-            if ended[e]:
-                row["ended"] = True
-                row["terminal"] = bool(terminal[e])
-                self.pending[e] = -1
-
-    def take_finished(self) -> list[dict[str, Any]]:
-        """Finished decisions (removed), in start order; pending ones stay."""
-        done = [r for r in self.rows if r["ended"]]
-        keep = [r for r in self.rows if not r["ended"]]
-        index = {id(r): i for i, r in enumerate(keep)}
-        self.pending = np.array(
-            [index[id(self.rows[p])] if p >= 0 else -1 for p in self.pending.tolist()],
-            dtype=np.int64,
-        )
-        self.rows = keep
-        return done
-
-    def next_value(self, e: int) -> float | None:
-        p = int(self.pending[e])
-        return None if p < 0 else float(self.rows[p]["value"])
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"pending": self.pending.copy(), "rows": [dict(r) for r in self.rows]}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        pending = np.asarray(state["pending"], dtype=np.int64)
-        rows = [dict(r) for r in state["rows"]]
-        if pending.shape != self.pending.shape or pending.max(initial=-1) >= len(rows):
-            raise StateError("decisions: pending indices do not match the stored decisions")
-        self.pending = pending.copy()
-        self.rows = rows
+# ----------------------------------------------------------------------------- controller
 
 
 GREEDY_CHOICES = ("both", "low", "high")
@@ -289,313 +385,227 @@ def greedy_levels(greedy: bool | str) -> tuple[bool, bool]:
     return mode in ("both", "high"), mode in ("both", "low")
 
 
-class TwoLevelCollector:
-    """Steps a maze vector env with the two-level policy (module docstring).
+class TwoLevelController:
+    """The hierarchy as the collector's controller (a
+    :class:`~hdtsil.collect.control.Controller`).
+
+    Before each step, every world whose sub-goal is due gets a new one: proposed by the high
+    level while its long-term goal is active (the step's ``Condition.goal``), else drawn
+    uniformly among the valid window cells; the proposals go into the goal source's
+    :class:`SubgoalMechanics`. The low level then acts toward its sub-goal; the step's
+    ``ControlStep.subgoal`` is the low level's condition, recorded in the rollout. After the
+    step (:meth:`observe`) the high level's decisions in flight take the step's high-level
+    reward and finish with their sub-goal; :meth:`decisions` hands the finished ones to the
+    collector's result.
 
     Args:
-        env: an Apple-Gold vector env with RGB observations (docs/interfaces.md).
-        spec: the task's embedding spec (cells of the buffer).
-        geometry: sub-goal windows of the env's structures (local structure indices).
-        mechanics: the sub-goal rules for the env's N worlds.
         high, low: the level networks.
-        goals: the long-term goal source.
-        sinks: where finished episodes go (the trajectory buffer); none for evaluation.
-        num_steps: T, steps per world per rollout.
-        record_obs: keep observations in the finished episodes (the buffer's SL needs them).
-        learn: record the rollouts (False for evaluation).
-        seed: env i is reset with seed + i; the samplers use seed + 1 (torch) and seed + 2.
+        geometry: sub-goal windows of the env's structures (local structure indices).
+        mechanics: the goal source's sub-goal mechanics of the env's N worlds.
+        obs_space: the env's single observation space (the decisions keep the maps).
+        torch_seed: the levels' sampler (one torch generator for both).
+        random_seed: the uniform sub-goals' numpy generator.
+        learns: record the decisions and the rollout (False for evaluation).
         deterministic: the levels that take their most probable action instead of sampling:
             ``True`` or ``"both"``, ``"low"`` or ``"high"`` (:func:`greedy_levels`).
-        gamma, lam: discount and GAE lambda per environment step (the high level's decisions
-            are discounted by their duration).
     """
+
+    hidden_size = 0
+    sees_condition = False
 
     def __init__(
         self,
-        env: Any,
-        spec: EmbeddingSpec,
-        geometry: SubgoalGeometry,
-        mechanics: SubgoalMechanics,
         high: Any,
         low: Any,
-        goals: GoalSource,
-        sinks: Sequence[EpisodeSink],
-        num_steps: int,
-        record_obs: bool = True,
-        learn: bool = True,
-        seed: int = 0,
+        geometry: SubgoalGeometry,
+        mechanics: SubgoalMechanics,
+        obs_space: spaces.Space,
+        torch_seed: int,
+        random_seed: int,
+        learns: bool = True,
         deterministic: bool | str = False,
-        gamma: float = 0.99,
-        lam: float = 0.95,
     ) -> None:
-        self.env = env
-        self.gamma, self.lam = float(gamma), float(lam)
-        self.spec = spec
-        self.geometry = geometry
-        self.mech = mechanics
         self.high = high
         self.low = low
-        self.goals = goals
-        self.sinks = list(sinks)
-        self.num_envs = n = int(env.num_envs)
-        self.num_steps = int(num_steps)
-        self.learn = bool(learn)
+        self.geometry = geometry
+        self.mech = mechanics
+        self.obs_shape = tuple(obs_space.shape)
+        self.obs_dtype = obs_space.dtype
+        self.learns = bool(learns)
         self.greedy_high, self.greedy_low = greedy_levels(deterministic)
         self.height, self.width = geometry.height, geometry.width
-        self.gen = torch.Generator().manual_seed(int(seed) + 1)
-        self.rng = np.random.default_rng(int(seed) + 2)
-        self.decisions = _Decisions(n)
-        obs_space = env.single_observation_space
-        self.recorder = EpisodeRecorder(
-            n,
-            spec.dim,
-            (),
-            np.dtype(np.int64),
-            obs_shape=tuple(obs_space.shape) if record_obs else None,
-            obs_dtype=obs_space.dtype if record_obs else None,
-        )
-        self.record_obs = bool(record_obs)
-        self.progress = 0.0
-        self.exploit = np.zeros(n, dtype=bool)
-        self.had_goal = np.zeros(n, dtype=bool)
-        self.goal_hit = np.zeros(n, dtype=bool)
-        self.episode_goal = np.zeros((n, 2), dtype=np.int64)
-        """(N, 2) the long-term goal each running episode started with."""
-        self.finished_goals: list[np.ndarray] = []
-        """The start goal of each episode of the last collect's ``episodes``, in order."""
-        obs, info = env.reset(seed=int(seed))
-        self.obs = obs
-        self.emb = np.asarray(info["embedding"], dtype=np.float32)
-        self.structure = np.asarray(info["maze_id"], dtype=np.int64).copy()
-        self.cells = cells_from_embedding(self.emb, self.height, self.width)
-        ids = np.arange(n)
-        self.recorder.start(ids, self.emb, obs if self.record_obs else None)
-        self._new_goals(ids)
+        self.gen = torch.Generator(device=low.device).manual_seed(int(torch_seed))
+        self.rng = np.random.default_rng(int(random_seed))
+        self.num_envs = 0
+        self.structure = np.zeros(0, dtype=np.int64)
+        self.log = DecisionLog(0, self.obs_shape, self.obs_dtype, geometry.num_actions)
+        self.subgoals = self.reached = 0
 
-    # ------------------------------------------------------------------ goals
+    @property
+    def device(self) -> torch.device:
+        return self.low.device
 
-    def _new_goals(self, ids: np.ndarray) -> None:
-        goals, has, exploit = self.goals.draw(self.emb[ids], self.obs[ids], self.progress)
-        self.mech.set_goals(ids, goals, has)
-        self.episode_goal[ids] = goals
-        self.exploit[ids] = exploit
-        self.had_goal[ids] = has
-        self.goal_hit[ids] = False
+    @property
+    def hidden(self) -> torch.Tensor:
+        return torch.zeros(self.num_envs, 0)
 
-    def restart_goals(self, progress: float) -> None:
-        """New long-term goals for every world's running episode at ``progress``."""
-        self.progress = float(progress)
-        self._new_goals(np.arange(self.num_envs))
+    def start(self, num_envs: int) -> None:
+        self.num_envs = n = int(num_envs)
+        self.structure = np.full(n, -1, dtype=np.int64)
+        self.log = DecisionLog(n, self.obs_shape, self.obs_dtype, self.geometry.num_actions)
 
-    def _cond(self, target: np.ndarray, on: np.ndarray) -> np.ndarray:
-        c = np.empty((self.num_envs, COND_DIM), dtype=np.float32)
-        c[:, 0:2] = self.cells
-        c[:, 2:4] = target
-        c[:, 4] = on
-        return c
+    def rollout(self) -> contextlib.AbstractContextManager[None]:
+        """Around a rollout: the high level remembers its value maps (weights do not change)."""
+        return self.high.demo_cache()
 
-    # ------------------------------------------------------------------ the loop
+    def on_new_demos(self, starts: EpisodeStarts, demos: Sequence[Any]) -> None:
+        self.structure[starts.ids] = starts.structure
 
-    def _propose(self) -> None:
+    def on_step(self, t_in_episode: np.ndarray) -> None:
+        pass
+
+    def _propose(self, obs: np.ndarray, cells: np.ndarray, cond: Condition) -> None:
         """New sub-goals for the worlds where one is due (policy while a goal is active)."""
         due = self.mech.due
         if not due.any():
             return
         ids = np.flatnonzero(due)
-        masks = self.geometry.window_mask(self.structure[ids], self.cells[ids])
+        masks = self.geometry.window_mask(self.structure[ids], cells[ids])
         actions = np.empty(ids.size, dtype=np.int64)
-        by_policy = self.mech.goal_active[ids]
+        by_policy = cond.goal_active[ids]
         if by_policy.any():
             pol = ids[by_policy]
-            cond = self._cond(self.mech.goal, np.ones(self.num_envs))[pol]
-            out = self.high.act(self.obs[pol], cond, masks[by_policy], self.gen, self.greedy_high)
-            a = out.action.numpy()
+            goal = goal_condition(cells, cond.goal)[pol]
+            out = self.high.act(obs[pol], goal, masks[by_policy], self.gen, self.greedy_high)
+            a = out.action.cpu().numpy()
             actions[by_policy] = a
-            if self.learn:
-                self.decisions.start(
-                    pol, self.obs[pol], cond, masks[by_policy], a,
-                    out.log_prob.numpy(), out.value.numpy(),
+            if self.learns:
+                self.log.start(
+                    pol, obs[pol], goal, masks[by_policy], a,
+                    out.log_prob.cpu().numpy(), out.value.cpu().numpy(),
                 )  # fmt: skip
         if (~by_policy).any():
             actions[~by_policy] = self.geometry.random_actions(masks[~by_policy], self.rng)
-        self.mech.propose(ids, self.cells[ids], actions)
+        self.mech.propose(ids, cells[ids], actions)
 
-    def collect(self, progress: float = 0.0) -> TwoLevelResult:
-        """Run ``num_steps`` steps of every world; ``progress`` drives the goal schedule. The
-        high level remembers its value maps during the rollout (its ``demo_cache()``)."""
-        with self.high.demo_cache():
-            return self._collect(progress)
+    def act(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> ControlStep:
+        assert obs is not None, "the levels observe the map"
+        cells = cells_from_embedding(emb, self.height, self.width)
+        self._propose(obs, cells, cond)
+        sub = goal_condition(cells, self.mech.subgoal)
+        out = self.low.act(obs, sub, None, self.gen, self.greedy_low)
+        return ControlStep(
+            out.action.cpu().numpy(), out.log_prob.cpu().numpy(), out.value.cpu().numpy(),
+            subgoal=sub,
+        )  # fmt: skip
 
-    def _collect(self, progress: float) -> TwoLevelResult:
-        self.progress = float(progress)
-        T, n = self.num_steps, self.num_envs
-        learn = self.learn
-        if learn:
-            obs_buf = np.empty((T, *self.obs.shape), dtype=self.obs.dtype)
-            cond_buf = np.empty((T, n, COND_DIM), dtype=np.float32)
-            act_buf = np.empty((T, n), dtype=np.int64)
-            logp_buf = np.empty((T, n), dtype=np.float32)
-            val_buf = np.empty((T, n), dtype=np.float32)
-            rew_buf = np.empty((T, n), dtype=np.float32)
-            term_buf = np.empty((T, n), dtype=bool)
-        finished: list[FinishedEpisode] = []
-        self.finished_goals = []
-        subgoals = reached = 0
-        for t in range(T):
-            self._propose()
-            cond = self._cond(self.mech.subgoal, np.ones(n))
-            out = self.low.act(self.obs, cond, None, self.gen, self.greedy_low)
-            actions = out.action.numpy()
-            if learn:
-                obs_buf[t] = self.obs
-                cond_buf[t] = cond
-                act_buf[t] = actions
-                logp_buf[t] = out.log_prob.numpy()
-                val_buf[t] = out.value.numpy()
-            obs, reward, terminated, truncated, info = self.env.step(actions)
-            reward = np.asarray(reward, dtype=np.float32)
-            done = np.logical_or(terminated, truncated)
-            final_emb = np.asarray(info["final_embedding"], dtype=np.float32)
-            st = self.mech.step(
-                cells_from_embedding(final_emb, self.height, self.width), reward, done
-            )
-            self.goal_hit |= st.goal_reached
-            subgoals += int(st.subgoal_done.sum())
-            reached += int(st.reached.sum())
-            if learn:
-                rew_buf[t] = st.low_reward
-                term_buf[t] = st.subgoal_done
-                # a decision ends the high level's episode when the goal is reached or the
-                # world's episode is over (the time limit ends the task, as in the flat agent)
-                self.decisions.step(st.high_reward, st.subgoal_done, st.goal_reached | done)
-            final_obs = info.get("final_obs", obs) if self.record_obs else None
-            self.recorder.append(actions, reward, final_emb, final_obs)
-            self.obs = obs
-            self.emb = np.asarray(info["embedding"], dtype=np.float32)
-            self.cells = cells_from_embedding(self.emb, self.height, self.width)
-            if done.any():
-                ids = np.flatnonzero(done)
-                finished.extend(self._finish(ids))
-                self.structure[ids] = np.asarray(info["maze_id"])[ids]
-                self.recorder.start(ids, self.emb[ids], obs[ids] if self.record_obs else None)
-                self._new_goals(ids)
-        low = high = None
-        if learn:
-            last = self.low.value(self.obs, self._cond(self.mech.subgoal, np.ones(n)), None)
-            low = LowRollout(
-                obs_buf, cond_buf, act_buf, logp_buf, val_buf, rew_buf, term_buf,
-                last.numpy().astype(np.float32),
-            )  # fmt: skip
-            high = self._high_batch()
-        return TwoLevelResult(low, high, finished, T * n, subgoals, reached)
+    def value(
+        self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition, reset: np.ndarray
+    ) -> np.ndarray:
+        """V of the low level under each world's current sub-goal."""
+        sub = goal_condition(cells_from_embedding(emb, self.height, self.width), self.mech.subgoal)
+        return self.low.value(obs, sub, None).cpu().numpy().astype(np.float32)
 
-    def _high_batch(self) -> HighBatch | None:
-        rows = self.decisions.take_finished()
-        if not rows:
-            return None
-        env = np.array([r["env"] for r in rows], dtype=np.int64)
-        # the value after each world's last finished decision: its pending successor's, or
-        # V of the state now (the successor starts at the next step, with these weights)
-        next_v = np.zeros(len(rows), dtype=np.float32)
-        need = []
-        for e in np.unique(env).tolist():
-            j = int(np.flatnonzero(env == e)[-1])
-            if rows[j]["terminal"]:
-                continue
-            v = self.decisions.next_value(e)
-            if v is None:
-                need.append((j, e))
-            else:
-                next_v[j] = v
-        if need:
-            js, es = (np.array(x) for x in zip(*need, strict=True))
-            masks = self.geometry.window_mask(self.structure[es], self.cells[es])
-            cond = self._cond(self.mech.goal, np.ones(self.num_envs))[es]
-            next_v[js] = self.high.value(self.obs[es], cond, masks).numpy()
-        values = np.array([r["value"] for r in rows], dtype=np.float32)
-        adv, ret = decision_gae(
-            env,
-            np.array([r["reward"] for r in rows], dtype=np.float64),
-            values,
-            np.array([r["duration"] for r in rows]),
-            np.array([r["terminal"] for r in rows]),
-            next_v,
-            self.gamma,
-            self.lam,
-        )
-        return HighBatch(
-            obs=np.stack([r["obs"] for r in rows]),
-            cond=np.stack([r["cond"] for r in rows]),
-            mask=np.stack([r["mask"] for r in rows]),
-            actions=np.array([r["action"] for r in rows], dtype=np.int64),
-            log_probs=np.array([r["log_prob"] for r in rows], dtype=np.float32),
-            values=values,
-            advantages=adv,
-            returns=ret,
-        )
+    def observe(self, outcome: StepOutcome) -> np.ndarray:
+        """The step's sub-goal account: decisions in flight take its high-level reward and
+        finish with their sub-goal (a decision ends the high level's episode when the goal
+        is reached or the world's episode is over). Returns where sub-goals ended."""
+        st: SubgoalStep = outcome.scored
+        self.subgoals += int(st.subgoal_done.sum())
+        self.reached += int(st.reached.sum())
+        if self.learns:
+            self.log.step(st.high_reward, st.subgoal_done, st.goal_reached | outcome.ended)
+        return st.subgoal_done
 
-    def _finish(self, ids: np.ndarray) -> list[FinishedEpisode]:
-        out = []
-        for i in ids.tolist():
-            ep, _ = self.recorder.episode(i)
-            had = bool(self.had_goal[i])
-            self.finished_goals.append(self.episode_goal[i].copy())
-            out.append(
-                FinishedEpisode(
-                    episode=ep,
-                    hidden=None,
-                    env_return=float(self.recorder.returns[i]),
-                    exploit=bool(self.exploit[i]),
-                    demo_len=1 if had else 0,
-                    success_ratio=float(self.goal_hit[i]) if had else float("nan"),
-                    env_id=int(i),
-                    structure=int(self.structure[i]),
-                )
-            )
-        episodes: list[Episode] = [fe.episode for fe in out]
-        for sink in self.sinks:
-            sink.add_episodes(episodes)
+    def decisions(self, obs: np.ndarray | None, emb: np.ndarray, cond: Condition) -> Decisions:
+        """The decisions finished since the last call, with the value that follows each
+        world's last one (computed with the weights of this rollout)."""
+        rows = self.log.take()
+        env = rows["env"]
+        k = len(env)
+        next_v = np.zeros(k, dtype=np.float32)
+        if k:
+            # each world's last finished decision: its pending successor's value, or V now
+            worlds, first_rev = np.unique(env[::-1], return_index=True)
+            last = k - 1 - first_rev
+            go_on = ~rows["terminal"][last]
+            pending = go_on & self.log.live[worlds]
+            next_v[last[pending]] = self.log.value[worlds[pending]]
+            need = go_on & ~self.log.live[worlds]
+            if need.any():
+                assert obs is not None
+                es, js = worlds[need], last[need]
+                cells = cells_from_embedding(emb[es], self.height, self.width)
+                masks = self.geometry.window_mask(self.structure[es], cells)
+                goal = goal_condition(cells, cond.goal[es])
+                next_v[js] = self.high.value(obs[es], goal, masks).cpu().numpy()
+        out = Decisions(
+            env=env.astype(np.int64), obs=rows["obs"], goal=rows["goal"], mask=rows["mask"],
+            actions=rows["action"], log_probs=rows["log_prob"], values=rows["value"],
+            rewards=rows["reward"], durations=rows["duration"], terminal=rows["terminal"],
+            next_values=next_v, subgoals=self.subgoals, subgoals_reached=self.reached,
+        )  # fmt: skip
+        self.subgoals = self.reached = 0
         return out
 
-    # ------------------------------------------------------------------ checkpoints
-
     def state_dict(self) -> dict[str, Any]:
-        """Everything that lives across rollouts except the networks and the buffer."""
         return {
-            "env": env_state(self.env),
-            "mech": self.mech.state_dict(),
-            "decisions": self.decisions.state_dict(),
-            "recorder": self.recorder.state_dict(),
-            "obs": self.obs.copy(),
-            "emb": self.emb.copy(),
-            "cells": self.cells.copy(),
-            "structure": self.structure.copy(),
-            "progress": float(self.progress),
-            "exploit": self.exploit.copy(),
-            "had_goal": self.had_goal.copy(),
-            "goal_hit": self.goal_hit.copy(),
-            "episode_goal": self.episode_goal.copy(),
             "gen": self.gen.get_state(),
             "rng": self.rng.bit_generator.state,
+            "structure": self.structure.copy(),
+            "decisions": self.log.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`."""
-        load_env_state(self.env, state["env"])
-        self.mech.load_state_dict(state["mech"])
-        self.decisions.load_state_dict(state["decisions"])
-        self.recorder.load_state_dict(state["recorder"])
-        for k in (
-            "obs",
-            "emb",
-            "cells",
-            "structure",
-            "exploit",
-            "had_goal",
-            "goal_hit",
-            "episode_goal",
-        ):
-            setattr(self, k, np.asarray(state[k]).copy())
-        self.progress = float(state["progress"])
         self.gen.set_state(state["gen"])
-        restore_generator(self.rng, state["rng"], "collector.rng")
+        restore_generator(self.rng, state["rng"], "controller.rng")
+        structure = np.asarray(state["structure"], dtype=np.int64)
+        if structure.shape != self.structure.shape:
+            raise StateError(
+                f"controller.structure: shape {structure.shape}, expected {self.structure.shape}"
+            )
+        self.structure = structure.copy()
+        self.log.load_state_dict(state["decisions"])
+
+
+def from_two_level_state(state: dict[str, Any], num_actions: int) -> dict[str, Any]:
+    """The collector state of a hierarchical checkpoint written by the former two-level
+    collector (keys ``mech``, ``decisions``, ``cells``, ...), as the one collector over
+    :class:`TwoLevelController` and :class:`GoalSource` holds it (``num_actions``: the high
+    level's window size)."""
+    n = len(np.asarray(state["structure"]))
+    old = state["decisions"]
+    rows, pending = old["rows"], np.asarray(old["pending"], dtype=np.int64)
+    obs = np.asarray(state["obs"])
+    log = DecisionLog(n, obs.shape[1:], obs.dtype, num_actions)
+    for e in np.flatnonzero(pending >= 0).tolist():
+        r = rows[int(pending[e])]
+        log.live[e], log.seq[e] = True, int(pending[e])
+        log.obs[e], log.goal[e], log.mask[e] = r["obs"], r["cond"], r["mask"]
+        log.action[e], log.log_prob[e], log.value[e] = r["action"], r["log_prob"], r["value"]
+        log.reward[e], log.duration[e] = r["reward"], r["duration"]
+    log.next_seq = len(rows)
+    mech = {k: np.asarray(v).copy() for k, v in state["mech"].items()}
+    goals = stamp(
+        "GoalSource", 1, mech=mech,
+        **{k: np.asarray(state[k]).copy() for k in GoalSource._FIELDS},
+    )  # fmt: skip
+    return {
+        "env": state["env"],
+        "demos": goals,
+        "controller": {
+            "gen": state["gen"],
+            "rng": state["rng"],
+            "structure": np.asarray(state["structure"], dtype=np.int64).copy(),
+            "decisions": log.state_dict(),
+        },
+        "reward": {},
+        "recorder": state["recorder"],
+        "obs": obs.copy(),
+        "emb": np.asarray(state["emb"], dtype=np.float32).copy(),
+        "reset": ~np.asarray(mech["active"], dtype=bool),  # reset exactly where one is due
+        "structure": np.asarray(state["structure"], dtype=np.int64).copy(),
+        "progress": float(state["progress"]),
+    }

@@ -128,6 +128,12 @@ class SubgoalStep(NamedTuple):
     goal_reached: np.ndarray
     """(N,) bool the agent reached its active long-term goal on this step."""
 
+    @property
+    def reset_hidden(self) -> np.ndarray:
+        """(N,) bool the low level's condition changes before the next step: its sub-goal
+        ended (every sub-goal is an episode of the low level)."""
+        return self.subgoal_done
+
 
 class SubgoalMechanics:
     """Sub-goals and long-term goals of N worlds; the rules are in the module docstring."""

@@ -492,8 +492,9 @@ def test_pettingzoo_env_agrees_with_the_collector(agent):
     col = agent._make_collector(env1, agent.buffer.__class__(agent.spec, agent.config.agent.buffer),
                                 seed=11, learn=False)  # fmt: skip
     log = []
-    mech_step = col.mech.step
-    propose = col.mech.propose
+    mech = col.demos.mech  # the goal source's sub-goal mechanics
+    mech_step = mech.step
+    propose = mech.propose
 
     def spy_propose(ids, cells, actions):
         log.append(("propose", cells[0].copy(), np.asarray(actions)[0]))
@@ -505,7 +506,7 @@ def test_pettingzoo_env_agrees_with_the_collector(agent):
                     bool(st.goal_reached[0]), bool(ended[0])))  # fmt: skip
         return st
 
-    low_act = col.low.act
+    low_act = col.controller.low.act
     moves = []
 
     def spy_act(*a, **k):
@@ -513,12 +514,12 @@ def test_pettingzoo_env_agrees_with_the_collector(agent):
         moves.append(int(out.action[0]))
         return out
 
-    col.mech.propose, col.mech.step, col.low.act = spy_propose, spy_step, spy_act
-    goal0 = col.mech.goal[0].copy()
+    mech.propose, mech.step, col.controller.low.act = spy_propose, spy_step, spy_act
+    goal0 = mech.goal[0].copy()
     col.num_steps = 45
     col.collect(0.0)
     pz = tasks.make_multiagent("hdtsil_hierarchy_v0", task="train12")
-    pz.reset(seed=11, options={"goal": tuple(goal0)} if col.mech.goal_active.any() else None)
+    pz.reset(seed=11, options={"goal": tuple(goal0)} if mech.goal_active.any() else None)
     k = 0
     for t, move in enumerate(moves):
         manager = 0
