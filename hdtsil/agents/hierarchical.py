@@ -50,7 +50,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from torch import nn
 
 from hdtsil import runtime
 from hdtsil.agents import driver
@@ -66,7 +65,7 @@ from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
 from hdtsil.learn.guards import guarded_step
 from hdtsil.learn.ppo import RolloutBatch, gae, make_optimizer, ppo_update
 from hdtsil.learn.sl import num_sl_updates
-from hdtsil.nets.hier import COND_DIM
+from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
 from hdtsil.state.plain import restore_generator
@@ -102,7 +101,7 @@ class ZeroShotResult(NamedTuple):
 
 class _Level(NamedTuple):
     name: str
-    net: nn.Module
+    net: Level
     opt: torch.optim.Optimizer
 
 

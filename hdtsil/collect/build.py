@@ -29,7 +29,7 @@ from hdtsil.config import AgentConfig, HierConfig
 from hdtsil.config.algos import AlgoSpec
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets import TrajectoryPolicy
-from hdtsil.nets.hier import ReachNet, SubgoalNet
+from hdtsil.nets.hier import Level, ReachNet, SubgoalNet
 
 REWARD_FNS = {"identity": identity, "atari": atari_reward}
 """The imitation reward's f(r) by ``imitation.reward_fn``."""
@@ -196,8 +196,8 @@ def build_hierarchy_collector(
     env: Any,
     spec: EmbeddingSpec,
     geometry: SubgoalGeometry,
-    high: Any,
-    low: Any,
+    high: Level,
+    low: Level,
     buffer: TrajectoryBuffer | None,
     hier: HierConfig,
     num_steps: int,

@@ -1,35 +1,7 @@
-"""Collection: stepping the vector environment with the agent, separate from learning.
-
-:class:`Collector` runs Alg. 1's inner loop for a fixed number of steps on a vector env and
-returns a :class:`CollectResult`: the time-major :class:`Rollout` PPO learns from, the episodes
-that finished during it (already handed to the episode sinks, the trajectory buffer), and their
-statistics. It holds the state that lives across rollouts (current observations, demonstrations,
-unfinished episodes), so a rollout boundary changes nothing about what the agent does.
-
-What acts and what is learned are components (:mod:`hdtsil.collect.control`): a controller (the
-policy, DTRA's replay-then-random, later the two-level controller), an optional demo source
-(buffer + DemoFollower) and a learning reward (imitation, env, env + count bonus). The
-collector itself has no branch on the method.
-
-One step, for all N environments at once (no loop over environments except over those whose
-episode just ended):
-
-1. the controller acts on (obs_t, e_t, condition_t, reset_t) -> a_t (and log pi, V when it
-   learns); the condition is the demo part the demo source shows;
-2. the env steps; the demo source scores the state reached, ``final_embedding`` (Eq. 1), and
-   says whether the demo part switched;
-3. the learning reward component gives the reward PPO learns from;
-4. with ``bootstrap_truncated``, V of the state a time-limited episode arrived at
-   (``info["final_obs"]``) is recorded for GAE (``Rollout.final_values``);
-5. the step is appended to each env's running episode arrays;
-6. envs whose episode ended: the episode goes to the sinks, the demo source draws a new
-   demonstration for the new episode (explore or exploit, the buffer decides);
-7. ``reset_{t+1} = done_t | part_switched_t``: the recurrent state is zeroed before the next
-   step of those envs (episode end, demo-part switch; B.2).
-
-Without ``bootstrap_truncated`` a truncated episode is treated as terminal by GAE (as the
-official release does on Apple-Gold, whose observation holds no clock: the task declares it,
-``TaskSpec.time_limit_terminal``).
+"""The one collector of every agent: :class:`Collector` steps a vector env with a controller and
+records the PPO :class:`Rollout` and the finished episodes (:class:`CollectResult`); the running
+episodes live in an :class:`EpisodeRecorder`. The step order is in docs/training.md ("One
+iteration"), the fields in docs/interfaces.md.
 """
 
 from __future__ import annotations

@@ -1,25 +1,8 @@
-"""What acts in the collector and what it learns from: controllers, demo sources, rewards.
-
-The :class:`~hdtsil.collect.collector.Collector` steps a vector env and records episodes; it does
-not
-know which method it serves. Three small components, chosen by the agent, say what happens at
-each step:
-
-- a **controller** picks the actions (:class:`PolicyController`: the trajectory-conditioned
-  or plain recurrent policy; :class:`ReplayRandomController`: DTRA's replay of the demo's
-  stored actions, then uniform random actions). A controller that learns also gives
-  ``log pi(a_t)`` and ``V(s_t)`` for PPO, and ``V`` of any state for bootstrapping;
-- a **demo source** (:class:`DemoSource`, optional): draws a demonstration from the trajectory
-  buffer for every episode that starts (explore or exploit, Alg. 2), tracks it with the
-  :class:`~hdtsil.collect.imitation.DemoFollower` and shows the current part as the step's
-  *condition*;
-- a **learning reward** (:class:`EnvReward`, :class:`ImitationReward`,
-  :class:`CountBonusReward`): the reward PPO learns from, from the env reward and what the
-  demo source scored.
-
-A new kind of agent adds a component here (the hierarchy's two-level controller, a goal
-condition), not a branch in the collector. Each component exposes ``state_dict`` /
-``load_state_dict`` of plain values for checkpoints.
+"""What acts in the collector and what it learns from: controllers, condition sources (the
+demo source), learning rewards, and the records they exchange with the collector
+(:class:`Condition`, :class:`ControlStep`, :class:`EpisodeStarts`, :class:`StepOutcome`,
+:class:`Followed`). docs/interfaces.md lists them; the hierarchy's are in
+:mod:`hdtsil.collect.hierarchy`.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ from hdtsil.collect.subgoals import (
     SubgoalStep,
     cells_from_embedding,
 )
-from hdtsil.nets.hier import COND_DIM
+from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.plain import StateError, check_stamp, restore_generator, stamp
 
 __all__ = [
@@ -415,8 +415,8 @@ class TwoLevelController:
 
     def __init__(
         self,
-        high: Any,
-        low: Any,
+        high: Level,
+        low: Level,
         geometry: SubgoalGeometry,
         mechanics: SubgoalMechanics,
         obs_space: spaces.Space,

@@ -27,19 +27,21 @@ walls). :class:`ReachNet` (low level) sees the map and the sub-goal cropped to t
 fully-connected layers; sub-goals are at most c steps away, so the window holds everything
 needed to reach one, the same way on every map.
 
-Inputs follow the batch layout of :class:`hdtsil.learn.ppo.RolloutBatch`, so the shared PPO
-learns either level: ``obs`` (T, B, H*s, W*s, 3) uint8; the condition in the ``demo`` slot,
-(T, B, 5) float ``[agent_row, agent_col, target_row, target_col, has_target]`` (target: the
-long-term goal for the high level, the sub-goal for the low level); the high level's valid
-window cells in the ``demo_mask`` slot, (T, B, W2) bool. ``emb``, ``reset`` and ``h0`` are
-accepted and unused.
+What the collector and the learner call on a level is the :class:`Level` protocol. Inputs
+follow the batch layout of :class:`hdtsil.learn.ppo.RolloutBatch`, so the shared PPO learns
+either level: ``obs`` (T, B, H*s, W*s, 3) uint8; the level's condition in the batch's
+condition slot (``demo``), (T, B, 5) float ``[agent_row, agent_col, target_row, target_col,
+has_target]`` (target: the long-term goal for the high level, the sub-goal for the low level);
+the high level's valid window cells in the ``demo_mask`` slot, (T, B, W2) bool. ``emb``,
+``reset`` and ``h0`` are accepted and unused.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -77,8 +79,67 @@ def _plane(rows: Tensor, cols: Tensor, on: Tensor, height: int, width: int) -> T
     return img.view(b, 1, height, width)
 
 
+@runtime_checkable
+class Level(Protocol):
+    """A level of the hierarchy (:class:`SubgoalNet`, :class:`ReachNet`) as the two-level
+    controller, the learner and the agent call it. ``cond`` is (..., 5) ``[agent cell, target
+    cell, has target]``, ``mask`` (..., W2) the valid window cells or None."""
+
+    hidden_size: int
+    """0: a level is feed-forward."""
+    obs_shape: tuple[int, ...]
+    """One observation: the (H*s, W*s, 3) map image."""
+
+    @property
+    def device(self) -> torch.device: ...
+
+    def act(
+        self,
+        obs: Tensor | np.ndarray,
+        cond: Tensor | np.ndarray,
+        mask: Tensor | np.ndarray | None = None,
+        generator: torch.Generator | None = None,
+        deterministic: bool = False,
+    ) -> ActOutput:
+        """One action per world, with its log-probability and V (no gradients)."""
+        ...
+
+    def value(
+        self, obs: Tensor | np.ndarray, cond: Tensor | np.ndarray, mask: Tensor | np.ndarray | None
+    ) -> Tensor:
+        """V per world (no gradients)."""
+        ...
+
+    def dist_value(
+        self, obs: Tensor | np.ndarray, cond: Tensor | np.ndarray, mask: Tensor | np.ndarray | None
+    ) -> tuple[CategoricalDist, Tensor]:
+        """Action distribution and V over any leading shape (the supervised objective)."""
+        ...
+
+    def evaluate_actions(
+        self,
+        obs: Tensor,
+        emb: Tensor,
+        demo: Tensor,
+        demo_mask: Tensor | None,
+        reset: Tensor,
+        h0: Tensor,
+        actions: Tensor,
+    ) -> EvalOutput:
+        """PPO's call over a (T, B) batch (the condition in the ``demo`` slot)."""
+        ...
+
+    def demo_cache(self) -> contextlib.AbstractContextManager[None]:
+        """Around a rollout: per-map results may be remembered while the weights stay."""
+        ...
+
+    def parameters(self) -> Iterator[nn.Parameter]: ...
+    def state_dict(self) -> Mapping[str, Any]: ...
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> Any: ...
+
+
 class _Level(nn.Module):
-    """What the shared PPO and SL code need of a feed-forward level network."""
+    """What the shared PPO and SL code need of a feed-forward level network (:class:`Level`)."""
 
     hidden_size = 0
     obs_shape: tuple[int, ...]

@@ -21,6 +21,7 @@ from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_fro
 from hdtsil.config import ConfigError, apply_overrides, default_config
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets.hier import (
+    Level,
     ReachNet,
     SubgoalNet,
     _Propagate,
@@ -272,6 +273,12 @@ def test_hier_config_refuses_a_floor_above_zero_and_unknown_greedy_modes():
         tiny_config(**{"hier.reward_floor": "0"})
     with pytest.raises(ConfigError, match="eval_greedy"):
         tiny_config(**{"hier.eval_greedy": "mid"})
+
+
+def test_both_networks_are_levels():
+    high, low = SubgoalNet(13, 17, 3, iterations=4), ReachNet(13, 17, 3, 5)
+    assert isinstance(high, Level) and isinstance(low, Level)
+    assert high.hidden_size == low.hidden_size == 0
 
 
 def test_level_networks_shapes_and_masking():
