@@ -46,7 +46,13 @@ import torch
 from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
-from hdtsil.agents.learner import EpisodeWindow, Learner, LearnStats
+from hdtsil.agents.learner import (
+    EpisodeWindow,
+    Learner,
+    LearnStats,
+    PPOLevel,
+    SegmentImitation,
+)
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.collect.build import build_collector, build_policy, collector_options, make_follower
 from hdtsil.collect.collector import Collector
@@ -270,14 +276,17 @@ class FlatDTSIL(AgentBase):
                 random_seed=seeds.explore,
                 **opts,
             )
+        levels = []
+        if self.policy is not None and self.optimizer is not None:
+            levels.append(PPOLevel("policy", self.policy, self.optimizer))
         self.learner = Learner(
-            self.policy,
-            self.optimizer,
+            levels,
             a,
             self.algo,
             self.buffer,
             seeds.ppo,
             seeds.sl,
+            SegmentImitation(self.frame_stack),
             sil_buffer,
             frame_stack=self.frame_stack,
         )

@@ -55,20 +55,18 @@ from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.flat import _resolve_config, resolve_task
-from hdtsil.agents.learner import EpisodeWindow
+from hdtsil.agents.learner import HIGH, LOW, EpisodeWindow, Learner, PPOLevel, SubgoalImitation
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.collect.build import build_hierarchy_collector, build_levels
-from hdtsil.collect.collector import Collector, Rollout
-from hdtsil.collect.hierarchy import Decisions, decision_gae, from_two_level_state
+from hdtsil.collect.collector import Collector
+from hdtsil.collect.hierarchy import from_two_level_state
 from hdtsil.collect.subgoals import SubgoalGeometry, cells_from_embedding
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
-from hdtsil.learn.guards import guarded_step
-from hdtsil.learn.ppo import RolloutBatch, gae, make_optimizer, ppo_update
-from hdtsil.learn.sl import num_sl_updates
+from hdtsil.config.algos import algo_spec
+from hdtsil.learn.ppo import make_optimizer
 from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
-from hdtsil.state.plain import restore_generator
 
 NAN = float("nan")
 
@@ -103,10 +101,6 @@ class _Level(NamedTuple):
     name: str
     net: Level
     opt: torch.optim.Optimizer
-
-
-def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(a)).to(dev)
 
 
 class HierarchicalDTSIL(AgentBase):
@@ -169,14 +163,24 @@ class HierarchicalDTSIL(AgentBase):
         env = self._make_env(self.task, a.num_envs)
         self.obs_shape = tuple(env.single_observation_space.shape)
         high, low = build_levels(env, self.geometry, h, seeds.policy_init, self.device)
-        self.high = _Level("high-level", high, make_optimizer(high, a.ppo))
-        self.low = _Level("low-level", low, make_optimizer(low, a.ppo))
+        self.high = _Level(HIGH, high, make_optimizer(high, a.ppo))
+        self.low = _Level(LOW, low, make_optimizer(low, a.ppo))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
         self._seed_from_config()
         self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
-        self.ppo_rng = np.random.default_rng(seeds.ppo)
-        self.sl_rng = np.random.default_rng(seeds.sl)
-        self.sl_accuracy: dict[str, float | None] = {"high": None, "low": None}
+        self.imitation = SubgoalImitation(self.geometry, self.structure_ids, h.sl_samples)
+        self.learner = Learner(
+            [
+                PPOLevel(LOW, low, self.low.opt, "rollout", f"{LOW} PPO loss"),
+                PPOLevel(HIGH, high, self.high.opt, "decisions", f"{HIGH} PPO loss"),
+            ],
+            a,
+            algo_spec("hdtsil"),
+            self.buffer,
+            seeds.ppo,
+            seeds.sl,
+            self.imitation,
+        )
         self.window = EpisodeWindow(cfg.window)
         self.structure_windows = {sid: deque(maxlen=cfg.window) for sid in self.structure_ids}
         self.env_steps = 0
@@ -238,9 +242,8 @@ class HierarchicalDTSIL(AgentBase):
         """One collect-then-update iteration; returns its metrics row."""
         t0 = time.perf_counter()
         res = self.collector.collect(self.progress)
-        low_stats = self._ppo_low(res.rollout)
-        high_stats = self._ppo_high(res.decisions)
-        sl = self._sl()
+        stats = self.learner.update(res)
+        low, high = stats.levels[LOW], stats.levels[HIGH]
         for fe in res.episodes:
             sid = self.structure_ids[fe.structure]
             self.structure_windows[sid].append(fe.env_return)
@@ -252,11 +255,11 @@ class HierarchicalDTSIL(AgentBase):
             "subgoal_success": dec.subgoals_reached / dec.subgoals if dec.subgoals else NAN,
             "goal_success": self.window.avg_success,
             "high_decisions": len(dec.actions),
-            "high_policy_loss": high_stats[0],
-            "high_value_loss": high_stats[1],
-            "high_entropy": high_stats[2],
-            "high_sl_accuracy": sl["high"][1],
-            "high_sl_loss": sl["high"][0],
+            "high_policy_loss": high.policy_loss,
+            "high_value_loss": high.value_loss,
+            "high_entropy": high.entropy,
+            "high_sl_accuracy": high.sl_accuracy,
+            "high_sl_loss": high.sl_loss,
         }
         for sid, w in self.structure_windows.items():
             extra[f"return_s{sid:02d}"] = float(np.mean(w)) if w else NAN
@@ -264,7 +267,7 @@ class HierarchicalDTSIL(AgentBase):
             extra.update(self._periodic_eval())
         dt = time.perf_counter() - t0
         self.elapsed += dt
-        stats = self.buffer.stats()
+        buf = self.buffer.stats()
         w = self.window
         m = Metrics(
             env_steps=self.env_steps,
@@ -275,17 +278,17 @@ class HierarchicalDTSIL(AgentBase):
             avg_reward=w.avg_return,
             avg_exploit_reward=w.avg_exploit_return,
             best_reward=w.best_return,
-            num_cells=int(stats.num_cells),
+            num_cells=int(buf.num_cells),
             success_ratio=w.avg_success,
             exploit_prob=float(self.config.agent.buffer.schedule(self.progress)),
-            sl_accuracy=sl["low"][1],
-            sl_loss=sl["low"][0],
-            sl_updates=int(sl["low"][2] + sl["high"][2]),
-            policy_loss=low_stats[0],
-            value_loss=low_stats[1],
-            entropy=low_stats[2],
-            approx_kl=low_stats[3],
-            clip_frac=low_stats[4],
+            sl_accuracy=low.sl_accuracy,
+            sl_loss=low.sl_loss,
+            sl_updates=int(low.sl_updates + high.sl_updates),
+            policy_loss=low.policy_loss,
+            value_loss=low.value_loss,
+            entropy=low.entropy,
+            approx_kl=low.approx_kl,
+            clip_frac=low.clip_frac,
             sil_loss=NAN,
             buffer_bytes=int(self.buffer.nbytes),
             extra=extra,
@@ -293,183 +296,10 @@ class HierarchicalDTSIL(AgentBase):
         self.history.append(m)
         return m
 
-    def _ppo(self, level: _Level, batch: RolloutBatch, num_envs: int) -> tuple[float, ...]:
-        ppo = self.config.agent.ppo
-        cfg = replace(ppo, num_envs=num_envs, minibatches=min(ppo.minibatches, num_envs))
-        s = ppo_update(level.net, level.opt, batch, cfg, self.ppo_rng, f"{level.name} PPO loss")
-        return (s.policy_loss, s.value_loss, s.entropy, s.approx_kl, s.clip_fraction)
-
-    def _ppo_low(self, r: Rollout | None) -> tuple[float, ...]:
-        if r is None:
-            return (NAN,) * 5
-        ppo = self.config.agent.ppo
-        t, n = r.rewards.shape
-        adv, ret = gae(
-            r.rewards, r.values, r.subgoal_done, np.zeros_like(r.subgoal_done), r.last_values,
-            ppo.gamma, ppo.lam,
-        )  # fmt: skip
-        dev = self.device
-        batch = RolloutBatch(
-            obs=_tensor(r.obs, dev),
-            emb=torch.zeros(t, n, 1, device=dev),
-            demo=_tensor(r.subgoal, dev),
-            demo_mask=None,
-            reset=torch.zeros(t, n, dtype=torch.bool, device=dev),
-            h0=torch.zeros(n, 0, device=dev),
-            actions=_tensor(r.actions, dev),
-            log_probs=_tensor(r.log_probs, dev),
-            values=_tensor(r.values, dev),
-            advantages=_tensor(np.asarray(adv, dtype=np.float32), dev),
-            returns=_tensor(np.asarray(ret, dtype=np.float32), dev),
-        )
-        return self._ppo(self.low, batch, n)
-
-    def _ppo_high(self, b: Decisions | None) -> tuple[float, ...]:
-        ppo = self.config.agent.ppo
-        if b is None or len(b.actions) < ppo.minibatches:
-            return (NAN,) * 5
-        k = len(b.actions)
-        dev = self.device
-        adv, ret = decision_gae(
-            b.env, b.rewards, b.values, b.durations, b.terminal, b.next_values, ppo.gamma, ppo.lam
-        )
-
-        def one(x: np.ndarray) -> torch.Tensor:
-            return _tensor(x[None], dev)
-
-        batch = RolloutBatch(
-            obs=one(b.obs),
-            emb=torch.zeros(1, k, 1, device=dev),
-            demo=one(b.goal),
-            demo_mask=one(b.mask),
-            reset=torch.zeros(1, k, dtype=torch.bool, device=dev),
-            h0=torch.zeros(k, 0, device=dev),
-            actions=one(b.actions),
-            log_probs=one(b.log_probs),
-            values=one(b.values),
-            advantages=one(adv),
-            returns=one(ret),
-        )
-        return self._ppo(self.high, batch, k)
-
-    # ------------------------------------------------------------------ supervised (C.9)
-
     def sl_samples(self, demos: Sequence[Any]) -> dict[str, np.ndarray]:
-        """The supervised targets of C.9 from stored trajectories, one row per usable step.
-
-        For a trajectory with cells x_0 .. x_L and goal g = x_L, step t (0 <= t < L) gives:
-        the high level's target, the window action of x_min(t+c, L) seen from x_t, with
-        condition (x_t, g); the low level's target a_t with condition (x_t, that sub-goal).
-        Steps whose target cell is x_t itself (the agent stayed or came back) are left out.
-        Keys: obs, high_cond, mask, high_action, low_cond, low_action.
-        """
-        c = self.geometry.radius
-        ids = {sid: i for i, sid in enumerate(self.structure_ids)}
-        cols: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("obs", "high_cond", "mask", "high_action", "low_cond", "low_action")
-        }
-        for d in demos:
-            L = len(d.actions)
-            if L == 0 or d.obs is None:
-                continue
-            x = cells_from_embedding(d.embeddings, self.height, self.width)  # (L+1, 2)
-            t = np.arange(L)
-            target = x[np.minimum(t + c, L)]
-            keep = (target != x[t]).any(axis=1)
-            if not keep.any():
-                continue
-            t, target = t[keep], target[keep]
-            s_local = ids.get(int(round(float(d.embeddings[0, -1]))))
-            if s_local is None:
-                continue
-            act = self.geometry.action_of(x[t], target)
-            mask = self.geometry.window_mask(np.full(t.size, s_local), x[t])
-            ok = (act >= 0) & mask[np.arange(t.size), np.maximum(act, 0)]
-            t, target, act, mask = t[ok], target[ok], act[ok], mask[ok]
-            hc = np.empty((t.size, COND_DIM), dtype=np.float32)
-            hc[:, 0:2] = x[t]
-            hc[:, 2:4] = x[L]
-            hc[:, 4] = 1.0
-            lc = hc.copy()
-            lc[:, 2:4] = target
-            cols["obs"].append(d.obs[t])
-            cols["high_cond"].append(hc)
-            cols["mask"].append(mask)
-            cols["high_action"].append(act)
-            cols["low_cond"].append(lc)
-            cols["low_action"].append(np.asarray(d.actions)[t].astype(np.int64))
-        if not cols["obs"]:
-            return {}
-        return {k: np.concatenate(v) for k, v in cols.items()}
-
-    def _sl(self) -> dict[str, tuple[float, float, int]]:
-        a = self.config.agent
-        out = {"high": (NAN, NAN, 0), "low": (NAN, NAN, 0)}
-        if len(self.buffer) < a.sl.min_demos:
-            return out
-        j = {k: num_sl_updates(self.sl_accuracy[k], a.sl) for k in ("high", "low")}
-        if max(j.values()) == 0:
-            return out
-        res: dict[str, list[tuple[float, float]]] = {"high": [], "low": []}
-        for u in range(max(j.values())):
-            demos = self.buffer.sample_uniform(a.sl.num_segments, with_obs=True)
-            data = self.sl_samples(demos)
-            if not data:
-                break
-            n = len(data["obs"])
-            pick = self.sl_rng.integers(0, n, size=min(a.hier.sl_samples, n))
-            for name, level, cond_key, mask_key, act_key in (
-                ("high", self.high, "high_cond", "mask", "high_action"),
-                ("low", self.low, "low_cond", None, "low_action"),
-            ):
-                if u >= j[name]:
-                    continue
-                res[name].append(
-                    self._sl_step(
-                        level,
-                        data["obs"][pick],
-                        data[cond_key][pick],
-                        None if mask_key is None else data[mask_key][pick],
-                        data[act_key][pick],
-                    )
-                )
-        for name, r in res.items():
-            if r:
-                loss, acc = (float(np.mean(v)) for v in zip(*r, strict=True))
-                out[name] = (loss, acc, len(r))
-                self.sl_accuracy[name] = acc
-        return out
-
-    def _sl_step(
-        self,
-        level: _Level,
-        obs: np.ndarray,
-        cond: np.ndarray,
-        mask: np.ndarray | None,
-        actions: np.ndarray,
-    ) -> tuple[float, float]:
-        """One gradient step on -log pi(target); returns (loss, accuracy before the step)."""
-        sl = self.config.agent.sl
-        dev = self.device
-        dist, _ = level.net.dist_value(
-            _tensor(obs, dev), _tensor(cond, dev), None if mask is None else _tensor(mask, dev)
-        )
-        target = _tensor(actions, dev)
-        loss = -dist.log_prob(target).mean()
-        acc = float((dist.mode() == target).float().mean())
-        saved = [g["lr"] for g in level.opt.param_groups]
-        if sl.lr is not None:
-            for g in level.opt.param_groups:
-                g["lr"] = sl.lr
-        try:
-            guarded_step(
-                level.opt, loss, level.net.parameters(), sl.max_grad_norm,
-                f"{level.name} SL loss",
-            )  # fmt: skip
-        finally:
-            for g, lr in zip(level.opt.param_groups, saved, strict=True):
-                g["lr"] = lr
-        return float(loss.detach()), acc
+        """The supervised targets of C.9 from stored trajectories
+        (:meth:`hdtsil.agents.learner.SubgoalImitation.samples`)."""
+        return self.imitation.samples(demos)
 
     # ------------------------------------------------------------------ acting, evaluation
 
@@ -577,9 +407,7 @@ class HierarchicalDTSIL(AgentBase):
         state = {
             "collector": self.collector.state_dict(),
             "buffer": self.buffer.state_dict(),
-            "ppo_rng": self.ppo_rng.bit_generator.state,
-            "sl_rng": self.sl_rng.bit_generator.state,
-            "sl_accuracy": dict(self.sl_accuracy),
+            "learner": self.learner.state_dict(),
             "window": self.window.state_dict(),
             "structure_windows": {int(k): list(v) for k, v in self.structure_windows.items()},
             "next_eval": float(self.next_eval),  # inf without periodic evaluation
@@ -609,9 +437,14 @@ class HierarchicalDTSIL(AgentBase):
         if "cells" in collector:  # written by the former two-level collector
             collector = from_two_level_state(collector, self.geometry.num_actions)
         self.collector.load_state_dict(collector)
-        restore_generator(self.ppo_rng, state["ppo_rng"], "ppo_rng")
-        restore_generator(self.sl_rng, state["sl_rng"], "sl_rng")
-        self.sl_accuracy = dict(state["sl_accuracy"])
+        learner = state.get("learner")
+        if learner is None:  # written before the one learner: the agent held its streams
+            acc = state["sl_accuracy"]
+            learner = {
+                "ppo_rng": state["ppo_rng"], "sl_rng": state["sl_rng"],
+                "sl_accuracy": {HIGH: acc["high"], LOW: acc["low"]}, "sil_buffer": None,
+            }  # fmt: skip
+        self.learner.load_state_dict(learner)
         self.window.load_state_dict(state["window"])
         for k, v in state["structure_windows"].items():
             self.structure_windows[int(k)] = deque((float(x) for x in v), maxlen=self.config.window)

@@ -155,6 +155,39 @@ def gae(
     return adv.astype(np.float32), (adv + values).astype(np.float32)
 
 
+def decision_gae(
+    env: np.ndarray,
+    rewards: np.ndarray,
+    values: np.ndarray,
+    durations: np.ndarray,
+    terminal: np.ndarray,
+    next_values: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """GAE over semi-MDP decisions, in time order within each world ``env`` (K,).
+
+    For decision j (its world's next decision j+1, or for the last one ``next_values[j]``, the
+    value of the decision that follows it and has not finished):
+    ``delta_j = R_j + gamma^d_j (1 - term_j) V_next - V_j`` and
+    ``A_j = delta_j + (gamma lam)^d_j (1 - term_j) A_{j+1}`` (A after the last one: 0).
+    """
+    adv = np.zeros(len(rewards), dtype=np.float64)
+    for e in np.unique(env):
+        idx = np.flatnonzero(env == e)  # time order
+        next_adv = 0.0
+        next_v = float(next_values[idx[-1]])
+        for j in idx[::-1]:
+            cont = 0.0 if terminal[j] else 1.0
+            g = gamma ** float(durations[j])
+            delta = rewards[j] + g * cont * next_v - values[j]
+            next_adv = delta + (gamma * lam) ** float(durations[j]) * cont * next_adv
+            adv[j] = next_adv
+            next_v = float(values[j])
+    ret = (adv + values).astype(np.float32)
+    return adv.astype(np.float32), ret
+
+
 # --------------------------------------------------------------------------------- batches
 
 

@@ -16,10 +16,11 @@ import torch
 import tasks
 from hdtsil import HierarchicalDTSIL
 from hdtsil.buffer import BufferConfig, Demo, Episode, TrajectoryBuffer
-from hdtsil.collect.hierarchy import decision_gae, greedy_levels, greedy_mode, visible_cells
+from hdtsil.collect.hierarchy import greedy_levels, greedy_mode, visible_cells
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import ConfigError, apply_overrides, default_config
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.learn.ppo import decision_gae
 from hdtsil.nets.hier import (
     Level,
     ReachNet,
