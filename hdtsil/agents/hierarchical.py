@@ -57,9 +57,10 @@ from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.flat import _resolve_config, resolve_task
 from hdtsil.agents.learner import HIGH, LOW, EpisodeWindow, Learner, PPOLevel, SubgoalImitation
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.collect.build import build_hierarchy_collector, build_levels
+from hdtsil.collect.build import build_hierarchy_collector, build_levels, level_modules
 from hdtsil.collect.collector import Collector
 from hdtsil.collect.hierarchy import from_two_level_state
+from hdtsil.collect.remote import RemoteCollector
 from hdtsil.collect.subgoals import SubgoalGeometry, cells_from_embedding
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
 from hdtsil.config.algos import algo_spec
@@ -134,11 +135,6 @@ class HierarchicalDTSIL(AgentBase):
         a = cfg.agent
         if a.algo != "hdtsil":
             raise ConfigError(f"HierarchicalDTSIL needs agent.algo 'hdtsil', got {a.algo!r}")
-        if cfg.collectors:
-            raise ConfigError(
-                f"RunConfig.collectors is {cfg.collectors}: collector workers serve the flat "
-                "agent only; the hierarchical agent collects in its own process (collectors=0)"
-            )
         self.structures = tuple(self.task.structures)
         self.structure_ids = tuple(getattr(self.task, "structure_ids", ()) or ())
         if not self.structures or len(self.structure_ids) != len(self.structures):
@@ -160,14 +156,22 @@ class HierarchicalDTSIL(AgentBase):
         h = a.hier
         self.height, self.width = self.structures[0].shape
         self.geometry = SubgoalGeometry(self.structures, h.horizon)
-        env = self._make_env(self.task, a.num_envs)
+        # With collector workers the learner's process steps no env: one env gives the spaces.
+        env = self._make_env(self.task, 1 if cfg.collectors else a.num_envs)
         self.obs_shape = tuple(env.single_observation_space.shape)
         high, low = build_levels(env, self.geometry, h, seeds.policy_init, self.device)
         self.high = _Level(HIGH, high, make_optimizer(high, a.ppo))
         self.low = _Level(LOW, low, make_optimizer(low, a.ppo))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
         self._seed_from_config()
-        self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
+        self.collector: Collector | RemoteCollector
+        if cfg.collectors:
+            close = getattr(env, "close", None)
+            if callable(close):
+                close()
+            self.collector = RemoteCollector(self.task, cfg, self.buffer, level_modules(high, low))
+        else:
+            self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
         self.imitation = SubgoalImitation(self.geometry, self.structure_ids, h.sl_samples)
         self.learner = Learner(
             [
@@ -434,7 +438,7 @@ class HierarchicalDTSIL(AgentBase):
             level.opt.load_state_dict(ckpt.optimizer[name])
         self.buffer.load_state_dict(state["buffer"])  # the collector and goal source hold it
         collector = state["collector"]
-        if "cells" in collector:  # written by the former two-level collector
+        if "cells" in collector:  # written by the former two-level collector (in process)
             collector = from_two_level_state(collector, self.geometry.num_actions)
         self.collector.load_state_dict(collector)
         learner = state.get("learner")

@@ -9,6 +9,7 @@ from dataclasses import replace
 from typing import Any
 
 import torch
+from torch import nn
 
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.collect.collector import Collector
@@ -192,6 +193,12 @@ def build_levels(
     return high, low
 
 
+def level_modules(high: Level, low: Level) -> nn.ModuleDict:
+    """The two levels as one module (``high.*``, ``low.*``): the weights the learner sends to
+    collector workers."""
+    return nn.ModuleDict({"high": high, "low": low})  # type: ignore[dict-item]
+
+
 def build_hierarchy_collector(
     env: Any,
     spec: EmbeddingSpec,
@@ -205,18 +212,22 @@ def build_hierarchy_collector(
     learn: bool,
     seed: int,
     deterministic: bool | str = False,
+    torch_seed: int | None = None,
+    random_seed: int | None = None,
 ) -> Collector:
     """The collector of the hierarchical agent: the two-level controller, the long-term goal
     source (the buffer's, or zero-shot when ``buffer`` is None: the gold the observation
     shows) and the sub-goal reward. Env i is reset with ``seed + i``; the levels sample with
-    ``seed + 1`` (torch), the uniform sub-goals use ``seed + 2``. Finished episodes go to the
-    buffer (none without one)."""
+    ``torch_seed`` (default ``seed + 1``), the uniform sub-goals use ``random_seed`` (default
+    ``seed + 2``). Finished episodes go to the buffer (none without one)."""
     mech = SubgoalMechanics(
         geometry, env.num_envs, hier.goal_bonus, hier.reach_reward, hier.env_reward_scale
     )
     goals = GoalSource(buffer, mech, GOLD_COLOR, hier.gold_reward, zero_shot=buffer is None)
     controller = TwoLevelController(
-        high, low, geometry, mech, env.single_observation_space, seed + 1, seed + 2,
+        high, low, geometry, mech, env.single_observation_space,
+        seed + 1 if torch_seed is None else torch_seed,
+        seed + 2 if random_seed is None else random_seed,
         learns=learn, deterministic=deterministic,
     )  # fmt: skip
     return Collector(

@@ -1,46 +1,9 @@
-"""Collector workers feeding one learner: ``RunConfig.collectors = K`` (Ray actors, the ``dist``
-extra, or the same workers in-process with ``collector_backend = "inline"``).
-
-The learner's process keeps the policy that learns, the optimiser, the trajectory buffer (with
-its observations, for supervised imitation) and the SIL replay. Each of the K workers owns
-
-- its share of the envs: worker w steps envs ``w n .. (w + 1) n - 1`` of the run's
-  ``agent.num_envs`` (n = num_envs / K), seeded as in one process (env i: ``seeds.env + i``);
-- a copy of the policy, given the learner's weights at the start of every rollout;
-- a DemoFollower and a *replica* of the buffer without observations, from which it samples the
-  demonstrations of its episodes with a generator of its own;
-- a :class:`hdtsil.collect.collector.Collector` over them, with no episode sinks.
-
-One iteration (:meth:`RemoteCollector.collect`) is synchronous by default, like the in-process
-loop (collect with the current weights, then update): every worker collects T steps of its envs;
-the learner concatenates the rollouts along the env axis in worker order (the PPO batch has
-the same shape as with one process), adds the finished episodes to its buffer in worker order,
-and sends the same episodes (embeddings, actions, rewards) to every replica with the next
-rollout request, so each replica applies the updates the learner applied, in the same order,
-and holds the same cells, visit counts and trajectories (``tests/hdtsil/test_remote.py``).
-
-Where this departs from one process (docs/training.md): an episode that finishes in iteration
-k is in the learner's buffer at the end of k and in the replicas from k + 1, so demos sampled
-during k do not see it (in one process they do from the next step). For PPO+EXP each worker
-starts a rollout from the learner's visit counts and adds its own visits; the learner sums the
-workers' new visits at the end of the rollout. Random streams are per worker, so a run with K
-workers is reproducible for that K, and the Ray and inline backends give the same run.
-
-With ``RunConfig.collector_overlap`` the workers collect the next rollout while the learner
-updates on this one: :meth:`RemoteCollector.collect` returns rollout k and at once sends the
-request for rollout k + 1, with the weights the learner holds then (before its update on
-rollout k), so rollout k + 1 comes from the policy one update behind the one that learns from
-it (PPO's ratio is taken against the policy that acted, so the clipped objective stays that of
-the behaviour policy). Everything else is sent as without overlap: the episodes and visit
-counts of rollout k reach the workers with the request for k + 1, and that rollout reads the
-exploration schedule at the progress it will be learned at. The lag is fixed, not a matter of
-timing, so an overlapped run is as reproducible as a synchronous one (inline == Ray).
-
-Checkpoints hold each worker's collector state (envs, followers, recurrent states, random
-generators, episodes in progress) and its replica's generator; a restored run rebuilds the
-replicas from the restored buffer, which then equals what the replicas held. With overlap,
-the rollout collected ahead is waited for and stored in the checkpoint too (the workers' states
-are those after it), so a resumed run learns from it next, as the uninterrupted run does.
+"""Collector workers feeding one learner (``RunConfig.collectors = K``), for both agents: Ray
+actors (the ``dist`` extra) or the same workers in this process (``collector_backend =
+"inline"``). A :class:`CollectorWorker` owns its share of the envs, copies of the networks, a
+replica of the buffer and a collector over them; :class:`RemoteCollector` stands where the
+agent's collector stands. The design, its guarantees (Ray == inline, exact resume) and the
+policy lag are in docs/training.md ("Collector workers").
 """
 
 from __future__ import annotations
@@ -53,9 +16,19 @@ import numpy as np
 import torch
 
 from hdtsil.buffer import Episode, TrajectoryBuffer
-from hdtsil.collect.build import build_collector, build_policy, collector_options, make_follower
+from hdtsil.collect.build import (
+    build_collector,
+    build_hierarchy_collector,
+    build_levels,
+    build_policy,
+    collector_options,
+    level_modules,
+    make_follower,
+)
 from hdtsil.collect.collector import CollectResult, FinishedEpisode, Rollout
 from hdtsil.collect.control import CellCounter, CountBonusReward
+from hdtsil.collect.hierarchy import Decisions
+from hdtsil.collect.subgoals import SubgoalGeometry
 from hdtsil.config import ConfigError, RunConfig, component_seeds
 from hdtsil.config.algos import algo_spec
 from hdtsil.runtime import configure, init_ray
@@ -81,6 +54,21 @@ def merge_rollouts(rollouts: Sequence[Rollout]) -> Rollout:
     return Rollout(**out)
 
 
+def merge_decisions(parts: Sequence[Decisions], envs_per_worker: int) -> Decisions:
+    """The high level's decisions of several workers, in worker order, their worlds numbered
+    as in the learner's env axis (worker w's world i is ``w * envs_per_worker + i``)."""
+    out: dict[str, Any] = {}
+    for name in Decisions._fields:
+        values = [getattr(d, name) for d in parts]
+        if name in ("subgoals", "subgoals_reached"):
+            out[name] = int(sum(values))
+        elif name == "env":
+            out[name] = np.concatenate([v + w * envs_per_worker for w, v in enumerate(values)])
+        else:
+            out[name] = np.concatenate(values)
+    return Decisions(**out)
+
+
 def worker_seeds(seed: int, index: int) -> tuple[int, int, int]:
     """(action, explore, demo sampling) seeds of worker ``index`` of a run seeded ``seed``."""
     s = np.random.SeedSequence([int(seed), int(index), 0xC011EC7]).generate_state(3)
@@ -95,7 +83,8 @@ def replica_state(buffer: TrajectoryBuffer) -> dict[str, Any]:
 
 
 class CollectorWorker:
-    """One worker's envs, policy copy, follower, buffer replica and collector (module doc).
+    """One worker's envs, network copies, buffer replica and collector (docs/training.md):
+    the flat agent's policy and demo follower, or the hierarchy's two levels and goal source.
 
     Args:
         task: the run's task (a :class:`tasks.TaskSpec`).
@@ -118,23 +107,35 @@ class CollectorWorker:
         env = task.make_vector_env(n, **task.env_options(config.task_options))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=self.buffer_seed)
         self._load_replica(buffer_state, None)
-        self.policy = None
-        if algo.learns:
-            self.policy = build_policy(spec, env, a, algo, seeds.policy_init)
+        env_seed = seeds.env + self.index * n  # env i of the run gets seeds.env + i
+        self.policy: torch.nn.Module | None = None
+        if algo.agent == "hierarchical":
+            geometry = SubgoalGeometry(tuple(task.structures), a.hier.horizon)
+            high, low = build_levels(env, geometry, a.hier, seeds.policy_init)
+            self.policy = level_modules(high, low)
             self.policy.requires_grad_(False)
-        follower = make_follower(spec, a, n) if algo.uses_demo else None
-        self.collector = build_collector(
-            env,
-            spec,
-            algo,
-            self.buffer,
-            self.policy,
-            follower,
-            env_seed=seeds.env + self.index * n,
-            action_seed=action_seed,
-            random_seed=explore_seed,
-            **collector_options(task, a, algo),
-        )
+            self.collector = build_hierarchy_collector(
+                env, spec, geometry, high, low, self.buffer, a.hier, num_steps=a.rollout_steps,
+                record_obs=a.buffer.store_obs, learn=True, seed=env_seed,
+                torch_seed=action_seed, random_seed=explore_seed,
+            )  # fmt: skip
+        else:
+            if algo.learns:
+                self.policy = build_policy(spec, env, a, algo, seeds.policy_init)
+                self.policy.requires_grad_(False)
+            follower = make_follower(spec, a, n) if algo.uses_demo else None
+            self.collector = build_collector(
+                env,
+                spec,
+                algo,
+                self.buffer,
+                self.policy,
+                follower,
+                env_seed=env_seed,
+                action_seed=action_seed,
+                random_seed=explore_seed,
+                **collector_options(task, a, algo),
+            )
         self.collector.sinks = []  # finished episodes go to the learner
         reward = self.collector.reward
         self.counts = isinstance(reward, CountBonusReward)
@@ -253,16 +254,17 @@ class _RayWorkers:
 
 
 class RemoteCollector:
-    """Stands where a :class:`hdtsil.collect.collector.Collector` stands in the flat agent:
+    """Stands where a :class:`hdtsil.collect.collector.Collector` stands in an agent:
     :meth:`collect`, ``action_space``, :meth:`state_dict` / :meth:`load_state_dict`, with the
-    envs stepped by ``config.collectors`` workers (module doc).
+    envs stepped by ``config.collectors`` workers (docs/training.md).
 
     Args:
         task: the run's task.
         config: the run's config (``collectors`` >= 1).
         buffer: the learner's trajectory buffer; finished episodes are added to it.
-        policy: the learner's policy (None for a method that does not learn): its weights go
-            to the workers before every rollout.
+        policy: the learner's networks (the flat agent's policy; the hierarchy's
+            :func:`~hdtsil.collect.build.level_modules`; None for a method that does not
+            learn): their weights go to the workers with every rollout request.
     """
 
     def __init__(
@@ -322,11 +324,13 @@ class RemoteCollector:
         ]
         rollouts = [res.rollout for res, _ in outs]
         rollout = None if rollouts[0] is None else merge_rollouts(rollouts)
+        parts = [res.decisions for res, _ in outs]
+        decisions = None if parts[0] is None else merge_decisions(parts, self.envs_per_worker)
         steps = sum(res.steps for res, _ in outs)
         if self.overlap:  # the progress this rollout ahead will be learned at
             total = self.config.total_steps
             self._submit(min(progress + steps / total, 1.0) if total > 0 else 1.0)
-        return CollectResult(rollout=rollout, episodes=episodes, steps=steps)
+        return CollectResult(rollout, episodes, steps, decisions)
 
     def _submit(self, progress: float) -> None:
         """Send every worker the request for its next rollout: the learner's weights now, the
@@ -413,7 +417,11 @@ def _result_state(res: CollectResult) -> dict[str, Any]:
         }  # fmt: skip
         episodes.append(d)
     rollout = None if res.rollout is None else res.rollout._asdict()
-    return {"rollout": rollout, "episodes": episodes, "steps": int(res.steps)}
+    decisions = None if res.decisions is None else res.decisions._asdict()
+    return {
+        "rollout": rollout, "episodes": episodes, "steps": int(res.steps),
+        "decisions": decisions,
+    }  # fmt: skip
 
 
 def _result_from_state(state: dict[str, Any]) -> CollectResult:
@@ -424,4 +432,6 @@ def _result_from_state(state: dict[str, Any]) -> CollectResult:
         d["episode"] = Episode(**d["episode"])
         episodes.append(FinishedEpisode(**d))
     rollout = None if state["rollout"] is None else Rollout(**state["rollout"])
-    return CollectResult(rollout=rollout, episodes=episodes, steps=int(state["steps"]))
+    decisions = state.get("decisions")
+    decisions = None if decisions is None else Decisions(**decisions)
+    return CollectResult(rollout, episodes, int(state["steps"]), decisions)

@@ -220,10 +220,9 @@ class RunConfig:
     progress: bool = True
     """Show a progress bar."""
     collectors: int = 0
-    """Collector workers stepping the envs (the flat agent; :mod:`hdtsil.collect.remote`): 0
-    collects
-    in the learner's process; K >= 1 splits ``agent.num_envs`` over K workers, each with its
-    own copy of the policy and a replica of the buffer, feeding this one learner."""
+    """Collector workers stepping the envs (both agents; :mod:`hdtsil.collect.remote`): 0
+    collects in the learner's process; K >= 1 splits ``agent.num_envs`` over K workers, each
+    with its own copy of the networks and a replica of the buffer, feeding this one learner."""
     collector_backend: str = "ray"
     """Where the workers run: ``ray`` (Ray actors, one CPU each; the ``dist`` extra) or
     ``inline`` (the same workers called in turn in this process, for tests and debugging:

@@ -480,8 +480,8 @@ def test_refuses_flat_tasks_and_vector_observations():
         HierarchicalDTSIL("deepsea10", replace(tiny_config(), task="deepsea10"))
     with pytest.raises(ConfigError, match="obs_type"):
         HierarchicalDTSIL("train12", tiny_config(**{"task.obs_type": "vector"}))
-    with pytest.raises(ConfigError, match="collector workers serve the flat agent only"):
-        HierarchicalDTSIL("train12", replace(tiny_config(), collectors=2))
+    with pytest.raises(ConfigError, match="collectors must divide agent.num_envs"):
+        HierarchicalDTSIL("train12", replace(tiny_config(), collectors=3))
 
 
 # ----------------------------------------------------------------------------- PettingZoo

@@ -1,11 +1,12 @@
-"""Collector workers (hdtsil.collect.remote): merged rollouts, replicas equal to the learner's
-buffer,
-exact resume, summed PPO+EXP counts, and the Ray backend giving the inline backend's run."""
+"""Collector workers (hdtsil.collect.remote), for the flat and the hierarchical agent: merged
+rollouts (and decisions), replicas equal to the learner's buffer, exact resume, the overlap's
+fixed policy lag, summed PPO+EXP counts, and the Ray backend giving the inline backend's run."""
 
 from __future__ import annotations
 
 import copy
 from collections import defaultdict
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,13 +15,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import tasks
-from hdtsil import FlatDTSIL
+from hdtsil import FlatDTSIL, HierarchicalDTSIL
 from hdtsil.buffer import Episode, TrajectoryBuffer
 from hdtsil.collect.collector import Rollout
 from hdtsil.collect.control import CellCounter
-from hdtsil.collect.remote import merge_rollouts, replica_state, worker_seeds
+from hdtsil.collect.remote import RemoteCollector, merge_rollouts, replica_state, worker_seeds
 from hdtsil.config import ConfigError
 from tests.hdtsil.test_agents import _same, _strip, save_load_continues_exactly, small_config
+from tests.hdtsil.test_hierarchical import tiny_config
 from tests.hypothesis_profiles import examples
 
 
@@ -228,3 +230,104 @@ def test_atari_workers_send_observations_only_to_the_learner():
     for entries in agent.collector.replica_entries():
         assert _entries(entries) == _entries(agent.buffer.entries("stored"))
         assert all(e.demo.obs is None for e in entries)
+
+
+# ----------------------------------------------------------------------------- the hierarchy
+
+
+def _hier_cfg(backend: str = "inline", overlap: bool = False):
+    return tiny_config(collectors="2", collector_backend=backend, collector_overlap=str(overlap))
+
+
+def _hier_rows(agent, k: int) -> list[tuple]:
+    """k iterations' metrics rows without the timing columns (NaN as a string)."""
+    out = []
+    for _ in range(k):
+        m = replace(agent.iterate(), time_s=0.0, steps_per_s=0.0)
+        out.append(tuple("nan" if v != v else v for v in m.values(agent.extra_columns)))
+    return out
+
+
+def _same_nets(a, b) -> bool:
+    pairs = zip(
+        [*a.high.net.parameters(), *a.low.net.parameters()],
+        [*b.high.net.parameters(), *b.low.net.parameters()],
+        strict=True,
+    )
+    return all(torch.equal(p, q) for p, q in pairs)
+
+
+def test_hierarchy_replicas_hold_the_learners_buffer_and_decisions_name_their_worlds():
+    agent = HierarchicalDTSIL("train12", _hier_cfg())
+    rows = [agent.iterate() for _ in range(4)]
+    assert rows[-1].env_steps == 4 * 64 and rows[-1].num_cells > 1
+    want = _entries(agent.buffer.entries("stored"))
+    for got in agent.collector.replica_entries():
+        assert _entries(got) == want
+    res = agent.collector.collect(agent.progress)
+    assert {fe.env_id for fe in res.episodes} <= set(range(4))
+    assert res.rollout.subgoal.shape == (16, 4, 5) and res.rollout.subgoal_done.shape == (16, 4)
+    d = res.decisions
+    assert set(d.env.tolist()) <= set(range(4)) and d.subgoals >= len(d.actions)
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_hierarchy_workers_resume_exactly(tmp_path, overlap):
+    a = HierarchicalDTSIL("train12", _hier_cfg(overlap=overlap))
+    _hier_rows(a, 2)
+    a.save(tmp_path / "a.pt")
+    rest_a = _hier_rows(a, 2)
+    b = HierarchicalDTSIL.load(tmp_path / "a.pt")
+    assert isinstance(b.collector, RemoteCollector)
+    assert _hier_rows(b, 2) == rest_a
+    assert _same_nets(a, b) and a.buffer.to_bytes() == b.buffer.to_bytes()
+
+
+def test_hierarchy_overlap_collects_with_the_weights_from_before_the_last_update():
+    """As the flat agent's: rollout k + 1 (the low level's log-probabilities) comes from the
+    weights learned up to update k - 1, not from those that learn from it."""
+    agent = HierarchicalDTSIL("train12", _hier_cfg(overlap=True))
+    low = agent.low.net
+    snapshots, batches = [], []
+    update = agent.learner.update
+
+    def recording_update(result):
+        snapshots.append(copy.deepcopy(low.state_dict()))
+        batches.append(result.rollout)
+        return update(result)
+
+    agent.learner.update = recording_update
+    for _ in range(4):
+        agent.iterate()
+
+    def log_probs(weights, r):
+        ref = copy.deepcopy(low)
+        ref.load_state_dict(weights)
+        with torch.no_grad():
+            return (
+                ref.dist_value(r.obs, r.subgoal, None)[0]
+                .log_prob(torch.as_tensor(r.actions))
+                .numpy()
+            )
+
+    for k in range(1, 4):
+        r = batches[k]
+        np.testing.assert_allclose(log_probs(snapshots[k - 1], r), r.log_probs, atol=1e-5)
+        assert not np.allclose(log_probs(snapshots[k], r), r.log_probs, atol=1e-5)
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_hierarchy_ray_actors_give_the_inline_run(overlap):
+    pytest.importorskip("ray")
+    import ray
+
+    inline = HierarchicalDTSIL("train12", _hier_cfg("inline", overlap))
+    want = _hier_rows(inline, 3)
+    try:
+        remote = HierarchicalDTSIL("train12", _hier_cfg("ray", overlap))
+        got = _hier_rows(remote, 3)
+        remote.collector.close()
+    finally:
+        ray.shutdown()
+    assert got == want
+    assert _same_nets(inline, remote) and inline.buffer.to_bytes() == remote.buffer.to_bytes()
