@@ -10,8 +10,8 @@ each phase is measured around the collector and the learner's parts (PPO, SL, SI
 - ``ppo``: the plain PPO baseline in the same loop (no demonstrations, no SL);
 - ``ppo_sil``, ``dtra``: with ``--all``;
 - ``hdtsil``: the hierarchical agent (:class:`hdtsil.HierarchicalDTSIL`, ``--task train12``),
-  its phases the two-level collector, the low and the high level's PPO and the supervised
-  updates of both levels.
+  its phases the collector (two-level controller), the low and the high level's PPO updates
+  and the supervised updates of both levels.
 
 ``--from RUN_DIR`` (hierarchical agent) times iterations of the agent of a run's checkpoint
 instead of a fresh one: the state late in a run (a full buffer, exploitation, more high-level
@@ -181,13 +181,28 @@ def _bench_hierarchical(
         agent.next_eval = math.inf  # no periodic test evaluation inside the timed iterations
     for _ in range(warmup):
         agent.iterate()
-    timers = {"collect": PhaseTimer(agent.collector.collect)}
+    import hdtsil.agents.learner as loop
+
+    ppo = loop.ppo_update
+    timers = {
+        "collect": PhaseTimer(agent.collector.collect),
+        "ppo_low": PhaseTimer(ppo),
+        "ppo_high": PhaseTimer(ppo),
+        "sl": PhaseTimer(agent.learner.imitation.update),
+    }
+
+    def ppo_of_level(net, opt, batch, config, rng, loss_name="PPO loss"):  # type: ignore[no-untyped-def]
+        timer = timers["ppo_high" if loss_name.startswith(loop.HIGH) else "ppo_low"]
+        return timer(net, opt, batch, config, rng, loss_name)
+
     agent.collector.collect = timers["collect"]  # type: ignore[method-assign]
-    for phase in ("ppo_low", "ppo_high", "sl"):
-        timers[phase] = PhaseTimer(getattr(agent, f"_{phase}"))
-        setattr(agent, f"_{phase}", timers[phase])
+    agent.learner.imitation.update = timers["sl"]  # type: ignore[method-assign]
     steps0 = agent.env_steps
-    wall, sl_updates = _timed(agent, iters)
+    loop.ppo_update = ppo_of_level
+    try:
+        wall, sl_updates = _timed(agent, iters)
+    finally:
+        loop.ppo_update = ppo
     row = _record(
         name, "hdtsil", overrides, iters, agent.config.agent.batch_size, wall, timers,
         sl_updates, agent,

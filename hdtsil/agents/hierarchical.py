@@ -1,42 +1,12 @@
-"""HierarchicalDTSIL: DTSIL's hierarchical multi-task agent on suites of mazes (Appendix C.9).
-
-::
+"""HierarchicalDTSIL: DTSIL's hierarchical multi-task agent on suites of mazes (Appendix C.9), a
+configuration of the shared collector (two-level controller, goal source, sub-goal reward) and
+learner (two PPO levels, the relabelled supervised objective); docs/hierarchy.md::
 
     from hdtsil import HierarchicalDTSIL
     agent = HierarchicalDTSIL("train12", seed=0, total_steps=3_000_000)
     agent.train(run_dir="runs/h")                 # the shared run driver: metrics, checkpoints
     result = agent.evaluate(100, task="test6")     # zero-shot on the 6 unseen structures
     agent.save("agent.pt"); agent = HierarchicalDTSIL.load("agent.pt")
-
-Every episode draws one structure of the suite, a start and a gold cell from its regions.
-Observations are the RGB image of the map. At every episode start a long-term goal g is drawn
-from the trajectory buffer, whose entries are grouped by structure id (``buffer.group_dims``):
-an entry of the same structure, rarely visited ones for exploration (1/sqrt(n)), the best for
-exploitation with probability p(progress) (Alg. 2); g is the entry's end cell, given to the
-high level as a gray image marking it (only a location: what the high level has to reach is a
-place on the map it sees; the cumulative reward of the entry is what the buffer compares). An
-exploitation draw of a trajectory that found the gold aims at the gold the observation shows,
-since the gold's cell changes per episode; zero-shot evaluation on unseen structures does the
-same for every episode (the buffer is neither read nor written there).
-
-Every sub-goal the high level proposes (a cell 1 to c steps away, :mod:`hdtsil.collect.subgoals`)
-lasts until reached or c steps; the low level is rewarded only for reaching it, the high level
-by the scaled environment reward plus a bonus on reaching g. Once g is reached (or when there
-is none) sub-goals are drawn at random among the valid ones: the hierarchy explores beyond
-the frontier, and every finished episode enters the buffer.
-
-One iteration (:meth:`HierarchicalDTSIL.iterate`): the two-level collector steps all worlds
-for ``ppo.num_steps`` steps (:class:`hdtsil.collect.hierarchy.TwoLevelCollector`); the shared PPO
-(:func:`hdtsil.learn.ppo.ppo_update`) updates the low level on the rollout and the high level on
-its finished decisions; then the supervised objective of C.9 on buffer trajectories: for a
-stored trajectory with goal g = its final cell, at step t the correct high-level action is the
-cell reached at t + c (the last cell if sooner) and the correct low-level action is a_t under
-that sub-goal; J updates of each, J adaptive on its last accuracy (Table 1).
-
-Runs go through the shared run driver (:func:`hdtsil.agents.driver.train`): same progress bar,
-metrics.csv (with the extra columns of :attr:`HierarchicalDTSIL.extra_columns`),
-checkpoints, ``--resume``. With ``hier.eval_every`` the agent evaluates zero-shot on
-``hier.eval_task`` at that interval and logs the test-set columns.
 """
 
 from __future__ import annotations
