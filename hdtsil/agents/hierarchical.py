@@ -38,6 +38,7 @@ from hdtsil.learn.ppo import make_optimizer
 from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
+from maze_generator.scoring import score_zero_shot
 
 NAN = float("nan")
 
@@ -356,8 +357,6 @@ class HierarchicalDTSIL(AgentBase):
         )
 
     def _periodic_eval(self) -> dict[str, float]:
-        from maze_generator.scoring import score_zero_shot
-
         h = self.config.agent.hier
         task = resolve_task(h.eval_task)
         res = self.evaluate(
