@@ -1,42 +1,12 @@
-"""HierarchicalDTSIL: DTSIL's hierarchical multi-task agent on suites of mazes (Appendix C.9).
-
-::
+"""HierarchicalDTSIL: DTSIL's hierarchical multi-task agent on suites of mazes (Appendix C.9), a
+configuration of the shared collector (two-level controller, goal source, sub-goal reward) and
+learner (two PPO levels, the relabelled supervised objective); docs/hierarchy.md::
 
     from hdtsil import HierarchicalDTSIL
     agent = HierarchicalDTSIL("train12", seed=0, total_steps=3_000_000)
     agent.train(run_dir="runs/h")                 # the shared run driver: metrics, checkpoints
     result = agent.evaluate(100, task="test6")     # zero-shot on the 6 unseen structures
     agent.save("agent.pt"); agent = HierarchicalDTSIL.load("agent.pt")
-
-Every episode draws one structure of the suite, a start and a gold cell from its regions.
-Observations are the RGB image of the map. At every episode start a long-term goal g is drawn
-from the trajectory buffer, whose entries are grouped by structure id (``buffer.group_dims``):
-an entry of the same structure, rarely visited ones for exploration (1/sqrt(n)), the best for
-exploitation with probability p(progress) (Alg. 2); g is the entry's end cell, given to the
-high level as a gray image marking it (only a location: what the high level has to reach is a
-place on the map it sees; the cumulative reward of the entry is what the buffer compares). An
-exploitation draw of a trajectory that found the gold aims at the gold the observation shows,
-since the gold's cell changes per episode; zero-shot evaluation on unseen structures does the
-same for every episode (the buffer is neither read nor written there).
-
-Every sub-goal the high level proposes (a cell 1 to c steps away, :mod:`hdtsil.collect.subgoals`)
-lasts until reached or c steps; the low level is rewarded only for reaching it, the high level
-by the scaled environment reward plus a bonus on reaching g. Once g is reached (or when there
-is none) sub-goals are drawn at random among the valid ones: the hierarchy explores beyond
-the frontier, and every finished episode enters the buffer.
-
-One iteration (:meth:`HierarchicalDTSIL.iterate`): the two-level collector steps all worlds
-for ``ppo.num_steps`` steps (:class:`hdtsil.collect.hierarchy.TwoLevelCollector`); the shared PPO
-(:func:`hdtsil.learn.ppo.ppo_update`) updates the low level on the rollout and the high level on
-its finished decisions; then the supervised objective of C.9 on buffer trajectories: for a
-stored trajectory with goal g = its final cell, at step t the correct high-level action is the
-cell reached at t + c (the last cell if sooner) and the correct low-level action is a_t under
-that sub-goal; J updates of each, J adaptive on its last accuracy (Table 1).
-
-Runs go through the shared run driver (:func:`hdtsil.agents.driver.train`): same progress bar,
-metrics.csv (with the extra columns of :attr:`HierarchicalDTSIL.extra_columns`),
-checkpoints, ``--resume``. With ``hier.eval_every`` the agent evaluates zero-shot on
-``hier.eval_task`` at that interval and logs the test-set columns.
 """
 
 from __future__ import annotations
@@ -50,30 +20,25 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from torch import nn
 
 from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
 from hdtsil.agents.flat import _resolve_config, resolve_task
-from hdtsil.agents.learner import EpisodeWindow
+from hdtsil.agents.learner import HIGH, LOW, EpisodeWindow, Learner, PPOLevel, SubgoalImitation
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.collect.hierarchy import (
-    GOLD_COLOR,
-    GoalSource,
-    HighBatch,
-    LowRollout,
-    TwoLevelCollector,
-)
-from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
+from hdtsil.collect.build import build_hierarchy_collector, build_levels, level_modules
+from hdtsil.collect.collector import Collector
+from hdtsil.collect.hierarchy import from_two_level_state
+from hdtsil.collect.remote import RemoteCollector
+from hdtsil.collect.subgoals import SubgoalGeometry, cells_from_embedding
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
-from hdtsil.learn.guards import guarded_step
-from hdtsil.learn.ppo import RolloutBatch, gae, make_optimizer, ppo_update
-from hdtsil.learn.sl import num_sl_updates
-from hdtsil.nets.hier import COND_DIM, ReachNet, SubgoalNet
+from hdtsil.config.algos import algo_spec
+from hdtsil.learn.ppo import make_optimizer
+from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
-from hdtsil.state.plain import restore_generator
+from maze_generator.scoring import score_zero_shot
 
 NAN = float("nan")
 
@@ -106,12 +71,8 @@ class ZeroShotResult(NamedTuple):
 
 class _Level(NamedTuple):
     name: str
-    net: nn.Module
+    net: Level
     opt: torch.optim.Optimizer
-
-
-def _tensor(a: np.ndarray, dev: torch.device) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(a)).to(dev)
 
 
 class HierarchicalDTSIL(AgentBase):
@@ -145,11 +106,6 @@ class HierarchicalDTSIL(AgentBase):
         a = cfg.agent
         if a.algo != "hdtsil":
             raise ConfigError(f"HierarchicalDTSIL needs agent.algo 'hdtsil', got {a.algo!r}")
-        if cfg.collectors:
-            raise ConfigError(
-                f"RunConfig.collectors is {cfg.collectors}: collector workers serve the flat "
-                "agent only; the hierarchical agent collects in its own process (collectors=0)"
-            )
         self.structures = tuple(self.task.structures)
         self.structure_ids = tuple(getattr(self.task, "structure_ids", ()) or ())
         if not self.structures or len(self.structure_ids) != len(self.structures):
@@ -171,26 +127,35 @@ class HierarchicalDTSIL(AgentBase):
         h = a.hier
         self.height, self.width = self.structures[0].shape
         self.geometry = SubgoalGeometry(self.structures, h.horizon)
-        env = self._make_env(self.task, a.num_envs)
-        obs_shape = tuple(env.single_observation_space.shape)
-        self.obs_shape = obs_shape
-        n_actions = int(env.single_action_space.n)
-        high = SubgoalNet(
-            self.height, self.width, h.horizon, h.iterations, h.channels, obs_shape,
-            seed=seeds.policy_init, reward_floor=h.reward_floor,
-        ).to(self.device)  # fmt: skip
-        low = ReachNet(
-            self.height, self.width, h.horizon, n_actions, h.low_units, obs_shape,
-            seed=seeds.policy_init + 1,
-        ).to(self.device)  # fmt: skip
-        self.high = _Level("high-level", high, make_optimizer(high, a.ppo))
-        self.low = _Level("low-level", low, make_optimizer(low, a.ppo))
+        # With collector workers the learner's process steps no env: one env gives the spaces.
+        env = self._make_env(self.task, 1 if cfg.collectors else a.num_envs)
+        self.obs_shape = tuple(env.single_observation_space.shape)
+        high, low = build_levels(env, self.geometry, h, seeds.policy_init, self.device)
+        self.high = _Level(HIGH, high, make_optimizer(high, a.ppo))
+        self.low = _Level(LOW, low, make_optimizer(low, a.ppo))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
         self._seed_from_config()
-        self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
-        self.ppo_rng = np.random.default_rng(seeds.ppo)
-        self.sl_rng = np.random.default_rng(seeds.sl)
-        self.sl_accuracy: dict[str, float | None] = {"high": None, "low": None}
+        self.collector: Collector | RemoteCollector
+        if cfg.collectors:
+            close = getattr(env, "close", None)
+            if callable(close):
+                close()
+            self.collector = RemoteCollector(self.task, cfg, self.buffer, level_modules(high, low))
+        else:
+            self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
+        self.imitation = SubgoalImitation(self.geometry, self.structure_ids, h.sl_samples)
+        self.learner = Learner(
+            [
+                PPOLevel(LOW, low, self.low.opt, "rollout", f"{LOW} PPO loss"),
+                PPOLevel(HIGH, high, self.high.opt, "decisions", f"{HIGH} PPO loss"),
+            ],
+            a,
+            algo_spec("hdtsil"),
+            self.buffer,
+            seeds.ppo,
+            seeds.sl,
+            self.imitation,
+        )
         self.window = EpisodeWindow(cfg.window)
         self.structure_windows = {sid: deque(maxlen=cfg.window) for sid in self.structure_ids}
         self.env_steps = 0
@@ -229,32 +194,21 @@ class HierarchicalDTSIL(AgentBase):
         learn: bool,
         geometry: SubgoalGeometry | None = None,
         deterministic: bool | str = False,
-    ) -> TwoLevelCollector:
+    ) -> Collector:
         a = self.config.agent
-        h = a.hier
-        geometry = self.geometry if geometry is None else geometry
-        mech = SubgoalMechanics(
-            geometry, env.num_envs, h.goal_bonus, h.reach_reward, h.env_reward_scale
-        )
-        goals = GoalSource(
-            buffer, self.height, self.width, GOLD_COLOR, h.gold_reward, zero_shot=buffer is None
-        )
-        return TwoLevelCollector(
+        return build_hierarchy_collector(
             env,
             self.spec,
-            geometry,
-            mech,
+            self.geometry if geometry is None else geometry,
             self.high.net,
             self.low.net,
-            goals,
-            sinks=[buffer] if buffer is not None else [],
+            buffer,
+            a.hier,
             num_steps=a.rollout_steps,
             record_obs=learn and a.buffer.store_obs,
             learn=learn,
             seed=seed,
             deterministic=deterministic,
-            gamma=a.ppo.gamma,
-            lam=a.ppo.lam,
         )
 
     # ------------------------------------------------------------------ training
@@ -263,24 +217,24 @@ class HierarchicalDTSIL(AgentBase):
         """One collect-then-update iteration; returns its metrics row."""
         t0 = time.perf_counter()
         res = self.collector.collect(self.progress)
-        low_stats = self._ppo_low(res.low)
-        high_stats = self._ppo_high(res.high)
-        sl = self._sl()
+        stats = self.learner.update(res)
+        low, high = stats.levels[LOW], stats.levels[HIGH]
         for fe in res.episodes:
             sid = self.structure_ids[fe.structure]
             self.structure_windows[sid].append(fe.env_return)
         self.window.add(res.episodes)
         self.env_steps += res.steps
         self.updates += 1
+        dec = res.decisions
         extra: dict[str, float] = {
-            "subgoal_success": res.subgoals_reached / res.subgoals if res.subgoals else NAN,
+            "subgoal_success": dec.subgoals_reached / dec.subgoals if dec.subgoals else NAN,
             "goal_success": self.window.avg_success,
-            "high_decisions": 0 if res.high is None else len(res.high.actions),
-            "high_policy_loss": high_stats[0],
-            "high_value_loss": high_stats[1],
-            "high_entropy": high_stats[2],
-            "high_sl_accuracy": sl["high"][1],
-            "high_sl_loss": sl["high"][0],
+            "high_decisions": len(dec.actions),
+            "high_policy_loss": high.policy_loss,
+            "high_value_loss": high.value_loss,
+            "high_entropy": high.entropy,
+            "high_sl_accuracy": high.sl_accuracy,
+            "high_sl_loss": high.sl_loss,
         }
         for sid, w in self.structure_windows.items():
             extra[f"return_s{sid:02d}"] = float(np.mean(w)) if w else NAN
@@ -288,7 +242,7 @@ class HierarchicalDTSIL(AgentBase):
             extra.update(self._periodic_eval())
         dt = time.perf_counter() - t0
         self.elapsed += dt
-        stats = self.buffer.stats()
+        buf = self.buffer.stats()
         w = self.window
         m = Metrics(
             env_steps=self.env_steps,
@@ -299,17 +253,17 @@ class HierarchicalDTSIL(AgentBase):
             avg_reward=w.avg_return,
             avg_exploit_reward=w.avg_exploit_return,
             best_reward=w.best_return,
-            num_cells=int(stats.num_cells),
+            num_cells=int(buf.num_cells),
             success_ratio=w.avg_success,
             exploit_prob=float(self.config.agent.buffer.schedule(self.progress)),
-            sl_accuracy=sl["low"][1],
-            sl_loss=sl["low"][0],
-            sl_updates=int(sl["low"][2] + sl["high"][2]),
-            policy_loss=low_stats[0],
-            value_loss=low_stats[1],
-            entropy=low_stats[2],
-            approx_kl=low_stats[3],
-            clip_frac=low_stats[4],
+            sl_accuracy=low.sl_accuracy,
+            sl_loss=low.sl_loss,
+            sl_updates=int(low.sl_updates + high.sl_updates),
+            policy_loss=low.policy_loss,
+            value_loss=low.value_loss,
+            entropy=low.entropy,
+            approx_kl=low.approx_kl,
+            clip_frac=low.clip_frac,
             sil_loss=NAN,
             buffer_bytes=int(self.buffer.nbytes),
             extra=extra,
@@ -317,179 +271,10 @@ class HierarchicalDTSIL(AgentBase):
         self.history.append(m)
         return m
 
-    def _ppo(self, level: _Level, batch: RolloutBatch, num_envs: int) -> tuple[float, ...]:
-        ppo = self.config.agent.ppo
-        cfg = replace(ppo, num_envs=num_envs, minibatches=min(ppo.minibatches, num_envs))
-        s = ppo_update(level.net, level.opt, batch, cfg, self.ppo_rng, f"{level.name} PPO loss")
-        return (s.policy_loss, s.value_loss, s.entropy, s.approx_kl, s.clip_fraction)
-
-    def _ppo_low(self, r: LowRollout | None) -> tuple[float, ...]:
-        if r is None:
-            return (NAN,) * 5
-        ppo = self.config.agent.ppo
-        t, n = r.rewards.shape
-        adv, ret = gae(
-            r.rewards, r.values, r.terminated, np.zeros_like(r.terminated), r.last_values,
-            ppo.gamma, ppo.lam,
-        )  # fmt: skip
-        dev = self.device
-        batch = RolloutBatch(
-            obs=_tensor(r.obs, dev),
-            emb=torch.zeros(t, n, 1, device=dev),
-            demo=_tensor(r.cond, dev),
-            demo_mask=None,
-            reset=torch.zeros(t, n, dtype=torch.bool, device=dev),
-            h0=torch.zeros(n, 0, device=dev),
-            actions=_tensor(r.actions, dev),
-            log_probs=_tensor(r.log_probs, dev),
-            values=_tensor(r.values, dev),
-            advantages=_tensor(np.asarray(adv, dtype=np.float32), dev),
-            returns=_tensor(np.asarray(ret, dtype=np.float32), dev),
-        )
-        return self._ppo(self.low, batch, n)
-
-    def _ppo_high(self, b: HighBatch | None) -> tuple[float, ...]:
-        if b is None or len(b.actions) < self.config.agent.ppo.minibatches:
-            return (NAN,) * 5
-        k = len(b.actions)
-        dev = self.device
-
-        def one(x: np.ndarray) -> torch.Tensor:
-            return _tensor(x[None], dev)
-
-        batch = RolloutBatch(
-            obs=one(b.obs),
-            emb=torch.zeros(1, k, 1, device=dev),
-            demo=one(b.cond),
-            demo_mask=one(b.mask),
-            reset=torch.zeros(1, k, dtype=torch.bool, device=dev),
-            h0=torch.zeros(k, 0, device=dev),
-            actions=one(b.actions),
-            log_probs=one(b.log_probs),
-            values=one(b.values),
-            advantages=one(b.advantages),
-            returns=one(b.returns),
-        )
-        return self._ppo(self.high, batch, k)
-
-    # ------------------------------------------------------------------ supervised (C.9)
-
     def sl_samples(self, demos: Sequence[Any]) -> dict[str, np.ndarray]:
-        """The supervised targets of C.9 from stored trajectories, one row per usable step.
-
-        For a trajectory with cells x_0 .. x_L and goal g = x_L, step t (0 <= t < L) gives:
-        the high level's target, the window action of x_min(t+c, L) seen from x_t, with
-        condition (x_t, g); the low level's target a_t with condition (x_t, that sub-goal).
-        Steps whose target cell is x_t itself (the agent stayed or came back) are left out.
-        Keys: obs, high_cond, mask, high_action, low_cond, low_action.
-        """
-        c = self.geometry.radius
-        ids = {sid: i for i, sid in enumerate(self.structure_ids)}
-        cols: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("obs", "high_cond", "mask", "high_action", "low_cond", "low_action")
-        }
-        for d in demos:
-            L = len(d.actions)
-            if L == 0 or d.obs is None:
-                continue
-            x = cells_from_embedding(d.embeddings, self.height, self.width)  # (L+1, 2)
-            t = np.arange(L)
-            target = x[np.minimum(t + c, L)]
-            keep = (target != x[t]).any(axis=1)
-            if not keep.any():
-                continue
-            t, target = t[keep], target[keep]
-            s_local = ids.get(int(round(float(d.embeddings[0, -1]))))
-            if s_local is None:
-                continue
-            act = self.geometry.action_of(x[t], target)
-            mask = self.geometry.window_mask(np.full(t.size, s_local), x[t])
-            ok = (act >= 0) & mask[np.arange(t.size), np.maximum(act, 0)]
-            t, target, act, mask = t[ok], target[ok], act[ok], mask[ok]
-            hc = np.empty((t.size, COND_DIM), dtype=np.float32)
-            hc[:, 0:2] = x[t]
-            hc[:, 2:4] = x[L]
-            hc[:, 4] = 1.0
-            lc = hc.copy()
-            lc[:, 2:4] = target
-            cols["obs"].append(d.obs[t])
-            cols["high_cond"].append(hc)
-            cols["mask"].append(mask)
-            cols["high_action"].append(act)
-            cols["low_cond"].append(lc)
-            cols["low_action"].append(np.asarray(d.actions)[t].astype(np.int64))
-        if not cols["obs"]:
-            return {}
-        return {k: np.concatenate(v) for k, v in cols.items()}
-
-    def _sl(self) -> dict[str, tuple[float, float, int]]:
-        a = self.config.agent
-        out = {"high": (NAN, NAN, 0), "low": (NAN, NAN, 0)}
-        if len(self.buffer) < a.sl.min_demos:
-            return out
-        j = {k: num_sl_updates(self.sl_accuracy[k], a.sl) for k in ("high", "low")}
-        if max(j.values()) == 0:
-            return out
-        res: dict[str, list[tuple[float, float]]] = {"high": [], "low": []}
-        for u in range(max(j.values())):
-            demos = self.buffer.sample_uniform(a.sl.num_segments, with_obs=True)
-            data = self.sl_samples(demos)
-            if not data:
-                break
-            n = len(data["obs"])
-            pick = self.sl_rng.integers(0, n, size=min(a.hier.sl_samples, n))
-            for name, level, cond_key, mask_key, act_key in (
-                ("high", self.high, "high_cond", "mask", "high_action"),
-                ("low", self.low, "low_cond", None, "low_action"),
-            ):
-                if u >= j[name]:
-                    continue
-                res[name].append(
-                    self._sl_step(
-                        level,
-                        data["obs"][pick],
-                        data[cond_key][pick],
-                        None if mask_key is None else data[mask_key][pick],
-                        data[act_key][pick],
-                    )
-                )
-        for name, r in res.items():
-            if r:
-                loss, acc = (float(np.mean(v)) for v in zip(*r, strict=True))
-                out[name] = (loss, acc, len(r))
-                self.sl_accuracy[name] = acc
-        return out
-
-    def _sl_step(
-        self,
-        level: _Level,
-        obs: np.ndarray,
-        cond: np.ndarray,
-        mask: np.ndarray | None,
-        actions: np.ndarray,
-    ) -> tuple[float, float]:
-        """One gradient step on -log pi(target); returns (loss, accuracy before the step)."""
-        sl = self.config.agent.sl
-        dev = self.device
-        dist, _ = level.net.dist_value(
-            _tensor(obs, dev), _tensor(cond, dev), None if mask is None else _tensor(mask, dev)
-        )
-        target = _tensor(actions, dev)
-        loss = -dist.log_prob(target).mean()
-        acc = float((dist.mode() == target).float().mean())
-        saved = [g["lr"] for g in level.opt.param_groups]
-        if sl.lr is not None:
-            for g in level.opt.param_groups:
-                g["lr"] = sl.lr
-        try:
-            guarded_step(
-                level.opt, loss, level.net.parameters(), sl.max_grad_norm,
-                f"{level.name} SL loss",
-            )  # fmt: skip
-        finally:
-            for g, lr in zip(level.opt.param_groups, saved, strict=True):
-                g["lr"] = lr
-        return float(loss.detach()), acc
+        """The supervised targets of C.9 from stored trajectories
+        (:meth:`hdtsil.agents.learner.SubgoalImitation.samples`)."""
+        return self.imitation.samples(demos)
 
     # ------------------------------------------------------------------ acting, evaluation
 
@@ -551,13 +336,13 @@ class HierarchicalDTSIL(AgentBase):
         per: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
         while any(len(p) < per_env for p in per):
             res = col.collect(1.0)
-            for fe, goal in zip(res.episodes, col.finished_goals, strict=True):
+            for fe in res.episodes:
                 if len(per[fe.env_id]) < per_env:
                     ep = fe.episode
                     start = cells_from_embedding(ep.embeddings[0], self.height, self.width)
                     per[fe.env_id].append((
                         fe.env_return, ids[fe.structure], len(ep.actions),
-                        bool(fe.success_ratio == 1.0), start, goal, fe.structure,
+                        bool(fe.success_ratio == 1.0), start, fe.goal, fe.structure,
                     ))  # fmt: skip
         rows = [r for p in per for r in p]
         c = list(zip(*rows, strict=True))
@@ -572,8 +357,6 @@ class HierarchicalDTSIL(AgentBase):
         )
 
     def _periodic_eval(self) -> dict[str, float]:
-        from maze_generator.scoring import score_zero_shot
-
         h = self.config.agent.hier
         task = resolve_task(h.eval_task)
         res = self.evaluate(
@@ -597,9 +380,7 @@ class HierarchicalDTSIL(AgentBase):
         state = {
             "collector": self.collector.state_dict(),
             "buffer": self.buffer.state_dict(),
-            "ppo_rng": self.ppo_rng.bit_generator.state,
-            "sl_rng": self.sl_rng.bit_generator.state,
-            "sl_accuracy": dict(self.sl_accuracy),
+            "learner": self.learner.state_dict(),
             "window": self.window.state_dict(),
             "structure_windows": {int(k): list(v) for k, v in self.structure_windows.items()},
             "next_eval": float(self.next_eval),  # inf without periodic evaluation
@@ -625,10 +406,18 @@ class HierarchicalDTSIL(AgentBase):
             )
             level.opt.load_state_dict(ckpt.optimizer[name])
         self.buffer.load_state_dict(state["buffer"])  # the collector and goal source hold it
-        self.collector.load_state_dict(state["collector"])
-        restore_generator(self.ppo_rng, state["ppo_rng"], "ppo_rng")
-        restore_generator(self.sl_rng, state["sl_rng"], "sl_rng")
-        self.sl_accuracy = dict(state["sl_accuracy"])
+        collector = state["collector"]
+        if "cells" in collector:  # written by the former two-level collector (in process)
+            collector = from_two_level_state(collector, self.geometry.num_actions)
+        self.collector.load_state_dict(collector)
+        learner = state.get("learner")
+        if learner is None:  # written before the one learner: the agent held its streams
+            acc = state["sl_accuracy"]
+            learner = {
+                "ppo_rng": state["ppo_rng"], "sl_rng": state["sl_rng"],
+                "sl_accuracy": {HIGH: acc["high"], LOW: acc["low"]}, "sil_buffer": None,
+            }  # fmt: skip
+        self.learner.load_state_dict(learner)
         self.window.load_state_dict(state["window"])
         for k, v in state["structure_windows"].items():
             self.structure_windows[int(k)] = deque((float(x) for x in v), maxlen=self.config.window)

@@ -16,11 +16,13 @@ import torch
 import tasks
 from hdtsil import HierarchicalDTSIL
 from hdtsil.buffer import BufferConfig, Demo, Episode, TrajectoryBuffer
-from hdtsil.collect.hierarchy import decision_gae, greedy_levels, greedy_mode, visible_cells
+from hdtsil.collect.hierarchy import greedy_levels, greedy_mode, visible_cells
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import ConfigError, apply_overrides, default_config
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.learn.ppo import decision_gae
 from hdtsil.nets.hier import (
+    Level,
     ReachNet,
     SubgoalNet,
     _Propagate,
@@ -274,6 +276,12 @@ def test_hier_config_refuses_a_floor_above_zero_and_unknown_greedy_modes():
         tiny_config(**{"hier.eval_greedy": "mid"})
 
 
+def test_both_networks_are_levels():
+    high, low = SubgoalNet(13, 17, 3, iterations=4), ReachNet(13, 17, 3, 5)
+    assert isinstance(high, Level) and isinstance(low, Level)
+    assert high.hidden_size == low.hidden_size == 0
+
+
 def test_level_networks_shapes_and_masking():
     obs = torch.randint(0, 256, (2, 3, 13, 17, 3), dtype=torch.uint8)
     cond = torch.tensor([[4.0, 4.0, 9.0, 9.0, 1.0]]).expand(2, 3, 5)
@@ -472,8 +480,8 @@ def test_refuses_flat_tasks_and_vector_observations():
         HierarchicalDTSIL("deepsea10", replace(tiny_config(), task="deepsea10"))
     with pytest.raises(ConfigError, match="obs_type"):
         HierarchicalDTSIL("train12", tiny_config(**{"task.obs_type": "vector"}))
-    with pytest.raises(ConfigError, match="collector workers serve the flat agent only"):
-        HierarchicalDTSIL("train12", replace(tiny_config(), collectors=2))
+    with pytest.raises(ConfigError, match="collectors must divide agent.num_envs"):
+        HierarchicalDTSIL("train12", replace(tiny_config(), collectors=3))
 
 
 # ----------------------------------------------------------------------------- PettingZoo
@@ -492,8 +500,9 @@ def test_pettingzoo_env_agrees_with_the_collector(agent):
     col = agent._make_collector(env1, agent.buffer.__class__(agent.spec, agent.config.agent.buffer),
                                 seed=11, learn=False)  # fmt: skip
     log = []
-    mech_step = col.mech.step
-    propose = col.mech.propose
+    mech = col.demos.mech  # the goal source's sub-goal mechanics
+    mech_step = mech.step
+    propose = mech.propose
 
     def spy_propose(ids, cells, actions):
         log.append(("propose", cells[0].copy(), np.asarray(actions)[0]))
@@ -505,7 +514,7 @@ def test_pettingzoo_env_agrees_with_the_collector(agent):
                     bool(st.goal_reached[0]), bool(ended[0])))  # fmt: skip
         return st
 
-    low_act = col.low.act
+    low_act = col.controller.low.act
     moves = []
 
     def spy_act(*a, **k):
@@ -513,12 +522,12 @@ def test_pettingzoo_env_agrees_with_the_collector(agent):
         moves.append(int(out.action[0]))
         return out
 
-    col.mech.propose, col.mech.step, col.low.act = spy_propose, spy_step, spy_act
-    goal0 = col.mech.goal[0].copy()
+    mech.propose, mech.step, col.controller.low.act = spy_propose, spy_step, spy_act
+    goal0 = mech.goal[0].copy()
     col.num_steps = 45
     col.collect(0.0)
     pz = tasks.make_multiagent("hdtsil_hierarchy_v0", task="train12")
-    pz.reset(seed=11, options={"goal": tuple(goal0)} if col.mech.goal_active.any() else None)
+    pz.reset(seed=11, options={"goal": tuple(goal0)} if mech.goal_active.any() else None)
     k = 0
     for t, move in enumerate(moves):
         manager = 0

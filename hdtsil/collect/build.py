@@ -1,0 +1,245 @@
+"""Builders of a run's collection pieces, shared by the agents and the collector workers: the
+flat agent's policy, demo follower, learning reward and collector; the hierarchical agent's
+levels and collector.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import torch
+from torch import nn
+
+from hdtsil.buffer import TrajectoryBuffer
+from hdtsil.collect.collector import Collector
+from hdtsil.collect.control import (
+    CountBonusReward,
+    DemoSource,
+    EnvReward,
+    ImitationReward,
+    LearningReward,
+    PolicyController,
+    RandomAfterDemoController,
+    ReplayRandomController,
+)
+from hdtsil.collect.hierarchy import GOLD_COLOR, GoalSource, SubgoalReward, TwoLevelController
+from hdtsil.collect.imitation import DemoFollower, atari_reward, identity
+from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics
+from hdtsil.config import AgentConfig, HierConfig
+from hdtsil.config.algos import AlgoSpec
+from hdtsil.embedding import EmbeddingSpec
+from hdtsil.nets import TrajectoryPolicy
+from hdtsil.nets.hier import Level, ReachNet, SubgoalNet
+
+REWARD_FNS = {"identity": identity, "atari": atari_reward}
+"""The imitation reward's f(r) by ``imitation.reward_fn``."""
+
+
+def learning_reward(algo: AlgoSpec, spec: EmbeddingSpec, count_coef: float) -> LearningReward:
+    """The learning-reward component of a method."""
+    if algo.reward == "imitation":
+        return ImitationReward()
+    if algo.reward == "env_count":
+        return CountBonusReward(spec, count_coef)
+    return EnvReward()
+
+
+def build_collector(
+    env: Any,
+    spec: EmbeddingSpec,
+    algo: AlgoSpec,
+    buffer: TrajectoryBuffer,
+    policy: TrajectoryPolicy | None,
+    follower: DemoFollower | None,
+    num_steps: int,
+    count_coef: float = 0.0,
+    obs_input: bool = False,
+    bootstrap_truncated: bool = False,
+    env_seed: int = 0,
+    action_seed: int = 0,
+    random_seed: int = 0,
+    record_obs: bool | None = None,
+    deterministic: bool = False,
+    frame_stack: int = 0,
+    random_after_demo: bool = False,
+    random_hold: int = 1,
+) -> Collector:
+    """The collector of a flat method: its controller, demo source and learning reward.
+
+    The policy acts for every method that learns (conditioned on the demo part when the method
+    is demo-conditioned; with ``random_after_demo``, uniform random actions once the
+    demonstration is completed, each draw held for ``random_hold`` steps); DTRA replays the
+    demo's actions, then acts at random. Every method hands its finished episodes to the
+    buffer.
+    """
+    if algo.uses_demo and follower is None:
+        raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
+    if algo.actor == "policy":
+        if policy is None:
+            raise ValueError(f"algo {algo.name} acts with a policy: none given")
+        kw = {
+            "use_obs": obs_input,
+            "sees_condition": algo.policy_sees_demo,
+            "deterministic": deterministic,
+        }
+        if random_after_demo and algo.uses_demo:
+            controller: Any = RandomAfterDemoController(
+                policy, action_seed, action_space=env.single_action_space,
+                random_seed=random_seed, hold=random_hold, **kw,
+            )  # fmt: skip
+        else:
+            controller = PolicyController(policy, action_seed, **kw)
+    else:
+        controller = ReplayRandomController(env.single_action_space, random_seed)
+    demos = DemoSource(buffer, follower) if algo.uses_demo and follower is not None else None
+    col = Collector(
+        env,
+        spec,
+        controller,
+        learning_reward(algo, spec, count_coef),
+        demos,
+        sinks=[buffer],
+        num_steps=num_steps,
+        obs_input=obs_input,
+        bootstrap_truncated=bootstrap_truncated,
+        env_seed=env_seed,
+        record_obs=record_obs,
+        frame_stack=frame_stack,
+    )
+    if algo.sil:
+        col.record_hidden()
+    return col
+
+
+def collector_options(task: Any, agent: AgentConfig, algo: AlgoSpec) -> dict[str, Any]:
+    """The :func:`build_collector` arguments a run's task and agent config decide (the same
+    in the learner's process and in every collector worker): rollout length, count bonus,
+    truncation bootstrap, what the policy sees and what finished episodes keep."""
+    obs_input = agent.net.encoder != "none"
+    return {
+        "num_steps": agent.rollout_steps,
+        "count_coef": agent.exploration.coef,
+        "obs_input": obs_input,
+        "bootstrap_truncated": agent.ppo.bootstrap_truncated,
+        # observations kept in finished episodes only where they are used: by the buffer
+        # (store_obs) for supervised imitation, or by the SIL replay
+        "record_obs": obs_input and (agent.buffer.store_obs or algo.sil),
+        "frame_stack": int(getattr(task, "frame_stack", 0) or 0),
+        "random_after_demo": agent.imitation.after_demo == "random",
+        "random_hold": agent.imitation.random_hold,
+    }
+
+
+def build_policy(
+    spec: EmbeddingSpec,
+    env: Any,
+    agent: AgentConfig,
+    algo: AlgoSpec,
+    seed: int,
+    device: torch.device | str = "cpu",
+) -> TrajectoryPolicy:
+    """The trajectory-conditioned policy of a flat method for ``env``'s spaces (the encoder
+    sees observations unless ``net.encoder`` is ``none``)."""
+    obs_space = env.single_observation_space
+    obs_shape = None if agent.net.encoder == "none" else tuple(obs_space.shape)
+    return TrajectoryPolicy(
+        spec.dim,
+        env.single_action_space,
+        obs_shape=obs_shape,
+        config=replace(agent.net, use_demo=algo.policy_sees_demo),
+        seed=seed,
+        input_dims=spec.net_dims,
+        input_scale=spec.net_scale,
+    ).to(device)
+
+
+def make_follower(spec: EmbeddingSpec, agent: AgentConfig, num_envs: int) -> DemoFollower:
+    """The DemoFollower of ``num_envs`` envs with the agent's imitation settings."""
+    im = agent.imitation
+    return DemoFollower(
+        spec,
+        num_envs,
+        part_len=im.part_len,
+        lookahead=im.lookahead,
+        r_im=im.r_im,
+        reward_fn=REWARD_FNS[im.reward_fn],
+        switch_margin=im.switch_margin,
+    )
+
+
+# ----------------------------------------------------------------------------- the hierarchy
+
+
+def build_levels(
+    env: Any,
+    geometry: SubgoalGeometry,
+    hier: HierConfig,
+    seed: int,
+    device: torch.device | str = "cpu",
+) -> tuple[SubgoalNet, ReachNet]:
+    """The hierarchical agent's high and low level for ``env``'s spaces (seeds ``seed`` and
+    ``seed + 1``)."""
+    obs_shape = tuple(env.single_observation_space.shape)
+    h, w = geometry.height, geometry.width
+    high = SubgoalNet(
+        h, w, hier.horizon, hier.iterations, hier.channels, obs_shape, seed=seed,
+        reward_floor=hier.reward_floor,
+    ).to(device)  # fmt: skip
+    low = ReachNet(
+        h, w, hier.horizon, int(env.single_action_space.n), hier.low_units, obs_shape,
+        seed=seed + 1,
+    ).to(device)  # fmt: skip
+    return high, low
+
+
+def level_modules(high: Level, low: Level) -> nn.ModuleDict:
+    """The two levels as one module (``high.*``, ``low.*``): the weights the learner sends to
+    collector workers."""
+    return nn.ModuleDict({"high": high, "low": low})  # type: ignore[dict-item]
+
+
+def build_hierarchy_collector(
+    env: Any,
+    spec: EmbeddingSpec,
+    geometry: SubgoalGeometry,
+    high: Level,
+    low: Level,
+    buffer: TrajectoryBuffer | None,
+    hier: HierConfig,
+    num_steps: int,
+    record_obs: bool,
+    learn: bool,
+    seed: int,
+    deterministic: bool | str = False,
+    torch_seed: int | None = None,
+    random_seed: int | None = None,
+) -> Collector:
+    """The collector of the hierarchical agent: the two-level controller, the long-term goal
+    source (the buffer's, or zero-shot when ``buffer`` is None: the gold the observation
+    shows) and the sub-goal reward. Env i is reset with ``seed + i``; the levels sample with
+    ``torch_seed`` (default ``seed + 1``), the uniform sub-goals use ``random_seed`` (default
+    ``seed + 2``). Finished episodes go to the buffer (none without one)."""
+    mech = SubgoalMechanics(
+        geometry, env.num_envs, hier.goal_bonus, hier.reach_reward, hier.env_reward_scale
+    )
+    goals = GoalSource(buffer, mech, GOLD_COLOR, hier.gold_reward, zero_shot=buffer is None)
+    controller = TwoLevelController(
+        high, low, geometry, mech, env.single_observation_space,
+        seed + 1 if torch_seed is None else torch_seed,
+        seed + 2 if random_seed is None else random_seed,
+        learns=learn, deterministic=deterministic,
+    )  # fmt: skip
+    return Collector(
+        env,
+        spec,
+        controller,
+        SubgoalReward(),
+        goals,
+        sinks=[buffer] if buffer is not None else [],
+        num_steps=num_steps,
+        obs_input=True,
+        bootstrap_truncated=False,
+        env_seed=seed,
+        record_obs=record_obs,
+    )
