@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from functools import partial
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -53,6 +54,7 @@ from hdtsil.agents.learner import (
     PPOLevel,
     SegmentImitation,
 )
+from hdtsil.agents.members import MemberRecords
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.collect.build import build_collector, build_policy, collector_options, make_follower
 from hdtsil.collect.collector import Collector
@@ -68,9 +70,11 @@ from hdtsil.config import (
     to_dict,
 )
 from hdtsil.config.algos import AlgoSpec, algo_spec
-from hdtsil.learn.ppo import make_optimizer
+from hdtsil.learn.ppo import make_optimizer, ppo_update
 from hdtsil.learn.sil import SILBuffer
+from hdtsil.learn.svgd import svpg_update
 from hdtsil.nets import TrajectoryPolicy
+from hdtsil.nets.ensemble import PolicyEnsemble
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
 
@@ -227,10 +231,27 @@ class FlatDTSIL(AgentBase):
         self.room_dim: int | None = getattr(self.task, "room_dim", None)
         if self.room_dim is not None:
             self.extra_columns = ("rooms_visited", "cells_per_room")
+        self.members: MemberRecords | None = None
+        """Per-policy records of an ensemble method (SVPG), else None."""
+        if self.algo.update == "svpg":
+            if cfg.collectors:
+                raise ConfigError(
+                    f"RunConfig.collectors is {cfg.collectors}: SVPG's policies each act for "
+                    "a block of the learner's envs, so it collects in one process "
+                    "(collectors=0)"
+                )
+            k = a.svpg.policies
+            if a.num_envs % k:
+                raise ConfigError(
+                    f"agent.ppo.num_envs ({a.num_envs}) must be a multiple of "
+                    f"agent.svpg.policies ({k}): each policy acts for N/K envs"
+                )
+            self.members = MemberRecords(k, a.num_envs, spec, a.buffer, cfg.window)
+            self.extra_columns = (*self.extra_columns, *self.members.columns())
         follower = (
             self._make_follower(a.num_envs) if self.algo.uses_demo and not cfg.collectors else None
         )
-        self.policy: TrajectoryPolicy | None = None
+        self.policy: TrajectoryPolicy | PolicyEnsemble | None = None
         self.optimizer: torch.optim.Optimizer | None = None
         sil_buffer = None
         if self.algo.learns:
@@ -278,7 +299,10 @@ class FlatDTSIL(AgentBase):
             )
         levels = []
         if self.policy is not None and self.optimizer is not None:
-            levels.append(PPOLevel("policy", self.policy, self.optimizer))
+            update = ppo_update
+            if self.algo.update == "svpg":
+                update = partial(svpg_update, temperature=a.svpg.temperature)
+            levels.append(PPOLevel("policy", self.policy, self.optimizer, update=update))
         self.learner = Learner(
             levels,
             a,
@@ -315,6 +339,8 @@ class FlatDTSIL(AgentBase):
         result = self.collector.collect(self.progress)
         stats = self.learner.update(result)  # NO_LEARNING for an agent that does not learn
         self.window.add(result.episodes)
+        if self.members is not None:
+            self.members.add(result.episodes)
         self.env_steps += result.steps
         self.updates += 1
         dt = time.perf_counter() - t0
@@ -322,6 +348,11 @@ class FlatDTSIL(AgentBase):
         m = self._metrics(stats, result.steps / dt if dt > 0 else math.nan)
         self.history.append(m)
         return m
+
+    def snapshot_buffers(self) -> dict[str, Any]:
+        """The buffer, and each SVPG policy's (``buffer_p<k>``)."""
+        extra = self.members.named_buffers() if self.members is not None else {}
+        return {**super().snapshot_buffers(), **extra}
 
     def _exploit_prob(self) -> float:
         """p = schedule(progress) of the buffer config (Alg. 2)."""
@@ -352,7 +383,10 @@ class FlatDTSIL(AgentBase):
             clip_frac=s.clip_frac,
             sil_loss=s.sil_loss,
             buffer_bytes=int(self.buffer.nbytes),
-            extra=self._room_metrics(),
+            extra={
+                **self._room_metrics(),
+                **(self.members.metrics() if self.members is not None else {}),
+            },
         )
 
     def _room_metrics(self) -> dict[str, float]:
@@ -525,6 +559,8 @@ class FlatDTSIL(AgentBase):
             "learner": self.learner.state_dict(),
             "window": self.window.state_dict(),
         }
+        if self.members is not None:
+            state["members"] = self.members.state_dict()
         return Checkpoint(
             config=to_dict(self.config),
             counters={"env_steps": self.env_steps, "updates": self.updates},
@@ -544,6 +580,8 @@ class FlatDTSIL(AgentBase):
         self.collector.load_state_dict(state["collector"])
         self.learner.load_state_dict(state["learner"])
         self.window.load_state_dict(state["window"])
+        if self.members is not None:
+            self.members.load_state_dict(state["members"])
         self.env_steps = int(ckpt.counters["env_steps"])
         self.updates = int(ckpt.counters["updates"])
         self.elapsed = float(ckpt.extra.get("elapsed", 0.0))

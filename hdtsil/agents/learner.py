@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from types import MappingProxyType
 from typing import Any, Literal, NamedTuple, Protocol
@@ -23,7 +23,7 @@ from hdtsil.collect.subgoals import SubgoalGeometry, cells_from_embedding
 from hdtsil.config import AgentConfig
 from hdtsil.config.algos import AlgoSpec
 from hdtsil.learn.guards import guarded_step
-from hdtsil.learn.ppo import RolloutBatch, decision_gae, gae, ppo_update
+from hdtsil.learn.ppo import RolloutBatch, UpdateStats, decision_gae, gae, ppo_update
 from hdtsil.learn.sil import SILBuffer, sil_update
 from hdtsil.learn.sl import SLStats, num_sl_updates, sl_update
 from hdtsil.nets.framestack import stack_frames
@@ -155,6 +155,9 @@ class PPOLevel(NamedTuple):
     finished decisions (``CollectResult.decisions``)."""
     loss_name: str = "PPO loss"
     """How a non-finite PPO loss of this level is named."""
+    update: Callable[..., UpdateStats] = ppo_update
+    """Its update rule, called as ``ppo_update(net, optimizer, batch, config, rng, loss_name)``
+    (SVPG's members: :func:`hdtsil.learn.svgd.svpg_update`)."""
 
 
 class Imitation(Protocol):
@@ -246,7 +249,7 @@ class Learner:
                 continue
             n = batch.emb.shape[1]
             pcfg = replace(cfg.ppo, num_envs=n, minibatches=min(cfg.ppo.minibatches, n))
-            s = ppo_update(level.net, level.optimizer, batch, pcfg, self.ppo_rng, level.loss_name)
+            s = level.update(level.net, level.optimizer, batch, pcfg, self.ppo_rng, level.loss_name)
             ppo_stats[level.name] = (
                 float(s.policy_loss), float(s.value_loss), float(s.entropy),
                 float(s.approx_kl), float(s.clip_fraction),

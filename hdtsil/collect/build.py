@@ -30,6 +30,7 @@ from hdtsil.config import AgentConfig, HierConfig
 from hdtsil.config.algos import AlgoSpec
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets import TrajectoryPolicy
+from hdtsil.nets.ensemble import PolicyEnsemble
 from hdtsil.nets.hier import Level, ReachNet, SubgoalNet
 
 REWARD_FNS = {"identity": identity, "atari": atari_reward}
@@ -138,20 +139,26 @@ def build_policy(
     algo: AlgoSpec,
     seed: int,
     device: torch.device | str = "cpu",
-) -> TrajectoryPolicy:
+) -> TrajectoryPolicy | PolicyEnsemble:
     """The trajectory-conditioned policy of a flat method for ``env``'s spaces (the encoder
-    sees observations unless ``net.encoder`` is ``none``)."""
+    sees observations unless ``net.encoder`` is ``none``); SVPG's K of them together."""
     obs_space = env.single_observation_space
     obs_shape = None if agent.net.encoder == "none" else tuple(obs_space.shape)
-    return TrajectoryPolicy(
-        spec.dim,
-        env.single_action_space,
-        obs_shape=obs_shape,
-        config=replace(agent.net, use_demo=algo.policy_sees_demo),
-        seed=seed,
-        input_dims=spec.net_dims,
-        input_scale=spec.net_scale,
-    ).to(device)
+
+    def one(seed: int) -> TrajectoryPolicy:
+        return TrajectoryPolicy(
+            spec.dim,
+            env.single_action_space,
+            obs_shape=obs_shape,
+            config=replace(agent.net, use_demo=algo.policy_sees_demo),
+            seed=seed,
+            input_dims=spec.net_dims,
+            input_scale=spec.net_scale,
+        ).to(device)
+
+    if algo.update == "svpg":  # K members, member k initialised from seed + k
+        return PolicyEnsemble([one(seed + k) for k in range(agent.svpg.policies)])
+    return one(seed)
 
 
 def make_follower(spec: EmbeddingSpec, agent: AgentConfig, num_envs: int) -> DemoFollower:

@@ -36,6 +36,7 @@ from hdtsil.config.schema import (
     ImitationConfig,
     RunConfig,
     Seeds,
+    SVPGConfig,
     component_seeds,
 )
 
@@ -52,6 +53,7 @@ __all__ = [
     "HierConfig",
     "ImitationConfig",
     "RunConfig",
+    "SVPGConfig",
     "Seeds",
     "algo_spec",
     "apply_overrides",

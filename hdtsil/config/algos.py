@@ -30,6 +30,9 @@ class AlgoSpec:
     """Its name in figures and tables (the paper's)."""
     agent: Literal["flat", "hierarchical"] = "flat"
     """The agent that trains it: :class:`FlatDTSIL` or :class:`HierarchicalDTSIL`."""
+    update: Literal["ppo", "svpg"] = "ppo"
+    """The policy update: PPO of one policy, or K policies' PPO gradients combined by SVGD
+    (:func:`hdtsil.learn.svgd.svpg_update`)."""
 
     @property
     def learns(self) -> bool:
@@ -50,6 +53,9 @@ ALGO_SPECS: dict[str, AlgoSpec] = {
         AlgoSpec("ppo_exp", False, "env_count", "policy", sl=False, sil=False, label="PPO+EXP"),
         AlgoSpec("ppo_sil", False, "env", "policy", sl=False, sil=True, label="PPO+SIL"),
         AlgoSpec("dtra", True, "env", "replay_random", sl=False, sil=False, label="DTRA"),
+        AlgoSpec(
+            "svpg", False, "env", "policy", sl=False, sil=False, label="SVPG", update="svpg"
+        ),  # fmt: skip
         # the two-level agent: long-term goals from the buffer, not demonstrations to follow
         AlgoSpec(
             "hdtsil",

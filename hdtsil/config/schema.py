@@ -90,6 +90,21 @@ class ExplorationConfig:
 
 
 @dataclass(frozen=True)
+class SVPGConfig:
+    """Diverse policies by Stein variational policy gradient (``algo = "svpg"``, Appendix D)."""
+
+    policies: int = 8
+    """K: policies trained together, each on N/K of the envs (Appendix D: 8)."""
+    temperature: float = 10.0
+    """alpha: the objective's weight against the kernel's repulsion is 1 / alpha."""
+
+    def __post_init__(self) -> None:
+        c = type(self)
+        _require(self.policies >= 1, c, "policies", "must be >= 1", self.policies)
+        _require(self.temperature > 0, c, "temperature", "must be > 0", self.temperature)
+
+
+@dataclass(frozen=True)
 class HierConfig:
     """The hierarchical agent (``algo = "hdtsil"``, Appendix C.9; hdtsil.agents.hierarchical)."""
 
@@ -151,7 +166,7 @@ class AgentConfig:
     """Everything that defines an agent and how it learns (but not the run around it)."""
 
     algo: Algo = "dtsil"
-    """Method: dtsil, ppo, ppo_exp, ppo_sil or dtra (all one loop, see config/algos.py)."""
+    """Method: dtsil, ppo, ppo_exp, ppo_sil, dtra, svpg or hdtsil (config/algos.py)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO and rollout: envs, steps per rollout, GAE, clipping, optimiser."""
     net: NetConfig = field(default_factory=NetConfig)
@@ -168,6 +183,8 @@ class AgentConfig:
     """Count-based bonus (PPO+EXP only)."""
     hier: HierConfig = field(default_factory=HierConfig)
     """The hierarchy: sub-goal horizon, networks, rewards, periodic evaluation (hdtsil only)."""
+    svpg: SVPGConfig = field(default_factory=SVPGConfig)
+    """K diverse policies and the SVGD temperature (svpg only)."""
 
     def __post_init__(self) -> None:
         _require(self.algo in ALGOS, type(self), "algo", f"must be one of {ALGOS}", self.algo)

@@ -41,6 +41,7 @@ SMALL = [
     "net.hidden_size=32",
     "net.attention_units=32",
     "net.embed_units=16",
+    "svpg.policies=2",
     "tensorboard=false",
     "progress=false",
 ]
