@@ -38,8 +38,11 @@ def plot_trajectories(
     grid_shape: tuple[int, int] | None = None,
     title: str | None = None,
     seed: int = 0,
+    groups: Sequence[int] | None = None,
 ) -> Path:
-    """Draw ``demos`` over ``background`` ((H, W, 3) image of an H x W grid) and save to ``out``.
+    """Draw ``demos`` over ``background`` ((H, W, 3) image of an H x W grid) and save to ``out``,
+    coloured by total reward, or with ``groups`` (one int per demo: the policy that collected
+    it) one colour per group.
 
     With a grid, embedding ``(x, y)`` in [0, 1) is drawn at cell ``(floor(y H), floor(x W))``;
     without one, on the unit square.
@@ -59,8 +62,11 @@ def plot_trajectories(
         vmin=float(rewards.min()), vmax=float(max(rewards.max(), rewards.min() + 1e-9))
     )
     cmap = matplotlib.colormaps["viridis"]
+    palette = matplotlib.colormaps["tab10"]
+    if groups is not None and len(groups) != len(demos):
+        raise ValueError(f"{len(groups)} groups for {len(demos)} trajectories")
     ix, iy = location_dims
-    for d in demos:
+    for i, d in enumerate(demos):
         xy = np.asarray(d.embeddings, dtype=np.float64)[:, [ix, iy]]
         if grid_shape is not None:
             h, w = grid_shape
@@ -73,7 +79,7 @@ def plot_trajectories(
             jitter = 0.01
         px = px + rng.uniform(-jitter, jitter)
         py = py + rng.uniform(-jitter, jitter)
-        colour = cmap(norm(d.total_reward))
+        colour = cmap(norm(d.total_reward)) if groups is None else palette(groups[i] % 10)
         ax.plot(px, py, color=colour, linewidth=1.2, alpha=0.8)
         ax.plot(px[-1:], py[-1:], "o", color=colour, markersize=3.5)
     if background is None:
@@ -81,8 +87,15 @@ def plot_trajectories(
         ax.set_ylim(1, 0)
     ax.set_xticks([])
     ax.set_yticks([])
-    mappable = cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(mappable, ax=ax, fraction=0.035, label="total reward of the trajectory")
+    if groups is None:
+        mappable = cm.ScalarMappable(norm=norm, cmap=cmap)
+        fig.colorbar(mappable, ax=ax, fraction=0.035, label="total reward of the trajectory")
+    else:
+        handles = [
+            plt.Line2D([], [], color=palette(g % 10), label=f"policy {g}")
+            for g in sorted(set(groups))
+        ]
+        ax.legend(handles=handles, fontsize=7, loc="upper right", framealpha=0.7)
     ax.set_title(title or f"{len(demos)} stored trajectories")
     fig.tight_layout()
     path = save_figure(fig, out)
@@ -111,6 +124,16 @@ def plot_run_trajectories(
     task = registry.get(cfg.task)
     buffer = TrajectoryBuffer.load(buf_path)
     demos = select_trajectories([e.demo for e in buffer.entries()], limit)
+    groups = None
+    members = _policy_buffers(run, snapshot) if snapshot is not None else []
+    if members:  # an ensemble's run (SVPG): each policy's own trajectories, in its colour
+        per = max(limit // len(members), 1)
+        demos, groups = [], []
+        for k, path in enumerate(members):
+            mine = select_trajectories([e.demo for e in TrajectoryBuffer.load(path).entries()],
+                                       per)  # fmt: skip
+            demos += mine
+            groups += [k] * len(mine)
     spec = buffer.spec  # the run's cells (a run may set its own cell size)
     if len(spec.location_dims) < 2:
         raise ValueError(f"task {cfg.task!r} has fewer than two location dimensions to draw")
@@ -126,6 +149,16 @@ def plot_run_trajectories(
     at = f" at {snapshot} steps" if snapshot is not None else ""
     title = (
         f"{cfg.task}, {cfg.agent.algo}, seed {cfg.seed}{at}: {len(demos)} of {len(buffer)} "
-        "stored trajectories"
+        "stored trajectories" + (f", {len(members)} policies" if members else "")
     )
-    return plot_trajectories(demos, dims, out, background, grid, title)
+    return plot_trajectories(demos, dims, out, background, grid, title, groups=groups)
+
+
+def _policy_buffers(run: Path, snapshot: int) -> list[Path]:
+    """The snapshot's per-policy buffer files (``buffer_p<k>_<steps>``), in policy order."""
+    found = []
+    k = 0
+    while (path := run / SNAPSHOT_DIR / f"{BUFFER_FILE}_p{k}_{snapshot}").is_file():
+        found.append(path)
+        k += 1
+    return found

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from evaluation.trajectories import _policy_buffers, plot_run_trajectories, plot_trajectories
 from hdtsil.agents.flat import FlatDTSIL
 from hdtsil.config import ConfigError
 from hdtsil.nets.ensemble import PolicyEnsemble
@@ -59,3 +60,15 @@ def test_bad_settings_are_refused():
         FlatDTSIL("apple_gold", small_config("svpg", "collectors=2"))
     with pytest.raises(ConfigError, match="temperature"):
         small_config("svpg", "svpg.temperature=0")
+
+
+def test_the_snapshot_picture_colours_each_policy(tmp_path):
+    run = tmp_path / "run"
+    agent = FlatDTSIL("apple_gold", small_config("svpg", "total_steps=512", "snapshot_every=512"))
+    agent.train(run_dir=run)
+    assert [p.name for p in _policy_buffers(run, 512)] == ["buffer_p0_512", "buffer_p1_512"]
+    out = plot_run_trajectories(run, tmp_path / "f17.png", limit=8, snapshot=512)
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    demos = [e.demo for e in agent.buffer.entries()][:3]
+    with pytest.raises(ValueError, match="2 groups for 3 trajectories"):
+        plot_trajectories(demos, (0, 1), tmp_path / "x.png", groups=[0, 1])
