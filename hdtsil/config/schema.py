@@ -95,8 +95,9 @@ class SVPGConfig:
 
     policies: int = 8
     """K: policies trained together, each on N/K of the envs (Appendix D: 8)."""
-    temperature: float = 10.0
-    """alpha: the objective's weight against the kernel's repulsion is 1 / alpha."""
+    temperature: float = 1.0
+    """alpha: the objective's weight against the kernel's repulsion is 1 / alpha (searched
+    over 0.1, 1, 10, 100 on Apple-Gold: bench/results/svpg/README.md)."""
 
     def __post_init__(self) -> None:
         c = type(self)

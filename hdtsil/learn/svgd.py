@@ -136,7 +136,7 @@ def svpg_update(
     config: PPOConfig,
     rng: np.random.Generator,
     loss_name: str = "PPO loss",
-    temperature: float = 10.0,
+    temperature: float = 1.0,
 ) -> UpdateStats:
     """PPO for the K members of a :class:`~hdtsil.nets.ensemble.PolicyEnsemble`, each on the
     envs it acted for, their gradients combined by SVGD before every step (Stein variational
