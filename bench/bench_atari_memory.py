@@ -30,7 +30,6 @@ import tasks
 from hdtsil import FlatDTSIL
 from hdtsil.config import apply_overrides, default_config_for
 from hdtsil.state.metrics import Metrics
-from tasks.atari import FRAME_SKIP
 
 
 def measure(agent: FlatDTSIL, m: Metrics) -> dict[str, float]:
@@ -45,7 +44,7 @@ def measure(agent: FlatDTSIL, m: Metrics) -> dict[str, float]:
     stats = buf.stats()
     return {
         "env_steps": m.env_steps,
-        "frames": FRAME_SKIP * m.env_steps,
+        "frames": agent.task.frames_per_step * m.env_steps,
         "cells": m.num_cells,
         "rooms": int(m.extra.get("rooms_visited", 0)),
         "best_reward": m.best_reward,

@@ -106,9 +106,7 @@ def main() -> int:
     if args.summarise:
         results = [summarise(Path(d), after=args.after) for d in args.summarise]
     else:
-        atari = tasks.get(args.tasks).family.startswith("atari")  # frames = 4 a step
-        if atari:
-            from tasks.atari import FRAME_SKIP
+        frames = tasks.resolve(args.tasks).frames_per_step  # Atari: 4 a step
         for algo in args.algos.split(","):
             run = Path(args.runs) / f"{args.tasks}_{algo}_s{args.seed}{args.tag}"
             cmd = [sys.executable, "-m", "hdtsil.train", "--tasks", args.tasks, "--algo", algo,
@@ -123,8 +121,8 @@ def main() -> int:
             r["algo"] = algo
             r["torch_threads"] = args.threads
             r["overrides"] = list(args.set)
-            if atari:
-                r["frames_per_s"] = round(FRAME_SKIP * float(r["steps_per_s"]), 1)
+            if frames is not None:
+                r["frames_per_s"] = round(frames * float(r["steps_per_s"]), 1)
             print(r, flush=True)
             results.append(r)
     write_record(

@@ -27,11 +27,11 @@ def probe(run: Path, shift: float, tasks: list[str], mazes: list[str], episodes:
           modes: list[str]) -> list[dict]:  # fmt: skip
     from evaluation.generalization import load_maze_dir
     from hdtsil import HierarchicalDTSIL
-    from hdtsil.agents.flat import resolve_task
     from maze_generator.scoring import score_zero_shot
+    from tasks import resolve
 
     rows = []
-    specs = [(t, resolve_task(t)) for t in tasks] + [(m, load_maze_dir(m)) for m in mazes]
+    specs = [(t, resolve(t)) for t in tasks] + [(m, load_maze_dir(m)) for m in mazes]
     for s in sorted({0.0, float(shift)}):  # --shift 0: the trained agent only
         agent = HierarchicalDTSIL.load(run)
         net = agent.high.net

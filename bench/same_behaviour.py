@@ -25,17 +25,24 @@ from _common import ROOT, write_record
 ALGOS = ("dtsil", "ppo", "ppo_exp", "ppo_sil", "dtra", "hdtsil")
 TIMING = ("time_s", "steps_per_s")
 
-# The same text runs at both commits, so it uses only the public surface both have.
+# The same text runs at both commits, so it uses only the public surface both have (the
+# default configs: tasks.default_config, or before it hdtsil.config's by family name).
 _RUN = """
 import json, math, sys
 from hdtsil import FlatDTSIL, HierarchicalDTSIL
-from hdtsil.config import apply_overrides, default_config
+from hdtsil.config import apply_overrides
+try:
+    from tasks import default_config
+except ImportError:
+    from hdtsil.config import default_config as _by_family
+    def default_config(task, algo):
+        return _by_family(task, algo, family="apple_gold", time_limit_terminal=True)
 timing = set(sys.argv[2].split(","))
 flat, hier = json.loads(sys.argv[3]), json.loads(sys.argv[4])
 out = {}
 for algo in sys.argv[1].split(","):
     if algo == "hdtsil":
-        cfg = default_config("train12", "hdtsil", family="apple_gold", time_limit_terminal=True)
+        cfg = default_config("train12", "hdtsil")
         agent = HierarchicalDTSIL("train12", apply_overrides(cfg, hier))
     else:
         agent = FlatDTSIL("apple_gold", apply_overrides(default_config("apple_gold", algo), flat))

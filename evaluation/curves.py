@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+import tasks
 from hdtsil.config.algos import ALGO_SPECS
 from hdtsil.state.files import atomic_write_bytes
 from hdtsil.state.metrics import METRICS_FILE, read_metrics
@@ -198,15 +199,12 @@ def sustained(run: RunData, column: str, threshold: float, last_steps: float) ->
 
 
 def frames_per_step(task: str) -> int:
-    """Emulator frames per agent step of a task (Atari's action repeat); ValueError for a
-    task that has no frames (every other family)."""
-    import tasks as registry
-
-    if registry.get(task).family.startswith("atari"):
-        from tasks.atari import FRAME_SKIP
-
-        return int(FRAME_SKIP)
-    raise ValueError(f"task {task!r} has no emulator frames: plot it over environment steps")
+    """Emulator frames per agent step of a task (``TaskSpec.frames_per_step``: Atari's action
+    repeat); ValueError for a task that has no frames."""
+    frames = tasks.resolve(task).frames_per_step
+    if frames is None:
+        raise ValueError(f"task {task!r} has no emulator frames: plot it over environment steps")
+    return int(frames)
 
 
 def plot_curves(

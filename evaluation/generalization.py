@@ -20,16 +20,16 @@ from typing import Any
 
 import numpy as np
 
+import tasks
 from hdtsil.state.files import atomic_write_text
+from maze_generator.io import load
+from tasks.apple_gold import maze_suite
 
 __all__ = ["evaluate_run", "load_maze_dir"]
 
 
 def load_maze_dir(directory: str | os.PathLike[str]) -> Any:
     """The structures of every ``*.txt`` file in ``directory`` as an unregistered task."""
-    from maze_generator.io import load
-    from tasks.registry import maze_suite
-
     d = Path(directory)
     if not d.is_dir():
         raise ValueError(f"--mazes {d}: not a directory")
@@ -76,7 +76,6 @@ def evaluate_run(
     """Evaluate the agent of ``run_dir`` zero-shot; writes the JSON and CSV files and returns
     the JSON document."""
     from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL
-    from hdtsil.agents.flat import resolve_task
     from hdtsil.config import load_json
     from maze_generator.scoring import score_zero_shot
 
@@ -85,7 +84,7 @@ def evaluate_run(
         raise ValueError(f"{run}: no checkpoint.pt (is it a run directory?)")
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    spec = load_maze_dir(mazes) if mazes is not None else resolve_task(task)
+    spec = load_maze_dir(mazes) if mazes is not None else tasks.resolve(task)
     algo = load_json((run / "config.json").read_text(), str(run / "config.json")).agent.algo
     mode = _greedy_mode(greedy, algo)
     if algo == "hdtsil":

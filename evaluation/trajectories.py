@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-import tasks.registry as registry
+import tasks
 from evaluation.curves import save_figure
 from hdtsil.buffer import Demo, TrajectoryBuffer
 from hdtsil.config import load_json
@@ -121,7 +121,7 @@ def plot_run_trajectories(
         if not p.is_file():
             raise FileNotFoundError(f"{p}: missing (is {run} a run directory with a checkpoint?)")
     cfg = load_json(cfg_path.read_text(), str(cfg_path))
-    task = registry.get(cfg.task)
+    task = tasks.resolve(cfg.task)
     buffer = TrajectoryBuffer.load(buf_path)
     demos = select_trajectories([e.demo for e in buffer.entries()], limit)
     groups = None

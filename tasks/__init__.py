@@ -1,30 +1,44 @@
 """Environments and named task suites: what an agent trains on.
 
-``tasks.get("train12").make_vector_env(32)`` builds a task's vector env; ``tasks.names()`` lists
-the registered tasks; ``tasks.register(TaskSpec(...))`` adds one. Importing this package also
-registers the gymnasium ids ``hdtsil/AppleGold-v0`` and ``hdtsil/DeepSea-v0``.
-
-Multi-agent views (PettingZoo ``ParallelEnv``): ``tasks.make_multiagent("hdtsil_hierarchy_v0",
-task="train12")`` is the hierarchy's manager/worker process (:mod:`tasks.hierarchy_env`,
-needs the ``pettingzoo`` package); ``tasks.MULTIAGENT_ENVS`` lists them.
+``tasks.resolve("train12").make_vector_env(32)`` builds a task's vector env,
+``tasks.default_config("train12")`` its default run config, ``tasks.names()`` lists the
+tasks. Each module of :data:`FAMILIES` registers its tasks (and gymnasium ids) on import;
+``tasks.make_multiagent`` builds the PettingZoo views. Adding a family: docs/tasks.md.
 """
 
+import importlib
 from collections.abc import Callable
 from typing import Any
 
-from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv
-from tasks.deep_sea import DeepSeaEnv, DeepSeaVectorEnv
 from tasks.registry import (
     REGISTRY,
+    Presets,
     Registry,
+    RewardFn,
     TaskOption,
     TaskOptionError,
     TaskSpec,
     UnknownTaskError,
+    default_config,
     get,
     names,
     register,
+    resolve,
 )
+
+FAMILIES: tuple[str, ...] = (
+    "tasks.apple_gold",  # apple_gold, apple_gold_fixed, train12, test6
+    "tasks.deep_sea",  # deepsea10, deepsea30
+    "tasks.point_maze",  # pointmaze1, pointmaze2 (their envs need the mujoco extra)
+    "tasks.atari",  # montezuma, pitfall, venture and their -sticky variants (the atari extra)
+)
+"""The task family modules, imported here: each registers its tasks, presets included (a new
+family adds its line; docs/tasks.md)."""
+for _family in FAMILIES:
+    importlib.import_module(_family)
+
+from tasks.apple_gold import AppleGoldEnv, AppleGoldVectorEnv  # noqa: E402
+from tasks.deep_sea import DeepSeaEnv, DeepSeaVectorEnv  # noqa: E402
 
 MULTIAGENT_ENVS: dict[str, str] = {"hdtsil_hierarchy_v0": "tasks.hierarchy_env:make"}
 """Registered multi-agent environments: name -> ``module:constructor``."""
@@ -45,19 +59,24 @@ def make_multiagent(name: str, **kwargs: Any) -> Any:
 
 
 __all__ = [
+    "FAMILIES",
     "MULTIAGENT_ENVS",
     "REGISTRY",
     "AppleGoldEnv",
     "AppleGoldVectorEnv",
     "DeepSeaEnv",
     "DeepSeaVectorEnv",
+    "Presets",
     "Registry",
+    "RewardFn",
     "TaskOption",
     "TaskOptionError",
     "TaskSpec",
     "UnknownTaskError",
+    "default_config",
     "get",
     "make_multiagent",
     "names",
     "register",
+    "resolve",
 ]

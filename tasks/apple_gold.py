@@ -3,14 +3,17 @@
 :class:`AppleGoldEnv`, one agent in plain Python (``hdtsil/AppleGold-v0``; its docstring is the
 spec), and :class:`AppleGoldVectorEnv`, N worlds stepped as numpy arrays with same-step
 autoreset. Both draw their randomness through :class:`EpisodeSampler`, so for the same seeds
-(sub-env i seeded with ``seed + i``) they give exactly the same transitions (tested).
+(sub-env i seeded with ``seed + i``) they give exactly the same transitions (tested). The
+family: ``apple_gold``, ``apple_gold_fixed``, ``train12``, ``test6``, registered with their agent
+presets, and :func:`maze_suite` for a user's own mazes.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from typing import Any, Final
 
 import gymnasium
@@ -19,11 +22,22 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from hdtsil.buffer import BufferConfig
+from hdtsil.buffer.schedules import OFFICIAL_RELEASE_SCHEDULE
+from hdtsil.config import AgentConfig, ExplorationConfig, ImitationConfig, uses_demo
+from hdtsil.embedding import EmbeddingSpec
+from hdtsil.learn.ppo import PPOConfig
+from hdtsil.learn.sl import SLConfig
+from hdtsil.nets import NetConfig
+from maze_generator.splits import split as load_split
 from maze_generator.structure import APPLE, FLOOR, ROCK, WALL, Structure, builtin
 from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
+from tasks.registry import TaskOption, TaskSpec, register
 
 __all__ = [
     "ACTION_DELTAS",
+    "APPLE_GOLD_OPTIONS",
+    "APPLE_GOLD_SHAPE",
     "APPLE_REWARD",
     "GOLD_REWARD",
     "NOOP",
@@ -34,7 +48,12 @@ __all__ = [
     "AppleGoldVectorEnv",
     "EpisodeBatch",
     "EpisodeSampler",
+    "apple_gold_embedding_spec",
+    "apple_gold_task",
     "as_structures",
+    "hierarchical_presets",
+    "maze_suite",
+    "presets",
 ]
 
 ENV_ID: Final = "hdtsil/AppleGold-v0"
@@ -914,3 +933,240 @@ if ENV_ID not in gymnasium.registry:
         entry_point="tasks.apple_gold:AppleGoldEnv",
         vector_entry_point="tasks.apple_gold:AppleGoldVectorEnv",
     )
+
+
+# -- the family: its tasks and their agent presets -----------------------------------------------
+APPLE_GOLD_SHAPE = (13, 17)
+"""(H, W) of every Apple-Gold task: the original structure and the generated ones."""
+
+
+SUITE_REWARD_SCALE = 0.1
+"""Factor on the cumulative reward (0-12 on the generated mazes) before a policy network."""
+
+
+def apple_gold_embedding_spec(height: int, width: int, maze_id: bool = False) -> EmbeddingSpec:
+    """``(x/W, y/H, cumulative positive reward)``: one cell per grid square, reward exact.
+
+    With ``maze_id`` the embedding has a 4th dimension, the structure id, also exact (the
+    embedding of an env built with ``embed_maze_id=True``); networks then see the first three
+    dimensions only, the reward scaled by :data:`SUITE_REWARD_SCALE`. The single-maze tasks
+    give the network the embedding unchanged (the verified flat-agent results were made so).
+    """
+    if maze_id:
+        return EmbeddingSpec(
+            dim=4,
+            location_dims=(0, 1),
+            delta=(1.0 / width, 1.0 / height),
+            net_dims=(0, 1, 2),
+            net_scale=(1.0, 1.0, SUITE_REWARD_SCALE),
+        )
+    return EmbeddingSpec(dim=3, location_dims=(0, 1), delta=(1.0 / width, 1.0 / height))
+
+
+APPLE_GOLD_OPTIONS = (
+    TaskOption("obs_type", str, "vector", "observation: vector or rgb image", ("vector", "rgb")),
+    TaskOption("rgb_scale", int, 1, "pixels per cell side of the rgb observation", low=1),
+    TaskOption(
+        "sticky_prob", float, 0.0, "repeat the previous action with this probability", (), 0, 1
+    ),
+    TaskOption("start_anywhere", bool, False, "start on any floor cell outside the gold region"),
+    TaskOption(
+        "cell_size",
+        float,
+        0.0,
+        "cell side delta on the normalised location (0: one grid square; the paper's 0.1)",
+        (),
+        0,
+        1,
+        applies_to="cell",
+    ),
+)
+"""Options of every Apple-Gold task (:class:`AppleGoldEnv` documents their semantics)."""
+
+
+def presets(algo: str) -> AgentConfig:
+    """Table 1 / official Apple-Gold release values (``run_ppo_diverse.py``, ``ppo_diverse.py``).
+
+    Beyond the PPO numbers: PPO+EXP λ = 10, m = Δt = 10, K = 1, J = 10 while SL accuracy < 0.75
+    (else 1), SL with the PPO learning rate (the release passes ``lr`` to its SL step) in 4
+    minibatches of 8 segments, SL only once the buffer holds more than 32 trajectories, p
+    reaching 1 at 87.5 % of training, and the buffer's prefixes starting at t = 1. The other
+    families start from these values.
+    """
+    if algo == "hdtsil":
+        return hierarchical_presets()
+    demo = uses_demo(algo)
+    return AgentConfig(
+        algo=algo,  # type: ignore[arg-type]
+        ppo=PPOConfig(
+            gamma=0.99,
+            lam=0.95,
+            clip=0.1,
+            epochs=4,
+            minibatches=4,
+            ent_coef=0.01,
+            vf_coef=0.5,
+            max_grad_norm=0.5,
+            adam_eps=1e-5,
+            lr=2.5e-4,
+            num_envs=32,
+            num_steps=128,
+            # The release treats the 45-step time limit as the end of the task.
+            bootstrap_truncated=False,
+        ),
+        net=replace(NetConfig(), encoder="none", use_demo=demo),
+        sl=replace(
+            SLConfig(),
+            num_segments=32,
+            num_minibatches=4,
+            updates_below=10,
+            updates_above=1,
+            accuracy_threshold=0.75,
+            lr=2.5e-4,
+            min_demos=33,
+        ),
+        imitation=ImitationConfig(part_len=10, lookahead=10, r_im=0.1, reward_fn="identity"),
+        buffer=replace(
+            BufferConfig(), top_k=1, schedule=OFFICIAL_RELEASE_SCHEDULE, include_start=False
+        ),
+        # PPO+EXP: the paper's λ (its pick from {5, 10, 20, 50}); this project's search of the
+        # same values is bench/results/studies/exp_coef (10 ties 20 for the best final average)
+        exploration=ExplorationConfig(coef=10.0),
+    )
+
+
+def hierarchical_presets() -> AgentConfig:
+    """The hierarchical agent on the Apple-Gold suites (C.9); the paper gives no numbers.
+
+    The PPO numbers of :func:`presets` for both levels (32 envs x 128 steps, lr 2.5e-4,
+    4 epochs x 4 minibatches, clip 0.1, entropy 0.01); the buffer grouped by structure id
+    (embedding dimension 3 of the suites), top-1 exploitation with the release's schedule
+    (p = 1 at 87.5 % of training), observations kept for the supervised objective; SL with
+    J = 10 while accuracy < 0.75 else 1, once a structure holds a trajectory.
+    """
+    base = presets("dtsil")
+    return replace(
+        base,
+        algo="hdtsil",
+        net=replace(base.net, use_demo=False),
+        sl=replace(base.sl, min_demos=1),
+        buffer=replace(base.buffer, group_dims=(3,), store_obs=True),
+    )
+
+
+def _checked(structures: tuple[Structure, ...], task: str) -> tuple[Structure, ...]:
+    for s in structures:
+        if s.shape != APPLE_GOLD_SHAPE:
+            raise ValueError(
+                f"task {task!r}: structure {s.name!r} is {s.height}x{s.width}, the task's "
+                f"embedding spec assumes {APPLE_GOLD_SHAPE[0]}x{APPLE_GOLD_SHAPE[1]} (HxW)"
+            )
+    return structures
+
+
+@functools.cache
+def _builtin_structures(name: str) -> tuple[Structure, ...]:
+    return _checked((builtin(name),), name)
+
+
+@functools.cache
+def _split_structures(split: str) -> tuple[Structure, ...]:
+    return _checked(tuple(load_split(split)), split)
+
+
+USER_MAZE_FIRST_ID = 1000
+"""First structure id of a suite built from a user's own maze files (:func:`maze_suite`)."""
+
+
+def maze_suite(
+    name: str, structures: tuple[Structure, ...], first_id: int = USER_MAZE_FIRST_ID
+) -> TaskSpec:
+    """An (unregistered) Apple-Gold suite of the given structures, ids from ``first_id``
+    (far from the built-in suites' 0-17), e.g. a directory of a user's maze files."""
+    structures = _checked(tuple(structures), name)
+    if not structures:
+        raise ValueError(f"task {name!r}: no structures")
+    return apple_gold_task(
+        name, f"{len(structures)} user structures", lambda: structures, True, first_id,
+        len(structures),
+    )  # fmt: skip
+
+
+def apple_gold_task(
+    name: str,
+    description: str,
+    structures: Callable[[], tuple[Structure, ...]],
+    embed_maze_id: bool = False,
+    first_id: int = 0,
+    count: int = 1,
+) -> TaskSpec:
+    """The :class:`TaskSpec` of an Apple-Gold task; ``embed_maze_id`` for suites of several
+    structures, whose ids are ``first_id`` .. ``first_id + count - 1``."""
+    fixed = {"embed_maze_id": embed_maze_id, "maze_id_offset": first_id}
+
+    def env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
+        # The task's embedding spec fixes the embedding's width and its ids: not the caller's.
+        for key, value in fixed.items():
+            if kw.setdefault(key, value) != value:
+                raise ValueError(f"task {name!r}: {key} is fixed to {value} by the task")
+        return kw
+
+    def make_env(**kw: Any) -> AppleGoldEnv:
+        return AppleGoldEnv(structures(), **env_kwargs(kw))
+
+    def make_vector_env(num_envs: int, **kw: Any) -> AppleGoldVectorEnv:
+        return AppleGoldVectorEnv(num_envs, structures(), **env_kwargs(kw))
+
+    return TaskSpec(
+        name=name,
+        description=description,
+        family="apple_gold",
+        embedding_spec=apple_gold_embedding_spec(*APPLE_GOLD_SHAPE, maze_id=embed_maze_id),
+        env_factory=make_env,
+        vector_env_factory=make_vector_env,
+        structures_factory=structures,
+        options=APPLE_GOLD_OPTIONS,
+        # The release treats the 45-step limit as the end of the task (the observation
+        # holds no clock); the learner's default follows (ppo.bootstrap_truncated).
+        time_limit_terminal=True,
+        # suites of mazes train the hierarchical agent by default (Appendix C.9)
+        default_algo="hdtsil" if embed_maze_id else "dtsil",
+        structure_ids=tuple(range(first_id, first_id + count)),
+        presets=presets,
+    )
+
+
+register(
+    apple_gold_task(
+        "apple_gold",
+        "Apple-Gold, the paper's structure; start drawn from the 3x3 block (rows 7-9, cols 1-3)",
+        functools.partial(_builtin_structures, "original_random"),
+    )
+)
+register(
+    apple_gold_task(
+        "apple_gold_fixed",
+        "Apple-Gold, the paper's structure, fixed start S",
+        functools.partial(_builtin_structures, "original"),
+    )
+)
+register(
+    apple_gold_task(
+        "train12",
+        "the 12 procedural training structures of maze_generator.splits",
+        functools.partial(_split_structures, "train12"),
+        embed_maze_id=True,
+        first_id=0,
+        count=12,
+    )
+)
+register(
+    apple_gold_task(
+        "test6",
+        "the 6 held-out procedural structures of maze_generator.splits",
+        functools.partial(_split_structures, "test6"),
+        embed_maze_id=True,
+        first_id=12,
+        count=6,
+    )
+)

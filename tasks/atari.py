@@ -4,13 +4,15 @@ Built on ``ale_py.ALEInterface`` (the ``atari`` extra; its wheel ships the ROMs)
 RAM maps (:data:`GAMES`), :class:`AtariEnv` (one game; its docstring is the spec) and
 :class:`AtariVectorEnv` (N emulators in one process, same-step autoreset). Checkpoints carry
 each game through ALE's own state serialisation (``ALEState.serialize``), not pickled objects.
+The family: the three games and their ``-sticky`` variants, registered with their agent presets
+(``ale_py`` is imported when a game is built).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Any, Final
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Final
 
 import cv2
 import gymnasium
@@ -19,15 +21,28 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-try:
-    import ale_py
-    from ale_py import ALEInterface, roms
-except ImportError as exc:  # pragma: no cover - the optional extra
-    raise ImportError("tasks.atari needs the `atari` extra: pip install -e '.[atari]'") from exc
-
+from hdtsil.buffer.schedules import OFFICIAL_RELEASE_SCHEDULE, StepSchedule
+from hdtsil.config import AgentConfig, uses_demo
+from hdtsil.embedding import EmbeddingSpec
+from tasks import apple_gold
 from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
+from tasks.registry import TaskSpec, register
 
-__all__ = ["GAMES", "TIME_LIMIT", "AtariEnv", "AtariVectorEnv"]
+if TYPE_CHECKING:
+    from ale_py import ALEInterface
+
+__all__ = [
+    "ATARI_SPEC",
+    "FRAME_SKIP",
+    "GAMES",
+    "TIME_LIMIT",
+    "AtariEnv",
+    "AtariVectorEnv",
+    "atari_reward",
+    "atari_task",
+    "presets",
+    "sticky_presets",
+]
 
 ENV_ID: Final = "hdtsil/Atari-v0"
 FRAME_SKIP: Final = 4
@@ -80,14 +95,26 @@ GAMES: Final[dict[str, Game]] = {
 }
 
 
+def _ale_py() -> Any:
+    """The ``ale_py`` module (the ``atari`` extra), imported when a game is first built."""
+    try:
+        import ale_py
+    except ImportError as exc:  # pragma: no cover - the optional extra
+        raise ImportError(
+            "the Atari games need the `atari` extra: pip install -e '.[atari]'"
+        ) from exc
+    return ale_py
+
+
 def _ale(game: Game, sticky: float, seed: int) -> ALEInterface:
-    ale = ALEInterface()
+    ale_py = _ale_py()
+    ale = ale_py.ALEInterface()
     ale.setLoggerMode(ale_py.LoggerMode.Error)
     ale.setInt("random_seed", int(seed) % (2**31))
     ale.setFloat("repeat_action_probability", float(sticky))
     ale.setInt("frame_skip", 1)
     ale.setInt("max_num_frames_per_episode", 0)
-    ale.loadROM(roms.get_rom_path(game.rom))
+    ale.loadROM(ale_py.roms.get_rom_path(game.rom))
     return ale
 
 
@@ -201,7 +228,7 @@ class AtariEnv(gymnasium.Env[np.ndarray, np.int64]):
         super().reset(seed=seed)
         if seed is not None:  # the emulator's own generator (sticky actions) follows the seed
             self._g.ale.setInt("random_seed", int(seed) % (2**31))
-            self._g.ale.loadROM(roms.get_rom_path(self._g.game.rom))
+            self._g.ale.loadROM(_ale_py().roms.get_rom_path(self._g.game.rom))
         self._g.reset(self.np_random)
         return self._g.stack.copy(), {"embedding": self._g.embedding()}
 
@@ -252,7 +279,7 @@ class AtariVectorEnv(NativeVectorState, VectorEnv):
             for i in fresh:
                 g = self._games[i]
                 g.ale.setInt("random_seed", int(self._seed_of(seed, i)) % (2**31))
-                g.ale.loadROM(roms.get_rom_path(g.game.rom))
+                g.ale.loadROM(_ale_py().roms.get_rom_path(g.game.rom))
         for i, g in enumerate(self._games):
             g.reset(self._rngs[i])
         self._started = True
@@ -307,7 +334,7 @@ class AtariVectorEnv(NativeVectorState, VectorEnv):
 
     def _layout(self) -> dict[str, Any]:
         return {"num_envs": self.num_envs, "game": self.game_name, "sticky": self.sticky,
-                "ale_py": ale_py.__version__}  # fmt: skip
+                "ale_py": _ale_py().__version__}  # fmt: skip
 
     def _before_state(self) -> dict[str, Any]:
         for i, g in enumerate(self._games):
@@ -323,7 +350,7 @@ class AtariVectorEnv(NativeVectorState, VectorEnv):
         for g, blob, stack, frames, (t, cum) in zip(
             self._games, blobs, self._stacks, self._frames, self._counters, strict=True
         ):
-            g.ale.restoreState(ale_py.ALEState(blob))
+            g.ale.restoreState(_ale_py().ALEState(blob))
             g.stack[:], g.frames[:] = stack, frames
             g.t, g.cum = int(t), float(cum)
 
@@ -334,3 +361,88 @@ if ENV_ID not in gymnasium.registry:
         entry_point="tasks.atari:AtariEnv",
         vector_entry_point="tasks.atari:AtariVectorEnv",
     )
+
+
+# -- the family: its tasks and their agent presets -----------------------------------------------
+ATARI_SPEC = EmbeddingSpec(
+    dim=4,
+    location_dims=(1, 2),
+    low=(0.0, 0.0),
+    high=(84.0, 84.0),
+    delta=0.1,
+    net_dims=(1, 2, 3),
+    net_scale=(1.0 / 84.0, 1.0 / 84.0, 1.0 / 1000.0),
+)
+"""``(room, x, y, cumulative positive reward)`` of the Atari games: cells of 0.1 of the
+normalised 84 x 84 location (8.4 grid units, the paper's), room and reward exact; the network
+is not given the room number (neighbouring numbers are not neighbouring rooms)."""
+
+
+def atari_reward(rewards: np.ndarray) -> np.ndarray:
+    """f(r) = 2 * clip(r, 0, 1) of Eq. 1 on Atari (``imitation.reward_fn = "atari"``)."""
+    return 2.0 * np.clip(np.asarray(rewards, dtype=np.float64), 0.0, 1.0)
+
+
+def presets(algo: str, sticky: bool = False) -> AgentConfig:
+    """Atari hard-exploration games (Appendix C.2, C.3, Table 1): the CNN encoder,
+    f(r) = 2 clip(r, 0, 1), m = Δt = 20, top-10, lr 2.5e-4, PPO+EXP λ = 1; with sticky actions
+    exploration only for the first 7/8 of training, then exploitation (``StepSchedule``).
+
+    This project's choices: 32 envs x 128 steps and the other PPO numbers as Apple-Gold's,
+    bootstrapped truncation at the 4,500-step limit, SL as Apple-Gold's. Observations (B.3:
+    kept only for rarely visited cells) are kept while an entry's visit count n is below 100,
+    where its exploration weight 1 / sqrt(n) has fallen to a tenth of a new cell's
+    (``bench/bench_atari_memory.py`` measures the memory this takes). The CNN computes in
+    bfloat16 (``net.cnn_dtype``; parameters and features float32): 1.6x the training
+    throughput on the 2-core machine (docs/tasks.md, departures).
+    """
+    demo = uses_demo(algo)
+    base = apple_gold.presets(algo)
+    schedule = StepSchedule(0.875) if sticky else OFFICIAL_RELEASE_SCHEDULE
+    return replace(
+        base,
+        ppo=replace(base.ppo, lr=2.5e-4, bootstrap_truncated=True),
+        net=replace(base.net, encoder="cnn", use_demo=demo, cnn_dtype="bfloat16"),
+        imitation=replace(base.imitation, part_len=20, lookahead=20, reward_fn="atari"),
+        buffer=replace(base.buffer, top_k=10, schedule=schedule, obs_max_visits=100),
+        exploration=replace(base.exploration, coef=1.0),
+    )
+
+
+def sticky_presets(algo: str) -> AgentConfig:
+    """:func:`presets` of the ``-sticky`` variants."""
+    return presets(algo, sticky=True)
+
+
+def atari_task(name: str, game: str, sticky: bool) -> TaskSpec:
+    """The :class:`TaskSpec` of ``game`` (its envs need the ``atari`` extra, imported when
+    they are built); ``sticky``: sticky actions instead of the no-op delay."""
+
+    def make_env(**kw: Any) -> AtariEnv:
+        return AtariEnv(game=game, sticky=sticky, **kw)
+
+    def make_vector_env(num_envs: int, **kw: Any) -> AtariVectorEnv:
+        return AtariVectorEnv(num_envs, game=game, sticky=sticky, **kw)
+
+    variant = "sticky actions p = 0.25" if sticky else "random 0-30 no-op start"
+    return TaskSpec(
+        name=name,
+        description=f"Atari {game} ({variant}; 4,500-step limit, bootstrapped)",
+        family="atari_sticky" if sticky else "atari",
+        embedding_spec=ATARI_SPEC,
+        env_factory=make_env,
+        vector_env_factory=make_vector_env,
+        time_limit_terminal=False,
+        default_algo="dtsil",
+        room_dim=0,
+        fps=15,  # 4 emulator frames of 60 Hz per agent step
+        frame_stack=STACK,
+        presets=sticky_presets if sticky else presets,
+        frames_per_step=FRAME_SKIP,
+        imitation_rewards=(("atari", atari_reward),),
+    )
+
+
+for _game in ("montezuma", "pitfall", "venture"):
+    register(atari_task(_game, _game, False))
+    register(atari_task(f"{_game}-sticky", _game, True))

@@ -4,12 +4,13 @@ hard-exploration chain of the DTSIL paper's Appendix C.6.
 :class:`DeepSeaEnv`, one agent in plain Python (``hdtsil/DeepSea-v0``; its docstring is the
 spec), and :class:`DeepSeaVectorEnv`, N worlds stepped as numpy arrays with same-step
 autoreset; for the same seeds (sub-env i seeded with ``seed + i``) they give exactly the same
-transitions (tested).
+transitions (tested). The family: ``deepsea10``, ``deepsea30``, registered with their presets.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any, Final
 
 import gymnasium
@@ -18,15 +19,23 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from hdtsil.config import AgentConfig, uses_demo
+from hdtsil.embedding import EmbeddingSpec
+from tasks import apple_gold
 from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
+from tasks.registry import TaskOption, TaskSpec, register
 
 __all__ = [
+    "DEEP_SEA_OPTIONS",
     "ENV_ID",
     "GOAL_REWARD",
     "MOVE_COST",
     "NUM_ACTIONS",
     "DeepSeaEnv",
     "DeepSeaVectorEnv",
+    "deep_sea_embedding_spec",
+    "deep_sea_task",
+    "presets",
     "right_actions",
 ]
 
@@ -357,3 +366,92 @@ if ENV_ID not in gymnasium.registry:
         entry_point="tasks.deep_sea:DeepSeaEnv",
         vector_entry_point="tasks.deep_sea:DeepSeaVectorEnv",
     )
+
+
+# -- the family: its tasks and their agent presets -----------------------------------------------
+def deep_sea_embedding_spec(size: int) -> EmbeddingSpec:
+    """``(row, column)`` as raw integers, both exact: one cell per grid cell (and per column of
+    the off-grid final row); the network sees them scaled by ``1 / size``, about [0, 1]."""
+    return EmbeddingSpec(dim=2, location_dims=(), net_scale=1.0 / size)
+
+
+DEEP_SEA_OPTIONS = (
+    TaskOption("stochastic", bool, False, "a right move fails with probability 1/N"),
+    TaskOption("mapping_seed", int, 0, "seed of the per-cell action mapping", low=0),
+)
+"""Options of every Deep Sea task (:class:`DeepSeaEnv` documents their semantics)."""
+
+
+def presets(algo: str) -> AgentConfig:
+    """Deep Sea (Appendix C.6, Table 1): m = Δt = 10, top-1, lr 2.5e-4, PPO+EXP λ = 0.2.
+
+    The paper's values: m = Δt = 10 (``imitation.part_len``, ``lookahead``), K = 1
+    (``buffer.top_k``), lr 2.5e-4 for PPO and SL, and the count bonus λ = 0.2 of PPO+EXP (the
+    paper's pick from {0.1, 0.2, 0.5, 1}). The rest is this project's choice for episodes of
+    exactly N = 10 or 30 steps that always end by termination:
+
+    - ``ppo.num_steps = 30``, a multiple of both suites' episode length: every env starts a
+      rollout at an episode start and it holds whole episodes only (3 on deepsea10, 1 on
+      deepsea30), so the recurrent policy is always unrolled from a fresh state and no
+      rollout ends mid-episode; with 32 envs an iteration is 960 steps (about 2,100 PPO
+      updates in 2M steps, where 128 steps would give about 490).
+    - ``bootstrap_truncated = False``: nothing is ever truncated (the task declares
+      ``time_limit_terminal``), so it changes nothing; set for clarity.
+    - ``net.encoder = "mlp"``: the policy also sees the one-hot observation, so the random
+      per-cell action mapping is a lookup of the cell; from the embedding (row/N, column/N)
+      alone the network would have to fit up to 900 random bits as a smooth function of two
+      numbers. The paper's network read "the observation itself" as its embedding.
+    - Everything else is Apple-Gold's (:func:`tasks.apple_gold.presets`): 32 envs, the same
+      PPO numbers, SL's adaptive J = 10 / 1 around 0.75 accuracy in 4 minibatches of 32
+      segments, SL only once the buffer holds more than 32 trajectories (deepsea10 has 66
+      reachable cells), r_im 0.1, the release's exploitation schedule reaching p = 1 at
+      87.5 % of training, prefixes from t = 1. Untuned on Deep Sea so far.
+    """
+    demo = uses_demo(algo)
+    base = apple_gold.presets(algo)
+    return replace(
+        base,
+        ppo=replace(base.ppo, lr=2.5e-4, num_steps=30, bootstrap_truncated=False),
+        net=replace(base.net, encoder="mlp", use_demo=demo),
+        sl=replace(base.sl, lr=2.5e-4),
+        imitation=replace(base.imitation, part_len=10, lookahead=10),
+        buffer=replace(base.buffer, top_k=1),
+        exploration=replace(base.exploration, coef=0.2),
+    )
+
+
+def deep_sea_task(size: int) -> TaskSpec:
+    """``deepsea<size>``: the N x N Deep Sea of the paper's Appendix C.6."""
+    name = f"deepsea{size}"
+
+    def env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
+        # The embedding spec's net_scale is 1 / size: the size is the task's, not the caller's.
+        if kw.setdefault("size", size) != size:
+            raise ValueError(f"task {name!r}: size is fixed to {size} by the task")
+        return kw
+
+    def make_env(**kw: Any) -> DeepSeaEnv:
+        return DeepSeaEnv(**env_kwargs(kw))
+
+    def make_vector_env(num_envs: int, **kw: Any) -> DeepSeaVectorEnv:
+        return DeepSeaVectorEnv(num_envs, **env_kwargs(kw))
+
+    return TaskSpec(
+        name=name,
+        description=f"Deep Sea {size}x{size}: +1 only by moving right at every one of the "
+        f"{size} steps (optimum 0.99)",
+        family="deep_sea",
+        embedding_spec=deep_sea_embedding_spec(size),
+        env_factory=make_env,
+        vector_env_factory=make_vector_env,
+        options=DEEP_SEA_OPTIONS,
+        # Every episode lasts exactly `size` steps and ends by termination (the agent
+        # leaves the grid); nothing is ever truncated.
+        time_limit_terminal=True,
+        default_algo="dtsil",
+        presets=presets,
+    )
+
+
+register(deep_sea_task(10))
+register(deep_sea_task(30))

@@ -35,6 +35,7 @@ from hdtsil.collect.control import EpisodeStarts
 from hdtsil.collect.hierarchy import GOLD_COLOR, GoalSource
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import HierConfig
+from tasks.registry import TaskSpec, resolve
 
 ENV_NAME = "hdtsil_hierarchy_v0"
 _AGENT = HierConfig()  # the hierarchical agent's defaults are this env's
@@ -49,7 +50,7 @@ class HierarchyParallelEnv(ParallelEnv):
 
     def __init__(
         self,
-        task: Any = "train12",
+        task: TaskSpec | str = "train12",
         horizon: int = _AGENT.horizon,
         goal_bonus: float = _AGENT.goal_bonus,
         reach_reward: float = _AGENT.reach_reward,
@@ -57,11 +58,7 @@ class HierarchyParallelEnv(ParallelEnv):
         task_options: dict[str, Any] | None = None,
         render_mode: str | None = None,
     ) -> None:
-        if isinstance(task, str):
-            from tasks.registry import get
-
-            task = get(task)
-        self.task = task
+        self.task = task = resolve(task)
         opts = dict(task.check_options(task_options))
         if opts.setdefault("obs_type", "rgb") != "rgb":
             raise ValueError("HierarchyParallelEnv: the agents observe the map, obs_type 'rgb'")

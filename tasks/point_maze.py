@@ -3,31 +3,42 @@
 The maze layouts (:data:`MAZES`, text), the MJCF model built from them, the range sensor,
 :class:`PointMazeEnv` (one agent; its docstring is the spec) and :class:`PointMazeVectorEnv`
 (N MuJoCo data of one model, the rules applied to all N with numpy;
-``tests/tasks/test_point_maze.py`` checks the two agree).
+``tests/tasks/test_point_maze.py`` checks the two agree). The family: ``pointmaze1`` and
+``pointmaze2``, registered with their agent presets (``mujoco`` is imported when an env is built).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, Final
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Final
 
 import gymnasium
-import mujoco
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from hdtsil.config import AgentConfig, uses_demo
+from hdtsil.embedding import EmbeddingSpec
+from tasks import apple_gold
 from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
+from tasks.registry import TaskSpec, register
+
+if TYPE_CHECKING:
+    import mujoco
 
 __all__ = [
     "ENV_ID",
     "MAZES",
+    "POINT_MAZE_SPEC",
     "TIME_LIMIT",
     "PointMazeEnv",
     "PointMazeVectorEnv",
     "layout",
+    "point_maze_task",
+    "presets",
+    "two_key_presets",
 ]
 
 ENV_ID: Final = "hdtsil/PointMaze-v0"
@@ -165,9 +176,20 @@ def _xml(lay: Layout) -> str:
 _MODELS: dict[str, mujoco.MjModel] = {}
 
 
+def _mujoco() -> Any:
+    """The ``mujoco`` module (the ``mujoco`` extra), imported when a maze is first built."""
+    try:
+        import mujoco
+    except ImportError as exc:  # pragma: no cover - the optional extra
+        raise ImportError(
+            "the point mazes need the `mujoco` extra: pip install -e '.[mujoco]'"
+        ) from exc
+    return mujoco
+
+
 def _model(name: str) -> mujoco.MjModel:
     if name not in _MODELS:
-        _MODELS[name] = mujoco.MjModel.from_xml_string(_xml(layout(name)))
+        _MODELS[name] = _mujoco().MjModel.from_xml_string(_xml(layout(name)))
     return _MODELS[name]
 
 
@@ -262,6 +284,7 @@ class _Physics:
     """N MuJoCo data of one maze model, stepped in a loop (the point mass and the doors)."""
 
     def __init__(self, name: str, n: int) -> None:
+        self.mj = mujoco = _mujoco()
         self.model = _model(name)
         self.data = [mujoco.MjData(self.model) for _ in range(n)]
         self.spec = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -270,16 +293,17 @@ class _Physics:
 
     def reset(self, i: int, start: np.ndarray, door_pos: np.ndarray) -> None:
         d = self.data[i]
-        mujoco.mj_resetData(self.model, d)
+        self.mj.mj_resetData(self.model, d)
         d.qpos[:] = start
         d.mocap_pos[:] = door_pos
-        mujoco.mj_forward(self.model, d)
+        self.mj.mj_forward(self.model, d)
 
     def step(self, i: int, velocity: np.ndarray) -> None:
         d = self.data[i]
         d.ctrl[:] = velocity
+        mj_step = self.mj.mj_step
         for _ in range(FRAME_SKIP):
-            mujoco.mj_step(self.model, d)
+            mj_step(self.model, d)
 
     def open_door(self, i: int, k: int) -> None:
         self.data[i].mocap_pos[k, 2] = 50.0  # out of the plane: blocks nothing any more
@@ -287,13 +311,13 @@ class _Physics:
     def get_states(self) -> np.ndarray:
         out = np.zeros((len(self.data), self.state_size))
         for i, d in enumerate(self.data):
-            mujoco.mj_getState(self.model, d, out[i], self.spec)
+            self.mj.mj_getState(self.model, d, out[i], self.spec)
         return out
 
     def set_states(self, states: np.ndarray) -> None:
         for i, d in enumerate(self.data):
-            mujoco.mj_setState(self.model, d, states[i], self.spec)
-            mujoco.mj_forward(self.model, d)
+            self.mj.mj_setState(self.model, d, states[i], self.spec)
+            self.mj.mj_forward(self.model, d)
 
 
 def _start(lay: Layout, rng: np.random.Generator) -> np.ndarray:
@@ -347,7 +371,7 @@ class PointMazeEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     Info
         ``info["embedding"]``: float32 ``(x, y, cumulative reward)`` (cells:
-        ``tasks.registry.POINT_MAZE_SPEC``).
+        ``POINT_MAZE_SPEC``).
 
     Version history
         v0: initial version.
@@ -535,7 +559,7 @@ class PointMazeVectorEnv(NativeVectorState, VectorEnv):
     _STATE_ARRAYS = ("_keys_left", "_doors_closed", "_held", "_t", "_cum", "_phys_state")
 
     def _layout(self) -> dict[str, Any]:
-        return {"num_envs": self.num_envs, "maze": self.maze, "mujoco": mujoco.__version__}
+        return {"num_envs": self.num_envs, "maze": self.maze, "mujoco": self._phys.mj.__version__}
 
     def _before_state(self) -> dict[str, Any]:
         self._phys_state[:] = self._phys.get_states()  # MuJoCo's integration state, every env
@@ -579,3 +603,125 @@ if ENV_ID not in gymnasium.registry:
         entry_point="tasks.point_maze:PointMazeEnv",
         vector_entry_point="tasks.point_maze:PointMazeVectorEnv",
     )
+
+
+# -- the family: its tasks and their agent presets -----------------------------------------------
+POINT_MAZE_SPEC = EmbeddingSpec(
+    dim=3,
+    location_dims=(0, 1),
+    low=(0.0, 0.0),
+    high=(22.0, 22.0),
+    delta=0.1,
+    net_scale=(1.0 / 22.0, 1.0 / 22.0, 1.0 / 12.0),
+)
+"""``(x, y, cumulative reward)`` of the point mazes: cells of 0.1 of the normalised location
+(2.2 x 2.2 units of the 22 x 22 space, the paper's δ; the first runs, in
+bench/results/point_maze/, used 1 x 1 units), the reward exact; the network sees x / 22,
+y / 22 and the reward / 12."""
+
+_OPTIMUM = {"pointmaze1": 9, "pointmaze2": 12}
+
+
+def presets(algo: str, two_keys: bool = False) -> AgentConfig:
+    """MuJoCo key/door mazes (Appendix C.7, Table 1): lr 1e-4, m = Δt = 10, J = 0, top-10,
+    PPO+EXP λ = 1.
+
+    The paper's values: lr 1e-4 (``ppo.lr``), m = Δt = 10, no supervised updates (J = 0:
+    ``sl.updates_below = sl.updates_above = 0``), K = 10 (``buffer.top_k``) and the count
+    bonus λ = 1. The policy's action head is a diagonal Gaussian (the action space is a
+    ``Box``). This project's choices: the policy sees the 62-value observation through the MLP
+    encoder (position, velocity, keys held, the range sensor); truncation at the 1,000-step
+    limit is bootstrapped (``ppo.bootstrap_truncated``, the task is not time-limit terminal);
+    no entropy bonus (``ppo.ent_coef = 0``, PPO's own setting for MuJoCo: with 0.01 the
+    Gaussian's standard deviation grew from 1.0 to 1.2 in 3.4M steps, actions clipped to the
+    box, and the exploitation return fell back from 7.5 to 3.0, docs/tasks.md);
+    32 envs x 128 steps and the other PPO numbers as Apple-Gold's; the release's exploitation
+    schedule; once a demonstration is completed the agent acts uniformly at random
+    (``imitation.after_demo = "random"``, the paper's "random exploration" after the
+    demonstration: the policy's own noise there kept the trap's drift, docs/tasks.md); the
+    top-10 exploitation candidates are only trajectories with the buffer's best total
+    (``buffer.exploit_gap = 0``, Alg. 2's "reaching the near-optimal score": without it the
+    ten best hold trajectories that end in the trap, whatever the agent has found); the demo
+    states enter the network as offsets from the agent's own embedding, times 10 (a cell of
+    the 0.1 grid is then 1 unit of input), attended directly (``net.demo_offset_scale = 10``,
+    ``net.demo_encoder = "fc"``): with the absolute states and J = 0 a seed's success ratio
+    averaged 0.13 over 1.8M steps, its policy ignoring which demonstration it was shown
+    (bench/results/point_maze/README.md).
+
+    ``two_keys`` (pointmaze2, the family label ``point_maze2``): each random action after the
+    demonstration is held for 10 steps (``imitation.random_hold = 10``: a 10-step push crosses
+    about a cell, where a new draw every step mostly jitters in place), and the
+    demo-conditioned algorithms' advantages are not normalised (``ppo.norm_adv = False``):
+    while the policy follows little of its demonstrations most minibatches hold no imitation
+    reward, their advantages are only the value function's errors (value loss near 1e-6), and
+    normalised to unit scale they drove one seed's policy away from every demonstration.
+    pointmaze1 keeps a draw every step and the normalisation: with both changes its three
+    seeds ended at 8.78 / 7.8 / 8.35 after 3M steps against 9.0 in all three without them
+    (docs/tasks.md, bench/results/point_maze/README.md).
+    """
+    demo = uses_demo(algo)
+    held_raw = two_keys and demo  # held random actions, unnormalised advantages
+    base = apple_gold.presets(algo)
+    return replace(
+        base,
+        ppo=replace(
+            base.ppo,
+            lr=1e-4,
+            bootstrap_truncated=True,
+            ent_coef=0.0,
+            norm_adv=not held_raw,
+        ),
+        net=replace(
+            base.net,
+            encoder="mlp",
+            use_demo=demo,
+            demo_encoder="fc",
+            demo_offset_scale=10.0 if demo else 0.0,
+        ),
+        sl=replace(base.sl, updates_below=0, updates_above=0, lr=1e-4),
+        imitation=replace(
+            base.imitation,
+            part_len=10,
+            lookahead=10,
+            after_demo="random",
+            random_hold=10 if held_raw else 1,
+        ),
+        buffer=replace(base.buffer, top_k=10, exploit_gap=0.0),
+        exploration=replace(base.exploration, coef=1.0),
+    )
+
+
+def two_key_presets(algo: str) -> AgentConfig:
+    """:func:`presets` of pointmaze2 (``two_keys``)."""
+    return presets(algo, two_keys=True)
+
+
+def point_maze_task(name: str) -> TaskSpec:
+    """The :class:`TaskSpec` of the maze ``name`` of :data:`MAZES` (its envs need the
+    ``mujoco`` extra, imported when they are built)."""
+
+    def make_env(**kw: Any) -> PointMazeEnv:
+        return PointMazeEnv(maze=name, **kw)
+
+    def make_vector_env(num_envs: int, **kw: Any) -> PointMazeVectorEnv:
+        return PointMazeVectorEnv(num_envs, maze=name, **kw)
+
+    two_keys = name == "pointmaze2"
+    return TaskSpec(
+        name=name,
+        description=f"MuJoCo point mass, coloured keys and doors, a treasure (optimum "
+        f"{_OPTIMUM[name]}; 1,000-step limit, bootstrapped)",
+        # pointmaze2's defaults hold random actions and leave advantages unnormalised
+        family="point_maze2" if two_keys else "point_maze",
+        embedding_spec=POINT_MAZE_SPEC,
+        env_factory=make_env,
+        vector_env_factory=make_vector_env,
+        time_limit_terminal=False,
+        default_algo="dtsil",
+        fps=10,  # 10 MuJoCo steps of 0.01 s per agent step
+        presets=two_key_presets if two_keys else presets,
+    )
+
+
+register(point_maze_task("pointmaze1"))
+register(point_maze_task("pointmaze2"))

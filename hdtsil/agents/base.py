@@ -196,14 +196,16 @@ class AgentBase:
         run_dir: str | os.PathLike[str],
         total_steps: int | None = None,
         config: RunConfig | None = None,
+        task: Any = None,
     ) -> A:
         """The agent of a run directory, ready to continue (optionally to a new total); the
         directory's buffer file is made to agree with the checkpoint (:meth:`sync_run`).
         ``config``: the run's config from now on (the caller
         checks that it changes only what a resume may change: ``python -m hdtsil.train
         --resume`` allows the run's length, logging, threads, device, collector backend and
-        ``net.cnn_dtype``)."""
-        agent, ckpt = cls._load(Path(run_dir) / driver.CHECKPOINT_FILE, config=config)
+        ``net.cnn_dtype``). ``task``: the task object (default: the config's task name,
+        looked up)."""
+        agent, ckpt = cls._load(Path(run_dir) / driver.CHECKPOINT_FILE, task, config)
         if total_steps is not None and total_steps != agent.config.total_steps:
             agent.config = replace(agent.config, total_steps=int(total_steps))
         agent.sync_run(run_dir, ckpt.state["buffer"]["data"])

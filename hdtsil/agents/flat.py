@@ -44,6 +44,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+import tasks
 from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
@@ -136,21 +137,8 @@ class _GoldAtStart:
         return obs, reward, terminated, truncated, info
 
 
-def resolve_task(task: Any) -> Any:
-    """A task object from a :class:`tasks.TaskSpec` or a registered name (the one place the
-    library looks a name up; ``tasks`` is imported only then)."""
-    if isinstance(task, str):
-        import tasks.registry as registry
-
-        return registry.get(task)
-    for attr in ("name", "family", "embedding_spec", "make_vector_env"):
-        if not hasattr(task, attr):
-            raise TypeError(f"task must be a TaskSpec or a task name, got {type(task).__name__}")
-    return task
-
-
 def _resolve_config(
-    task: Any,
+    task: tasks.TaskSpec,
     config: RunConfig | AgentConfig | None,
     algo: str | None,
     seed: int | None,
@@ -176,20 +164,17 @@ def _resolve_config(
         cfg = replace(cfg, seed=int(seed))
     if total_steps is not None:
         cfg = replace(cfg, total_steps=int(total_steps))  # ConfigError when negative
-    try:
-        options = task.check_options(cfg.task_options)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    return replace(cfg, task_options=options)
+    return task.check_config(cfg)
 
 
 class FlatDTSIL(AgentBase):
     """DTSIL (or a baseline, by ``config.agent.algo``) on one task, with its own components.
 
     Args:
-        task: the task, a :class:`tasks.TaskSpec` (or a registered name, resolved once).
+        task: the task, a :class:`tasks.TaskSpec` (or a registered name: :func:`tasks.resolve`).
         config: a :class:`RunConfig` or :class:`AgentConfig`; default: the Table-1 defaults of
-            the task's family (:func:`hdtsil.config.default_config_for`) for ``algo``.
+            the task's family (``TaskSpec.presets``, :func:`hdtsil.config.default_config_for`)
+            for ``algo``.
         algo: method when ``config`` is not given (dtsil, ppo, ppo_exp, ppo_sil, dtra).
         seed: overrides ``config.seed``.
         total_steps: overrides ``config.total_steps``, the length of the run and the horizon
@@ -203,13 +188,13 @@ class FlatDTSIL(AgentBase):
 
     def __init__(
         self,
-        task: Any = "apple_gold",
+        task: tasks.TaskSpec | str = "apple_gold",
         config: RunConfig | AgentConfig | None = None,
         algo: str | None = None,
         seed: int | None = None,
         total_steps: int | None = None,
     ) -> None:
-        self.task = resolve_task(task)
+        self.task = tasks.resolve(task)
         self.config = cfg = _resolve_config(self.task, config, algo, seed, total_steps)
         if cfg.agent.algo == "hdtsil":
             raise ConfigError(
@@ -329,7 +314,7 @@ class FlatDTSIL(AgentBase):
         return task.make_vector_env(num_envs, **task.env_options(self.config.task_options))
 
     def _make_follower(self, num_envs: int) -> DemoFollower:
-        return make_follower(self.spec, self.config.agent, num_envs)
+        return make_follower(self.task, self.spec, self.config.agent, num_envs)
 
     # ------------------------------------------------------------------ training
 
@@ -471,7 +456,7 @@ class FlatDTSIL(AgentBase):
         if num_episodes < 1:
             raise ValueError(f"evaluate: num_episodes must be >= 1, got {num_episodes}")
         a = self.config.agent
-        task = self.task if task is None else resolve_task(task)
+        task = self.task if task is None else tasks.resolve(task)
         if task.embedding_spec.dim != self.spec.dim:
             raise ValueError(
                 f"evaluate: task {task.name!r} has {task.embedding_spec.dim}-dim embeddings, "

@@ -21,10 +21,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
+import tasks
 from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
-from hdtsil.agents.flat import _resolve_config, resolve_task
+from hdtsil.agents.flat import _resolve_config
 from hdtsil.agents.learner import HIGH, LOW, EpisodeWindow, Learner, PPOLevel, SubgoalImitation
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.collect.build import build_hierarchy_collector, build_levels, level_modules
@@ -81,7 +82,7 @@ class HierarchicalDTSIL(AgentBase):
     Args:
         task: a task with structures (``train12``), a :class:`tasks.TaskSpec` or its name.
         config: a :class:`RunConfig` (its ``agent.algo`` must be ``hdtsil``); default: the
-            family defaults for ``hdtsil`` (:func:`hdtsil.config.default_config`).
+            family defaults for ``hdtsil`` (:func:`tasks.default_config`).
         algo: ``"hdtsil"`` or None.
         seed, total_steps: override the config's.
     """
@@ -94,7 +95,7 @@ class HierarchicalDTSIL(AgentBase):
         seed: int | None = None,
         total_steps: int | None = None,
     ) -> None:
-        self.task = resolve_task(task)
+        self.task = tasks.resolve(task)
         if algo not in (None, "hdtsil"):
             raise ConfigError(f"HierarchicalDTSIL trains algo 'hdtsil', not {algo!r}")
         cfg = _resolve_config(
@@ -321,7 +322,7 @@ class HierarchicalDTSIL(AgentBase):
         """
         if num_episodes < 1:
             raise ValueError(f"evaluate: num_episodes must be >= 1, got {num_episodes}")
-        task = resolve_task(self.config.agent.hier.eval_task if task is None else task)
+        task = tasks.resolve(self.config.agent.hier.eval_task if task is None else task)
         structs = tuple(task.structures)
         if not structs or structs[0].shape != (self.height, self.width):
             raise ValueError(
@@ -358,7 +359,7 @@ class HierarchicalDTSIL(AgentBase):
 
     def _periodic_eval(self) -> dict[str, float]:
         h = self.config.agent.hier
-        task = resolve_task(h.eval_task)
+        task = tasks.resolve(h.eval_task)
         res = self.evaluate(
             h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=h.eval_greedy
         )

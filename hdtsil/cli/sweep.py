@@ -213,11 +213,10 @@ def _spec_from_args(args: argparse.Namespace) -> SweepSpec:
 def _check_overrides(runs: Sequence[RunSpec]) -> None:
     """Every run's config resolves (a bad --set fails before anything starts)."""
     for r in runs:
-        t = registry.get(r.task)
+        t = registry.resolve(r.task)
         base = default_config_for(t, r.algo)
         try:
-            cfg = apply_overrides(base, list(r.overrides))
-            t.check_options(cfg.task_options)
+            t.check_config(apply_overrides(base, list(r.overrides)))
         except (ConfigError, ValueError) as exc:
             raise SweepError(f"run {r.name}: {exc}") from None
 

@@ -43,10 +43,10 @@ import os
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import NoReturn
 
+import tasks
 from hdtsil.config import (
     ALGOS,
     RESUMABLE,
@@ -168,12 +168,14 @@ def _overrides(args: argparse.Namespace) -> list[tuple[str, str]]:
     return out
 
 
-def resolve(args: argparse.Namespace, check_dir: bool = True) -> tuple[RunConfig, Path]:
-    """The run config and run directory the arguments describe (ConfigError, KeyError, OSError).
-    ``check_dir``: refuse a new run in a directory that holds a checkpoint (:func:`main` checks
-    this once it holds the directory)."""
-    import tasks.registry as registry
-
+def resolve(
+    args: argparse.Namespace, check_dir: bool = True
+) -> tuple[RunConfig, tasks.TaskSpec, Path]:
+    """The run config, its task and the run directory the arguments describe (ConfigError,
+    UnknownTaskError, OSError); the config checked against the task
+    (:meth:`tasks.TaskSpec.check_config`). ``check_dir``: refuse a new run in a directory that
+    holds a checkpoint (:func:`main` checks this once it holds the directory)."""
+    spec: tasks.TaskSpec | None = None
     overrides = _overrides(args)
     if args.resume:
         if args.out is None:
@@ -197,8 +199,6 @@ def resolve(args: argparse.Namespace, check_dir: bool = True) -> tuple[RunConfig
                 f"(only {', '.join(sorted(RESUMABLE))})"
             )
     else:
-        task = args.tasks or "apple_gold"
-        spec = registry.get(task)  # UnknownTaskError lists the known tasks
         if args.config is not None:
             path = Path(args.config)
             try:
@@ -208,37 +208,32 @@ def resolve(args: argparse.Namespace, check_dir: bool = True) -> tuple[RunConfig
             if args.algo is not None:
                 base = apply_overrides(base, [("algo", args.algo)])
         else:
+            spec = tasks.resolve(args.tasks or "apple_gold")  # UnknownTaskError lists them
             base = default_config_for(spec, args.algo)
         cfg = apply_overrides(base, overrides)
-        spec = registry.get(cfg.task)
         out = Path(args.out or f"runs/{cfg.task}_{cfg.agent.algo}_s{cfg.seed}")
         if check_dir and (out / "checkpoint.pt").exists():
             raise ConfigError(
                 f"{out} already holds a run (checkpoint.pt); pass --resume to continue it or "
                 "choose another --out"
             )
-    task = registry.get(cfg.task)
-    try:
-        options = task.check_options(cfg.task_options)
-    except registry.TaskOptionError as exc:
-        raise ConfigError(str(exc)) from None
-    return replace(cfg, task_options=options), out
+    if spec is None or spec.name != cfg.task:  # the task a saved or given config names
+        spec = tasks.resolve(cfg.task)
+    return spec.check_config(cfg), spec, out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse, validate, train; returns the exit status (2 on a usage error)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    import tasks.registry as registry
-
     try:
         # The directory is held before its contents are read (--resume) or checked.
         if args.resume and args.out is not None:
             out = Path(args.out)
         else:
-            out = resolve(args, check_dir=False)[1]
+            out = resolve(args, check_dir=False)[2]
         created = _check_writable(out)
-    except (ConfigError, registry.UnknownTaskError) as exc:
+    except (ConfigError, tasks.UnknownTaskError) as exc:
         _fail(parser, str(exc))
     except OSError as exc:
         target = exc.filename or args.out
@@ -258,7 +253,6 @@ def _train(
     parser: argparse.ArgumentParser, args: argparse.Namespace, created: list[Path], lock: RunDirLock
 ) -> int:
     """:func:`main` once the run directory is held by ``lock``."""
-    import tasks.registry as registry
     from hdtsil import runtime
     from hdtsil.agents import agent_class
     from hdtsil.agents.driver import CHECKPOINT_FILE, CheckpointWriteError
@@ -272,8 +266,8 @@ def _train(
         _fail(parser, message)
 
     try:
-        cfg, out = resolve(args)
-    except (ConfigError, registry.UnknownTaskError) as exc:
+        cfg, spec, out = resolve(args)
+    except (ConfigError, tasks.UnknownTaskError) as exc:
         fail(str(exc))
     cls = agent_class(cfg.agent.algo)
     fresh = args.resume and not (out / CHECKPOINT_FILE).is_file()
@@ -281,13 +275,14 @@ def _train(
         print(f"{out}: no checkpoint yet, starting again from step 0 with its config.json")
     try:
         if args.resume and not fresh:
-            agent = cls.resume(out, config=cfg)  # built with cfg, then the checkpoint's state
+            # built with cfg, then the checkpoint's state
+            agent = cls.resume(out, config=cfg, task=spec)
             runtime.configure(cfg.torch_threads, cfg.tune_allocator)  # a resume may change it
         else:
-            agent = cls(registry.get(cfg.task), cfg)
+            agent = cls(spec, cfg)
     except (
         CheckpointError,
-        registry.UnknownTaskError,
+        tasks.UnknownTaskError,
         ConfigError,
         ValueError,
         OSError,

@@ -24,7 +24,7 @@ from hdtsil.collect.control import (
     ReplayRandomController,
 )
 from hdtsil.collect.hierarchy import GOLD_COLOR, GoalSource, SubgoalReward, TwoLevelController
-from hdtsil.collect.imitation import DemoFollower, atari_reward, identity
+from hdtsil.collect.imitation import DemoFollower, identity
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics
 from hdtsil.config import AgentConfig, HierConfig
 from hdtsil.config.algos import AlgoSpec
@@ -32,9 +32,6 @@ from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets import TrajectoryPolicy
 from hdtsil.nets.ensemble import PolicyEnsemble
 from hdtsil.nets.hier import Level, ReachNet, SubgoalNet
-
-REWARD_FNS = {"identity": identity, "atari": atari_reward}
-"""The imitation reward's f(r) by ``imitation.reward_fn``."""
 
 
 def learning_reward(algo: AlgoSpec, spec: EmbeddingSpec, count_coef: float) -> LearningReward:
@@ -161,8 +158,12 @@ def build_policy(
     return one(seed)
 
 
-def make_follower(spec: EmbeddingSpec, agent: AgentConfig, num_envs: int) -> DemoFollower:
-    """The DemoFollower of ``num_envs`` envs with the agent's imitation settings."""
+def make_follower(
+    task: Any, spec: EmbeddingSpec, agent: AgentConfig, num_envs: int
+) -> DemoFollower:
+    """The DemoFollower of ``num_envs`` envs of ``task`` (a ``tasks.TaskSpec``) with the agent's
+    imitation settings; f of Eq. 1 is the task's transform named by ``imitation.reward_fn``
+    (``TaskSpec.imitation_reward``)."""
     im = agent.imitation
     return DemoFollower(
         spec,
@@ -170,7 +171,7 @@ def make_follower(spec: EmbeddingSpec, agent: AgentConfig, num_envs: int) -> Dem
         part_len=im.part_len,
         lookahead=im.lookahead,
         r_im=im.r_im,
-        reward_fn=REWARD_FNS[im.reward_fn],
+        reward_fn=task.imitation_reward(im.reward_fn) or identity,
         switch_margin=im.switch_margin,
     )
 

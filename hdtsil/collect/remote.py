@@ -123,7 +123,7 @@ class CollectorWorker:
             if algo.learns:
                 self.policy = build_policy(spec, env, a, algo, seeds.policy_init)
                 self.policy.requires_grad_(False)
-            follower = make_follower(spec, a, n) if algo.uses_demo else None
+            follower = make_follower(task, spec, a, n) if algo.uses_demo else None
             self.collector = build_collector(
                 env,
                 spec,

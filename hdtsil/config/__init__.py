@@ -1,8 +1,8 @@
-"""Configuration of a training run: the schema, the methods, family defaults, overrides.
+"""Configuration of a training run: the schema, the methods, a task's defaults, overrides.
 
 - :mod:`hdtsil.config.schema`: :class:`RunConfig`, :class:`AgentConfig` and their sections;
 - :mod:`hdtsil.config.algos`: the one list of methods (:data:`ALGO_SPECS`);
-- :mod:`hdtsil.config.presets`: Table-1 defaults per task family;
+- :mod:`hdtsil.config.presets`: a task's default run config from its family's presets;
 - :mod:`hdtsil.config.convert`: JSON, ``path=value`` overrides, field docs for CLIs.
 """
 
@@ -21,12 +21,7 @@ from hdtsil.config.convert import (
     save_json,
     to_dict,
 )
-from hdtsil.config.presets import (
-    TASK_FAMILY_DEFAULTS,
-    default_agent_config,
-    default_config,
-    default_config_for,
-)
+from hdtsil.config.presets import default_config_for, generic_agent_config
 from hdtsil.config.scalars import parse_scalar
 from hdtsil.config.schema import (
     AgentConfig,
@@ -45,7 +40,6 @@ __all__ = [
     "ALGO_SPECS",
     "FLAT_ALGOS",
     "RESUMABLE",
-    "TASK_FAMILY_DEFAULTS",
     "AgentConfig",
     "AlgoSpec",
     "ConfigError",
@@ -60,11 +54,10 @@ __all__ = [
     "changed_fields",
     "component_seeds",
     "convert",
-    "default_agent_config",
-    "default_config",
     "default_config_for",
     "field_docs",
     "from_dict",
+    "generic_agent_config",
     "leaf_fields",
     "load_json",
     "parse_override",

@@ -44,8 +44,9 @@ class ImitationConfig:
     """Δt: demo states past the last visited one that a state is compared with (Table 1)."""
     r_im: float = 0.1
     """Imitation bonus r_im added to f(r) when the agent reaches a demo state (Eq. 1)."""
-    reward_fn: Literal["identity", "atari"] = "identity"
-    """f of Eq. 1: identity (Apple-Gold) or atari (2 * clip(r, 0, 1))."""
+    reward_fn: str = "identity"
+    """f of Eq. 1 by name: ``identity`` (f(r) = r, on every task) or one the task offers
+    (``TaskSpec.imitation_rewards``; Atari's ``atari``, 2 * clip(r, 0, 1))."""
     switch_margin: int = 0
     """The demo part switches once u >= p + m - switch_margin (0: the official release)."""
     after_demo: Literal["policy", "random"] = "policy"
@@ -59,6 +60,13 @@ class ImitationConfig:
     def __post_init__(self) -> None:
         c = type(self)
         _require(self.part_len >= 1, c, "part_len", "must be >= 1", self.part_len)
+        _require(
+            isinstance(self.reward_fn, str) and self.reward_fn.isidentifier(),
+            c,
+            "reward_fn",
+            "must name a reward transform (identity, or one the task offers)",
+            self.reward_fn,
+        )
         _require(
             self.after_demo in ("policy", "random"),
             c,
@@ -348,6 +356,3 @@ def component_seeds(seed: int) -> Seeds:
     children = np.random.SeedSequence(seed).generate_state(len(Seeds._fields), dtype=np.uint32)
     env = int(children[0]) % (2**31 - 1024)  # env i is seeded env + i
     return Seeds(env, *(int(c) for c in children[1:]))
-
-
-# ----------------------------------------------------------------------------- task families

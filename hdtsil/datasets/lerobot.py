@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+import tasks
 from hdtsil.buffer import BufferEntry, Episode, TrajectoryBuffer
 from hdtsil.buffer.fileformat import _spec_to_dict
 from hdtsil.config import ConfigError, load_json
@@ -239,9 +240,7 @@ def export_buffer(
     either the whole dataset or absent. ``out`` must not exist. ``env_state``: the embedding
     also as ``observation.environment_state`` (what LeRobot's ACT and diffusion policies
     accept in place of an image)."""
-    from hdtsil.agents.flat import resolve_task
-
-    task = resolve_task(task)
+    task = tasks.resolve(task)
     ref = task.embedding_spec  # a run may set its own cell size: dimensions must agree
     if (buffer.spec.dim, buffer.spec.location_dims) != (ref.dim, ref.location_dims):
         raise LeRobotError(
@@ -381,9 +380,7 @@ def read_episodes(path: str | os.PathLike[str], task: Any) -> list[Episode]:
     """The episodes of the LeRobot dataset at ``path`` as buffer episodes of ``task`` (its
     embedding width and action space checked); :class:`LeRobotError` names the directory,
     the episode and the field of anything that does not fit."""
-    from hdtsil.agents.flat import resolve_task
-
-    task = resolve_task(task)
+    task = tasks.resolve(task)
     root = Path(path)
     LeRobotDataset = _lerobot_dataset()
     if not (root / "meta" / "info.json").is_file():

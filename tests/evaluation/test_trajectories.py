@@ -9,8 +9,9 @@ from evaluation.__main__ import main
 from evaluation.trajectories import plot_run_trajectories, select_trajectories
 from hdtsil.agents.flat import FlatDTSIL
 from hdtsil.buffer import Demo
-from hdtsil.config import apply_overrides, default_config
+from hdtsil.config import apply_overrides
 from hdtsil.state.metrics import read_metrics
+from tasks import default_config
 
 
 def _demo(total: float, length: int) -> Demo:

@@ -25,9 +25,10 @@ from hdtsil.collect.build import build_collector
 from hdtsil.collect.collector import EpisodeRecorder
 from hdtsil.collect.control import CellCounter
 from hdtsil.collect.imitation import DemoFollower
-from hdtsil.config import ALGOS, FLAT_ALGOS, ConfigError, apply_overrides, default_config, load_json
+from hdtsil.config import ALGOS, FLAT_ALGOS, ConfigError, apply_overrides, load_json
 from hdtsil.config.algos import ALGO_SPECS, algo_spec
 from hdtsil.nets import NetConfig, TrajectoryPolicy
+from tasks import default_config
 from tests.hypothesis_profiles import examples
 
 SMALL = [

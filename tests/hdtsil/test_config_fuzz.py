@@ -13,12 +13,12 @@ from hdtsil.config import (
     ConfigError,
     RunConfig,
     apply_overrides,
-    default_config,
     leaf_fields,
     load_json,
     parse_override,
     to_dict,
 )
+from tasks import default_config
 from tests.hypothesis_profiles import examples
 
 BASE = default_config("apple_gold", "dtsil")

@@ -18,7 +18,7 @@ from hdtsil import HierarchicalDTSIL
 from hdtsil.buffer import BufferConfig, Demo, Episode, TrajectoryBuffer
 from hdtsil.collect.hierarchy import greedy_levels, greedy_mode, visible_cells
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
-from hdtsil.config import ConfigError, apply_overrides, default_config
+from hdtsil.config import ConfigError, apply_overrides
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.learn.ppo import decision_gae
 from hdtsil.nets.hier import (
@@ -34,6 +34,7 @@ from hdtsil.nets.hier import (
 from maze_generator.io import loads
 from maze_generator.planner import optimal_return
 from maze_generator.scoring import score_episodes
+from tasks import default_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -51,7 +52,7 @@ SMALL = loads(
 
 
 def tiny_config(task: str = "train12", **extra: str):
-    cfg = default_config(task, "hdtsil", family="apple_gold", time_limit_terminal=True)
+    cfg = default_config(task, "hdtsil")
     overrides = {
         "ppo.num_envs": "4",
         "ppo.num_steps": "16",

@@ -16,9 +16,10 @@ from hdtsil import FlatDTSIL
 from hdtsil.agents.learner import EpisodeWindow
 from hdtsil.buffer import Episode
 from hdtsil.collect.collector import FinishedEpisode
-from hdtsil.config import apply_overrides, default_config
+from hdtsil.config import apply_overrides
 from hdtsil.learn.sil import discounted_returns
 from hdtsil.learn.sl import num_sl_updates
+from tasks import default_config
 
 SMALL = [
     "ppo.num_envs=4",

@@ -14,7 +14,8 @@ import math
 import pytest
 
 from hdtsil import FlatDTSIL
-from hdtsil.config import apply_overrides, default_config
+from hdtsil.config import apply_overrides
+from tasks import default_config
 
 BUDGET = 2_500_000
 """Steps within which the gold must have been reached (the committed Apple-Gold runs first

@@ -20,10 +20,11 @@ import pytest
 from hdtsil.agents import driver
 from hdtsil.cli.sweep import RunSpec, summarise
 from hdtsil.cli.train import main
-from hdtsil.config import default_config, load_json, save_json
+from hdtsil.config import load_json, save_json
 from hdtsil.state.checkpoint import load_checkpoint
 from hdtsil.state.provenance import code_provenance, git_changes, git_commit
 from hdtsil.state.rundir import LOCK_FILE, RunDirInUse, lock_run_dir, read_provenance
+from tasks import default_config
 from tests.hdtsil.test_seams import CountingAgent, small
 from tests.hdtsil.test_train import SMALL
 

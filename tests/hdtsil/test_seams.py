@@ -23,11 +23,12 @@ from hdtsil.buffer import BufferConfig, TrajectoryBuffer
 from hdtsil.cli.train import main
 from hdtsil.collect.build import build_collector
 from hdtsil.collect.imitation import DemoFollower
-from hdtsil.config import ConfigError, RunConfig, apply_overrides, default_config, load_json
+from hdtsil.config import ConfigError, RunConfig, apply_overrides, load_json
 from hdtsil.config.algos import algo_spec
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets import NetConfig, TrajectoryPolicy
 from hdtsil.state.metrics import METRIC_NAMES, Metrics
+from tasks import default_config
 from tests.hdtsil.test_agents import SMALL as AGENT_SMALL
 
 ROOT = Path(__file__).resolve().parents[2]

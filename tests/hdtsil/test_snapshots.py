@@ -6,7 +6,8 @@ from dataclasses import replace
 
 from hdtsil.agents.flat import FlatDTSIL
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.config import apply_overrides, default_config
+from hdtsil.config import apply_overrides
+from tasks import default_config
 
 SMALL = ["ppo.num_envs=8", "ppo.num_steps=32", "sl.min_demos=1", "progress=false",
          "tensorboard=false", "total_steps=1024", "snapshot_every=512"]  # fmt: skip

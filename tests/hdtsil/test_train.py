@@ -24,7 +24,6 @@ from hdtsil.config import (
     ConfigError,
     RunConfig,
     apply_overrides,
-    default_config,
     leaf_fields,
     load_json,
     parse_override,
@@ -32,6 +31,7 @@ from hdtsil.config import (
 )
 from hdtsil.state.checkpoint import load_checkpoint, save_checkpoint
 from hdtsil.state.metrics import METRIC_NAMES, TIMING_COLUMNS, Metrics, MetricsLogger, read_metrics
+from tasks import default_config
 
 SMALL = [
     "--set", "ppo.num_envs=4", "--set", "ppo.num_steps=16", "--set", "sl.min_demos=1",

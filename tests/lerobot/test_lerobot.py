@@ -24,7 +24,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
 from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL  # noqa: E402
 from hdtsil.buffer import TrajectoryBuffer  # noqa: E402
-from hdtsil.config import apply_overrides, default_config  # noqa: E402
+from hdtsil.config import apply_overrides  # noqa: E402
 from hdtsil.datasets.lerobot import (  # noqa: E402
     LeRobotError,
     export_buffer,
@@ -35,14 +35,15 @@ from hdtsil.datasets.lerobot import (  # noqa: E402
     select_entries,
     train_act,
 )
+from tasks import default_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_ACT = {"dim_model": 64, "n_heads": 2, "dim_feedforward": 64, "n_encoder_layers": 1,
             "n_decoder_layers": 1}  # fmt: skip
 
 
-def _flat_run(tmp_path: Path, task: str, family: str, steps: int, *extra: str) -> Path:
-    cfg = default_config(task, "dtsil", family=family)
+def _flat_run(tmp_path: Path, task: str, steps: int, *extra: str) -> Path:
+    cfg = default_config(task, "dtsil")
     cfg = apply_overrides(
         cfg,
         [
@@ -61,7 +62,7 @@ def _flat_run(tmp_path: Path, task: str, family: str, steps: int, *extra: str) -
 
 @pytest.fixture(scope="module")
 def apple_run(tmp_path_factory) -> Path:
-    return _flat_run(tmp_path_factory.mktemp("ag"), "apple_gold", "apple_gold", 4096)
+    return _flat_run(tmp_path_factory.mktemp("ag"), "apple_gold", 4096)
 
 
 def _by_episode(ds: LeRobotDataset, key: str) -> list[np.ndarray]:
@@ -164,7 +165,6 @@ def test_continuous_actions_round_trip(tmp_path):
     run = _flat_run(
         tmp_path,
         "pointmaze1",
-        "point_maze",
         2048,
         "ppo.minibatches=2",
         "ppo.num_envs=2",
@@ -236,7 +236,7 @@ def test_seed_dataset_fills_a_new_runs_buffer_and_is_not_read_on_resume(apple_ru
     ds = tmp_path / "ds"
     export_run(apple_run, ds)
     n = len(select_entries(TrajectoryBuffer.load(apple_run / "buffer")))
-    cfg = default_config("apple_gold", "dtsil", family="apple_gold")
+    cfg = default_config("apple_gold", "dtsil")
     cfg = apply_overrides(
         cfg,
         [

@@ -161,14 +161,13 @@ def test_tasks_defaults_and_a_smoke_run_through_the_cli(tmp_path):
     import tasks
     from hdtsil.buffer.schedules import StepSchedule
     from hdtsil.cli.train import main
-    from hdtsil.config import default_config
 
     assert tasks.get("montezuma").family == "atari"
     assert tasks.get("pitfall-sticky").family == "atari_sticky"
-    a = default_config("montezuma", "dtsil", family="atari").agent
+    a = tasks.default_config("montezuma", "dtsil").agent
     assert a.imitation.part_len == a.imitation.lookahead == 20 and a.buffer.top_k == 10
     assert a.imitation.reward_fn == "atari" and a.net.encoder == "cnn" and a.ppo.lr == 2.5e-4
-    s = default_config("venture-sticky", "dtsil", family="atari_sticky").agent.buffer.schedule
+    s = tasks.default_config("venture-sticky", "dtsil").agent.buffer.schedule
     assert s == StepSchedule(0.875) and s(0.87) == 0.0 and s(0.875) == 1.0
     out = tmp_path / "mr"
     args = ["--tasks", "montezuma", "--steps", "64", "--out", str(out), "--no-progress",

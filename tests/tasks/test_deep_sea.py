@@ -18,7 +18,6 @@ from hypothesis import strategies as st
 
 import tasks
 from hdtsil.cli.train import main
-from hdtsil.config import default_config
 from hdtsil.state.plain import from_bytes, to_bytes
 from tasks.deep_sea import ENV_ID, DeepSeaEnv, DeepSeaVectorEnv, right_actions
 from tests.hypothesis_profiles import examples
@@ -388,14 +387,14 @@ def test_the_suites_are_registered(name: str, size: int) -> None:
 
 def test_deep_sea_defaults() -> None:
     for algo in ("dtsil", "ppo", "ppo_exp", "ppo_sil", "dtra"):
-        a = default_config("deepsea30", algo, family="deep_sea", time_limit_terminal=True).agent
+        a = tasks.default_config("deepsea30", algo).agent
         assert (a.imitation.part_len, a.imitation.lookahead, a.buffer.top_k) == (10, 10, 1)
         assert a.ppo.lr == 2.5e-4 and a.sl.lr == 2.5e-4 and a.exploration.coef == 0.2
         assert 30 % 10 == a.ppo.num_steps % 10 == a.ppo.num_steps % 30 == 0
         assert not a.ppo.bootstrap_truncated and a.net.encoder == "mlp"
         assert a.net.use_demo == (algo in ("dtsil", "dtra"))
     # Apple-Gold's defaults are untouched.
-    ag = default_config("apple_gold", "ppo_exp").agent
+    ag = tasks.default_config("apple_gold", "ppo_exp").agent
     assert (ag.ppo.num_steps, ag.net.encoder, ag.exploration.coef) == (128, "none", 10.0)
 
 

@@ -15,7 +15,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import tasks  # noqa: E402
 from hdtsil.cli.train import main  # noqa: E402
-from hdtsil.config import default_config, default_config_for  # noqa: E402
+from hdtsil.config import default_config_for  # noqa: E402
 from hdtsil.state.plain import from_bytes, to_bytes  # noqa: E402
 from tasks.point_maze import (  # noqa: E402
     ENV_ID,
@@ -235,7 +235,7 @@ def test_vector_env_state_round_trip_mid_episode():
 def test_tasks_and_defaults():
     spec = tasks.get("pointmaze1")
     assert spec.family == "point_maze" and not spec.time_limit_terminal
-    cfg = default_config("pointmaze1", "dtsil", family="point_maze")
+    cfg = tasks.default_config("pointmaze1", "dtsil")
     a = cfg.agent
     assert a.ppo.lr == 1e-4 and a.imitation.part_len == a.imitation.lookahead == 10
     assert a.sl.updates_below == a.sl.updates_above == 0 and a.buffer.top_k == 10
@@ -243,7 +243,7 @@ def test_tasks_and_defaults():
     assert a.net.demo_offset_scale == 10 and a.net.demo_encoder == "fc"
     assert a.imitation.after_demo == "random" and a.imitation.random_hold == 1
     assert a.ppo.norm_adv
-    ppo = default_config("pointmaze1", "ppo", family="point_maze").agent
+    ppo = tasks.default_config("pointmaze1", "ppo").agent
     assert ppo.net.demo_offset_scale == 0 and ppo.ppo.norm_adv
     # pointmaze2: the same defaults but for held random actions and, for the demo-conditioned
     # algorithms only, unnormalised advantages
@@ -254,14 +254,14 @@ def test_tasks_and_defaults():
     for algo in ("ppo", "ppo_exp", "ppo_sil"):
         base = default_config_for(tasks.get("pointmaze2"), algo).agent
         assert base.ppo.norm_adv, algo
-        assert base == default_config("pointmaze1", algo, family="point_maze").agent, algo
+        assert base == tasks.default_config("pointmaze1", algo).agent, algo
     assert not default_config_for(tasks.get("pointmaze2"), "dtra").agent.ppo.norm_adv
-    for task, family in (("deepsea30", "deep_sea"), ("apple_gold", "apple_gold")):
-        other = default_config(task, "dtsil", family=family).agent
+    for task in ("deepsea30", "apple_gold"):
+        other = tasks.default_config(task, "dtsil").agent
         net = other.net  # B.2's absolute demo
         assert net.demo_offset_scale == 0 and net.demo_encoder == "gru", task
         assert other.ppo.norm_adv and other.imitation.random_hold == 1, task
-    assert default_config("pointmaze2", "ppo_exp", family="point_maze2").agent.exploration.coef == 1
+    assert tasks.default_config("pointmaze2", "ppo_exp").agent.exploration.coef == 1
 
 
 @pytest.mark.parametrize("task", ["pointmaze1", "pointmaze2"])
