@@ -21,8 +21,12 @@ from typing import Any
 import numpy as np
 
 import tasks
+from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL
+from hdtsil.collect.hierarchy import greedy_mode
+from hdtsil.config import load_json
 from hdtsil.state.files import atomic_write_text
 from maze_generator.io import load
+from maze_generator.scoring import score_zero_shot
 from tasks.apple_gold import maze_suite
 
 __all__ = ["evaluate_run", "load_maze_dir"]
@@ -75,10 +79,6 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Evaluate the agent of ``run_dir`` zero-shot; writes the JSON and CSV files and returns
     the JSON document."""
-    from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL
-    from hdtsil.config import load_json
-    from maze_generator.scoring import score_zero_shot
-
     run = Path(run_dir)
     if not (run / "checkpoint.pt").is_file():
         raise ValueError(f"{run}: no checkpoint.pt (is it a run directory?)")
@@ -138,8 +138,6 @@ def evaluate_run(
 
 def _greedy_mode(greedy: bool | str, algo: str) -> str:
     """ "none" (sampled actions), "both", "low" or "high"; one level only for the hierarchy."""
-    from hdtsil.collect.hierarchy import greedy_mode
-
     mode = greedy_mode(greedy)
     if algo != "hdtsil" and mode in ("low", "high"):
         raise ValueError(f"--greedy {mode}: a {algo} agent has one level (use --greedy)")
@@ -149,8 +147,6 @@ def _greedy_mode(greedy: bool | str, algo: str) -> str:
 def format_table(doc: dict[str, Any]) -> str:
     """The per-structure table of :func:`evaluate_run`'s document."""
     head = f"{'structure':<16}{'episodes':>9}{'return':>9}{'gold':>7}{'trap':>7}{'norm':>7}"
-    from hdtsil.collect.hierarchy import greedy_mode
-
     acting = {"none": "sampled actions", "both": "greedy", "low": "greedy low level",
               "high": "greedy high level"}[greedy_mode(doc.get("greedy", False))]  # fmt: skip
     lines = [

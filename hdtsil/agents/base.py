@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 
 from hdtsil.agents import driver
 from hdtsil.config import RESUMABLE, ConfigError, RunConfig, changed_fields, from_dict
+from hdtsil.datasets import lerobot
 from hdtsil.state.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hdtsil.state.files import atomic_write_bytes
 from hdtsil.state.metrics import Metrics
@@ -58,9 +59,7 @@ class AgentBase:
         (:func:`hdtsil.datasets.lerobot.seed_buffer`, the LeRobot environment); returns their
         number.
         Agents call it when built at step 0 with ``buffer.seed_dataset`` set."""
-        from hdtsil.datasets.lerobot import seed_buffer
-
-        return seed_buffer(self.buffer, dataset, self.task)
+        return lerobot.seed_buffer(self.buffer, dataset, self.task)
 
     def _seed_from_config(self) -> None:
         path = self.config.agent.buffer.seed_dataset

@@ -47,6 +47,9 @@ from pathlib import Path
 from typing import NoReturn
 
 import tasks
+from hdtsil import runtime
+from hdtsil.agents import agent_class
+from hdtsil.agents.driver import CHECKPOINT_FILE, CheckpointWriteError
 from hdtsil.config import (
     ALGOS,
     RESUMABLE,
@@ -58,6 +61,9 @@ from hdtsil.config import (
     leaf_fields,
     load_json,
 )
+from hdtsil.learn.guards import NonFiniteLossError
+from hdtsil.state.checkpoint import CheckpointError
+from hdtsil.state.plain import StateError
 from hdtsil.state.rundir import RunDirInUse, RunDirLock, lock_run_dir
 
 EXIT_USAGE = 2
@@ -253,12 +259,6 @@ def _train(
     parser: argparse.ArgumentParser, args: argparse.Namespace, created: list[Path], lock: RunDirLock
 ) -> int:
     """:func:`main` once the run directory is held by ``lock``."""
-    from hdtsil import runtime
-    from hdtsil.agents import agent_class
-    from hdtsil.agents.driver import CHECKPOINT_FILE, CheckpointWriteError
-    from hdtsil.learn.guards import NonFiniteLossError
-    from hdtsil.state.checkpoint import CheckpointError
-    from hdtsil.state.plain import StateError
 
     def fail(message: str) -> NoReturn:
         lock.release()
