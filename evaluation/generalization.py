@@ -20,16 +20,20 @@ from typing import Any
 
 import numpy as np
 
+import tasks
+from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL
+from hdtsil.collect.hierarchy import greedy_mode
+from hdtsil.config import load_json
 from hdtsil.state.files import atomic_write_text
+from maze_generator.io import load
+from maze_generator.scoring import score_zero_shot
+from tasks.apple_gold import maze_suite
 
 __all__ = ["evaluate_run", "load_maze_dir"]
 
 
 def load_maze_dir(directory: str | os.PathLike[str]) -> Any:
     """The structures of every ``*.txt`` file in ``directory`` as an unregistered task."""
-    from maze_generator.io import load
-    from tasks.registry import maze_suite
-
     d = Path(directory)
     if not d.is_dir():
         raise ValueError(f"--mazes {d}: not a directory")
@@ -75,17 +79,12 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Evaluate the agent of ``run_dir`` zero-shot; writes the JSON and CSV files and returns
     the JSON document."""
-    from hdtsil.agents import FlatDTSIL, HierarchicalDTSIL
-    from hdtsil.agents.flat import resolve_task
-    from hdtsil.config import load_json
-    from maze_generator.scoring import score_zero_shot
-
     run = Path(run_dir)
     if not (run / "checkpoint.pt").is_file():
         raise ValueError(f"{run}: no checkpoint.pt (is it a run directory?)")
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    spec = load_maze_dir(mazes) if mazes is not None else resolve_task(task)
+    spec = load_maze_dir(mazes) if mazes is not None else tasks.resolve(task)
     algo = load_json((run / "config.json").read_text(), str(run / "config.json")).agent.algo
     mode = _greedy_mode(greedy, algo)
     if algo == "hdtsil":
@@ -139,8 +138,6 @@ def evaluate_run(
 
 def _greedy_mode(greedy: bool | str, algo: str) -> str:
     """ "none" (sampled actions), "both", "low" or "high"; one level only for the hierarchy."""
-    from hdtsil.collect.hierarchy import greedy_mode
-
     mode = greedy_mode(greedy)
     if algo != "hdtsil" and mode in ("low", "high"):
         raise ValueError(f"--greedy {mode}: a {algo} agent has one level (use --greedy)")
@@ -150,8 +147,6 @@ def _greedy_mode(greedy: bool | str, algo: str) -> str:
 def format_table(doc: dict[str, Any]) -> str:
     """The per-structure table of :func:`evaluate_run`'s document."""
     head = f"{'structure':<16}{'episodes':>9}{'return':>9}{'gold':>7}{'trap':>7}{'norm':>7}"
-    from hdtsil.collect.hierarchy import greedy_mode
-
     acting = {"none": "sampled actions", "both": "greedy", "low": "greedy low level",
               "high": "greedy high level"}[greedy_mode(doc.get("greedy", False))]  # fmt: skip
     lines = [
