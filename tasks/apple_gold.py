@@ -82,6 +82,11 @@ PALETTE: Final = np.array(
 )
 """RGB colour per code: wall, floor, rock, apple, gold, agent (the agent is painted last)."""
 PALETTE.setflags(write=False)
+MAP_COLORS: Final = {
+    "wall": tuple(int(c) for c in PALETTE[_C_WALL]),
+    "gold": tuple(int(c) for c in PALETTE[_C_GOLD]),
+}
+"""The map's colours the hierarchical agent reads (``TaskSpec.map_colors``)."""
 
 OBS_TYPES: Final = ("vector", "rgb")
 
@@ -1133,6 +1138,7 @@ def apple_gold_task(
         default_algo="hdtsil" if embed_maze_id else "dtsil",
         structure_ids=tuple(range(first_id, first_id + count)),
         presets=presets,
+        map_colors=MAP_COLORS,
     )
 
 

@@ -32,7 +32,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from hdtsil.collect.control import EpisodeStarts
-from hdtsil.collect.hierarchy import GOLD_COLOR, GoalSource
+from hdtsil.collect.hierarchy import GoalSource
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics, cells_from_embedding
 from hdtsil.config import HierConfig
 from tasks.registry import TaskSpec, resolve
@@ -68,7 +68,8 @@ class HierarchyParallelEnv(ParallelEnv):
         self.height, self.width = structures[0].shape
         self.geometry = SubgoalGeometry(structures, horizon)
         mech = SubgoalMechanics(self.geometry, 1, goal_bonus, reach_reward, env_reward_scale)
-        self.goals = GoalSource(None, mech, GOLD_COLOR, _AGENT.gold_reward, zero_shot=True)
+        self.goals = GoalSource(None, mech, task.map_colors["gold"], _AGENT.gold_reward,
+                                zero_shot=True)  # fmt: skip
         self.mech = mech
         self.possible_agents = ["manager", "worker"]
         self.agents: list[str] = []

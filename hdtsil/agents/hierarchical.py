@@ -131,7 +131,9 @@ class HierarchicalDTSIL(AgentBase):
         # With collector workers the learner's process steps no env: one env gives the spaces.
         env = self._make_env(self.task, 1 if cfg.collectors else a.num_envs)
         self.obs_shape = tuple(env.single_observation_space.shape)
-        high, low = build_levels(env, self.geometry, h, seeds.policy_init, self.device)
+        high, low = build_levels(
+            env, self.geometry, h, seeds.policy_init, self.task.map_colors, self.device
+        )
         self.high = _Level(HIGH, high, make_optimizer(high, a.ppo))
         self.low = _Level(LOW, low, make_optimizer(low, a.ppo))
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
@@ -209,6 +211,7 @@ class HierarchicalDTSIL(AgentBase):
             record_obs=learn and a.buffer.store_obs,
             learn=learn,
             seed=seed,
+            colors=self.task.map_colors,
             deterministic=deterministic,
         )
 

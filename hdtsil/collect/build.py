@@ -5,6 +5,7 @@ levels and collector.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -23,7 +24,7 @@ from hdtsil.collect.control import (
     RandomAfterDemoController,
     ReplayRandomController,
 )
-from hdtsil.collect.hierarchy import GOLD_COLOR, GoalSource, SubgoalReward, TwoLevelController
+from hdtsil.collect.hierarchy import GoalSource, SubgoalReward, TwoLevelController
 from hdtsil.collect.imitation import DemoFollower, identity
 from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics
 from hdtsil.config import AgentConfig, HierConfig
@@ -184,10 +185,11 @@ def build_levels(
     geometry: SubgoalGeometry,
     hier: HierConfig,
     seed: int,
+    colors: Mapping[str, Sequence[int]],
     device: torch.device | str = "cpu",
 ) -> tuple[SubgoalNet, ReachNet]:
     """The hierarchical agent's high and low level for ``env``'s spaces (seeds ``seed`` and
-    ``seed + 1``)."""
+    ``seed + 1``; ``colors``: the task's ``map_colors``)."""
     obs_shape = tuple(env.single_observation_space.shape)
     h, w = geometry.height, geometry.width
     high = SubgoalNet(
@@ -196,7 +198,7 @@ def build_levels(
     ).to(device)  # fmt: skip
     low = ReachNet(
         h, w, hier.horizon, int(env.single_action_space.n), hier.low_units, obs_shape,
-        seed=seed + 1,
+        seed=seed + 1, border_rgb=colors["wall"],
     ).to(device)  # fmt: skip
     return high, low
 
@@ -219,6 +221,7 @@ def build_hierarchy_collector(
     record_obs: bool,
     learn: bool,
     seed: int,
+    colors: Mapping[str, Sequence[int]],
     deterministic: bool | str = False,
     torch_seed: int | None = None,
     random_seed: int | None = None,
@@ -227,11 +230,12 @@ def build_hierarchy_collector(
     source (the buffer's, or zero-shot when ``buffer`` is None: the gold the observation
     shows) and the sub-goal reward. Env i is reset with ``seed + i``; the levels sample with
     ``torch_seed`` (default ``seed + 1``), the uniform sub-goals use ``random_seed`` (default
-    ``seed + 2``). Finished episodes go to the buffer (none without one)."""
+    ``seed + 2``). Finished episodes go to the buffer (none without one); ``colors``: the
+    task's ``map_colors`` (the gold's)."""
     mech = SubgoalMechanics(
         geometry, env.num_envs, hier.goal_bonus, hier.reach_reward, hier.env_reward_scale
     )
-    goals = GoalSource(buffer, mech, GOLD_COLOR, hier.gold_reward, zero_shot=buffer is None)
+    goals = GoalSource(buffer, mech, colors["gold"], hier.gold_reward, zero_shot=buffer is None)
     controller = TwoLevelController(
         high, low, geometry, mech, env.single_observation_space,
         seed + 1 if torch_seed is None else torch_seed,

@@ -24,7 +24,6 @@ from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.plain import StateError, check_stamp, restore_generator, stamp
 
 __all__ = [
-    "GOLD_COLOR",
     "Decisions",
     "GoalSource",
     "SubgoalReward",
@@ -33,11 +32,6 @@ __all__ = [
     "greedy_mode",
     "visible_cells",
 ]
-
-
-GOLD_COLOR = (255, 215, 0)
-"""The gold's colour in Apple-Gold's RGB observation (``tasks.apple_gold.PALETTE``, checked by
-the tests): what the zero-shot goal is read from."""
 
 
 def visible_cells(obs: np.ndarray, color: Sequence[int], height: int, width: int) -> np.ndarray:

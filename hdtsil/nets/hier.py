@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -53,7 +53,6 @@ from hdtsil.nets.policy import ActOutput, EvalOutput
 
 _MASKED = -1e9
 _FAR = -1e4  # u outside the map: below any reachable value, far above float32 overflow
-_WALL_RGB = (40.0 / 255, 40.0 / 255, 40.0 / 255)  # the crop's border: walls (tasks.apple_gold)
 
 COND_DIM = 5
 """Width of the condition: agent row, col, target row, col, has-target flag."""
@@ -614,7 +613,11 @@ class ReachNet(_Level):
         units: int = 128,
         obs_shape: tuple[int, ...] | None = None,
         seed: int = 0,
+        *,
+        border_rgb: Sequence[int],
     ) -> None:
+        """``border_rgb``: the colour of a wall on the map, shown where the window around the
+        agent leaves it (the task's ``map_colors["wall"]``)."""
         super().__init__()
         self.height, self.width, self.radius = int(height), int(width), int(radius)
         self.side = s = 2 * self.radius + 1
@@ -631,7 +634,9 @@ class ReachNet(_Level):
         r = torch.arange(s) - self.radius
         self.register_buffer("_off", r, persistent=False)
         self.register_buffer(
-            "_wall", torch.tensor(_WALL_RGB, dtype=torch.float32)[:, None, None], persistent=False
+            "_wall",
+            torch.tensor([float(c) / 255 for c in border_rgb], dtype=torch.float32)[:, None, None],
+            persistent=False,
         )
 
     def crop(self, x: Tensor, rows: Tensor, cols: Tensor) -> Tensor:

@@ -37,6 +37,7 @@ from maze_generator.scoring import score_episodes
 from tasks import default_config
 
 ROOT = Path(__file__).resolve().parents[2]
+WALL = tasks.resolve("train12").map_colors["wall"]
 
 # A 5x7 maze: a wall splits the floor; the only way between the halves is the door at (2, 3).
 SMALL = loads(
@@ -137,11 +138,14 @@ def test_cells_from_embedding_round_trip():
     )
 
 
-def test_the_goal_colour_is_the_gold_of_the_palette():
-    from hdtsil.collect.hierarchy import GOLD_COLOR
+def test_the_maze_tasks_declare_the_map_colours_of_their_palette():
     from tasks.apple_gold import PALETTE
 
-    assert GOLD_COLOR == tuple(int(c) for c in PALETTE[4])
+    for name in ("apple_gold", "train12", "test6"):
+        colors = tasks.resolve(name).map_colors
+        assert colors["gold"] == tuple(int(c) for c in PALETTE[4])
+        assert colors["wall"] == tuple(int(c) for c in PALETTE[0])
+    assert tasks.resolve("deepsea10").map_colors == {}
 
 
 def test_visible_cells_finds_the_gold_at_any_scale():
@@ -278,7 +282,7 @@ def test_hier_config_refuses_a_floor_above_zero_and_unknown_greedy_modes():
 
 
 def test_both_networks_are_levels():
-    high, low = SubgoalNet(13, 17, 3, iterations=4), ReachNet(13, 17, 3, 5)
+    high, low = SubgoalNet(13, 17, 3, iterations=4), ReachNet(13, 17, 3, 5, border_rgb=WALL)
     assert isinstance(high, Level) and isinstance(low, Level)
     assert high.hidden_size == low.hidden_size == 0
 
@@ -294,13 +298,13 @@ def test_level_networks_shapes_and_masking():
     assert (d.mode() == 7).all()
     torch.testing.assert_close(d.log_prob(d.mode()), torch.zeros(2, 3))
     assert torch.isfinite(d.entropy()).all()
-    lo = ReachNet(13, 17, 5, 5)
+    lo = ReachNet(13, 17, 5, 5, border_rgb=WALL)
     d, v = lo.dist_value(obs, cond, None)
     assert d.logits.shape == (2, 3, 5) and v.shape == (2, 3)
 
 
 def test_reach_net_crop_pads_with_walls():
-    lo = ReachNet(5, 7, 2, 5)
+    lo = ReachNet(5, 7, 2, 5, border_rgb=(40, 40, 40))
     x = torch.rand(1, 3, 5, 7)
     win = lo.crop(x, torch.tensor([0]), torch.tensor([0]))
     assert win.shape == (1, 3, 5, 5)
