@@ -1,26 +1,11 @@
 """The two-level decision process of the hierarchical agent as a PettingZoo ``ParallelEnv``.
 
-Agents ``manager`` and ``worker`` act in one Apple-Gold world of a maze task (``train12`` by
-default), through the pieces the hierarchical agent's collector uses: its zero-shot goal source
-(:class:`hdtsil.collect.hierarchy.GoalSource`) and the sub-goal mechanics it keeps
-(:class:`hdtsil.collect.subgoals.SubgoalMechanics`: same proposal window, reaching test and
-rewards):
-
-- ``manager`` proposes a sub-goal, a cell of the ``(2c+1) x (2c+1)`` window around the agent
-  (``Discrete((2c+1)^2)``), whenever one is due (observation ``due`` = 1: at the episode's
-  start and after the last sub-goal was reached or ran out of its c steps); its action is
-  ignored at other steps. An invalid proposal (a cell not 1 to c steps away; its observation's
-  ``action_mask`` lists the valid ones) is replaced by a uniformly drawn valid one and reported
-  as ``infos["manager"]["invalid_action"]``. Its reward at every step: the environment reward
-  times ``env_reward_scale`` plus ``goal_bonus`` on reaching the long-term goal.
-- ``worker`` moves (``Discrete(5)``, the world's actions) and gets ``reach_reward`` on the step
-  it stands on its sub-goal.
-
-Observations: the manager sees ``map`` (the RGB image), ``goal`` (a gray image marking the
-long-term goal's cell: the gold the map shows, or ``options={"goal": (row, col)}`` at reset),
-``action_mask`` and ``due``; the worker sees ``map`` and ``subgoal`` (a gray image marking its
-sub-goal). Both agents terminate or truncate with the world's episode; the env must then be
-reset. Registered as :data:`ENV_NAME` (:func:`make`).
+Agents ``manager`` (proposes sub-goals) and ``worker`` (moves) act in one Apple-Gold world of a
+maze task (``train12`` by default), through the pieces the hierarchical agent's collector uses:
+its zero-shot goal source (:class:`hdtsil.collect.hierarchy.GoalSource`) and the sub-goal
+mechanics (:class:`hdtsil.collect.subgoals.SubgoalMechanics`: same proposal window, reaching
+test and rewards). Spaces and rewards: :class:`HierarchyParallelEnv`. Registered as
+:data:`ENV_NAME` (:func:`make`).
 """
 
 from __future__ import annotations
@@ -44,7 +29,25 @@ __all__ = ["ENV_NAME", "HierarchyParallelEnv", "make"]
 
 
 class HierarchyParallelEnv(ParallelEnv):
-    """Manager and worker over one maze world (module docstring)."""
+    """Manager and worker over one maze world.
+
+    - ``manager`` proposes a sub-goal, a cell of the ``(2c+1) x (2c+1)`` window around the
+      agent (``Discrete((2c+1)^2)``), whenever one is due (observation ``due`` = 1: at the
+      episode's start and after the last sub-goal was reached or ran out of its c steps); its
+      action is ignored at other steps. An invalid proposal (a cell not 1 to c steps away; its
+      observation's ``action_mask`` lists the valid ones) is replaced by a uniformly drawn
+      valid one and reported as ``infos["manager"]["invalid_action"]``. Its reward at every
+      step: the environment reward times ``env_reward_scale`` plus ``goal_bonus`` on reaching
+      the long-term goal.
+    - ``worker`` moves (``Discrete(5)``, the world's actions) and gets ``reach_reward`` on the
+      step it stands on its sub-goal.
+
+    Observations: the manager sees ``map`` (the RGB image), ``goal`` (a gray image marking the
+    long-term goal's cell: the gold the map shows, or ``options={"goal": (row, col)}`` at
+    reset), ``action_mask`` and ``due``; the worker sees ``map`` and ``subgoal`` (a gray image
+    marking its sub-goal). Both agents terminate or truncate with the world's episode; the env
+    must then be reset.
+    """
 
     metadata = {"name": ENV_NAME, "render_modes": ["rgb_array"], "is_parallelizable": True}
 

@@ -1,35 +1,11 @@
 """The run driver: one training loop around any agent (flat, hierarchical, baselines).
 
-An agent keeps the small :class:`Agent` protocol: ``iterate()`` runs one collect-then-update
-iteration and returns its :class:`~hdtsil.state.metrics.Metrics` row, ``save_run(dir)`` writes its
-checkpoint (and buffer) into a run directory, and it exposes its ``config``, ``env_steps``,
-``updates`` and the names of the metric columns it adds (``extra_columns``). :func:`train`
-does everything around that, the same way for every agent:
-
-- the target: ``steps`` more environment steps (default: up to ``config.total_steps``); a
-  target past ``config.total_steps`` raises it first (the exploitation schedule's horizon) and
-  config.json records it;
-- a run directory: held for this process first (:func:`~hdtsil.state.rundir.lock_run_dir`;
-  :class:`~hdtsil.state.rundir.RunDirInUse` naming the holder when another process has it,
-  before anything is written); temporary files left by a write that was killed are removed;
-  ``config.json`` (atomically, with the code's provenance), ``metrics.csv`` (core columns plus
-  the agent's; on resume the rows after the checkpoint are dropped and the header is checked),
-  a checkpoint every ``checkpoint_every`` steps and when training stops; with
-  ``snapshot_every``, the buffer after the first iteration past each multiple of it
-  (``snapshots/buffer_<steps>``, :meth:`~hdtsil.agents.base.AgentBase.save_snapshot`);
-- a progress bar;
-- stop handling: Ctrl-C (SIGINT, main thread) lets the current iteration finish, writes the
-  checkpoint and raises KeyboardInterrupt; a second Ctrl-C aborts at once without saving. Any
-  other exception writes nothing, so the last good checkpoint stays, and propagates; a
-  non-finite loss (:class:`~hdtsil.learn.guards.NonFiniteLossError`) is re-raised naming the loss,
-  the iteration and the checkpoint kept;
-- a checkpoint that cannot be written (disk full, directory no longer writable) raises
-  :class:`CheckpointWriteError` saying which checkpoint is on disk: the previous one, intact
-  (files are replaced atomically), or the new one when only the buffer file failed (it is
-  rewritten from the checkpoint on resume).
-
-Checkpoints are taken only at iteration boundaries, so a checkpoint is always a whole
-iteration's state.
+An agent keeps the small :class:`Agent` protocol (``iterate()`` runs one collect-then-update
+iteration and returns its metrics row, ``save_run(dir)`` writes its checkpoint and buffer);
+:func:`train` does everything around that, the same way for every agent: target and horizon,
+the run directory (lock, config.json, metrics.csv, checkpoints, snapshots), progress bar,
+Ctrl-C and errors. Checkpoints are taken only at iteration boundaries, so a checkpoint is
+always a whole iteration's state.
 """
 
 from __future__ import annotations
@@ -76,7 +52,11 @@ class CheckpointWriteError(OSError):
 
 @runtime_checkable
 class Agent(Protocol):
-    """What :func:`train` needs of an agent (FlatDTSIL and the hierarchical agent keep it)."""
+    """What :func:`train` needs of an agent (FlatDTSIL and the hierarchical agent keep it):
+    its ``config``, ``env_steps``, ``updates``, the names of the metric columns it adds
+    (``extra_columns``), ``iterate()`` (one collect-then-update iteration, returning its
+    :class:`~hdtsil.state.metrics.Metrics` row) and ``save_run(dir)`` (its checkpoint and
+    buffer, into a run directory)."""
 
     config: RunConfig
     env_steps: int
@@ -152,11 +132,34 @@ def train(
     progress: bool | None = None,
     callback: Callable[[Metrics], None] | None = None,
 ) -> list[Metrics]:
-    """Train ``agent`` for ``steps`` more environment steps; see the module docstring.
+    """Train ``agent`` for ``steps`` more environment steps (default: up to
+    ``config.total_steps``).
 
     Whole iterations only: training stops at the first iteration boundary at or past the
-    target. ``progress`` shows a bar (default: the config's ``progress`` when a run directory
-    is given, else off); ``callback`` is called with every iteration's metrics. Returns this
+    target. A target past ``config.total_steps`` raises it first (the exploitation schedule's
+    horizon), and config.json records it.
+
+    With ``run_dir``: the directory is held for this process first
+    (:func:`~hdtsil.state.rundir.lock_run_dir`; :class:`~hdtsil.state.rundir.RunDirInUse`
+    naming the holder when another process has it, before anything is written); temporary
+    files left by a write that was killed are removed; it gets ``config.json`` (atomically,
+    with the code's provenance), ``metrics.csv`` (core columns plus the agent's; on resume the
+    rows after the checkpoint are dropped and the header is checked), a checkpoint every
+    ``checkpoint_every`` steps and when training stops, and with ``snapshot_every`` the buffer
+    after the first iteration past each multiple of it (``snapshots/buffer_<steps>``,
+    :meth:`~hdtsil.agents.base.AgentBase.save_snapshot`).
+
+    Stopping: Ctrl-C (SIGINT, main thread) lets the current iteration finish, writes the
+    checkpoint and raises KeyboardInterrupt; a second Ctrl-C aborts at once without saving.
+    Any other exception writes nothing, so the last good checkpoint stays, and propagates; a
+    non-finite loss (:class:`~hdtsil.learn.guards.NonFiniteLossError`) is re-raised naming the
+    loss, the iteration and the checkpoint kept. A checkpoint that cannot be written (disk
+    full, directory no longer writable) raises :class:`CheckpointWriteError` saying which
+    checkpoint is on disk: the previous one, intact (files are replaced atomically), or the
+    new one when only the buffer file failed (it is rewritten from the checkpoint on resume).
+
+    ``progress`` shows a bar (default: the config's ``progress`` when a run directory is
+    given, else off); ``callback`` is called with every iteration's metrics. Returns this
     call's metrics rows.
     """
     cfg = agent.config

@@ -1,36 +1,11 @@
 """FlatDTSIL: the flat agent of the paper (Alg. 1), and every baseline as a configuration of it.
 
-::
-
-    from hdtsil import FlatDTSIL
-    agent = FlatDTSIL("apple_gold", seed=0, total_steps=200_000)  # Table-1 defaults, 200k horizon
-    history = agent.train()                            # to total_steps;
-    hdtsil.state.metrics.Metrics rows
-    agent.save("agent.pt"); agent = FlatDTSIL.load("agent.pt")
-    ppo = FlatDTSIL("apple_gold", algo="ppo")         # a baseline: same loop, other switches
-
-One iteration: the :class:`~hdtsil.collect.collector.Collector` steps all environments for
-``ppo.num_steps`` steps (demonstrations from the buffer, imitation reward, every finished
-episode into the buffer), then the :class:`~hdtsil.agents.learner.Learner` updates the policy
-(PPO, then SL or SIL as the method asks).
-
-The horizon of the explore/exploit schedule (Alg. 2: p rises with training progress
-``env_steps / total_steps``) is ``config.total_steps``: set it with ``total_steps=`` (or in the
-config) to the length of the run. The default config's 10M steps are this project's Apple-Gold
-budget (the paper and its release train for 40M; DTSIL reaches the optimum within 10M here,
-docs/training.md). A
-``train(steps)`` whose target passes it extends it to the target, as ``--resume --steps``
-does; a shorter ``train(steps)`` is a chunk of the planned run.
-
-:meth:`FlatDTSIL.train` is the shared run driver (:func:`hdtsil.agents.driver.train`): given a run
-directory it writes ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and the buffer, so a
-run continues exactly where it stopped (:meth:`FlatDTSIL.resume`); Ctrl-C finishes the current
-iteration, saves, then raises KeyboardInterrupt. The agent itself is wiring (which controller,
-demo source and learning reward the method uses, :mod:`hdtsil.collect.control`), one iteration,
-evaluation and persistence.
-
-The task is a :class:`tasks.TaskSpec` object (a registered name is resolved for convenience);
-its options come from ``config.task_options``, checked against those it declares.
+The agent is wiring (which controller, demo source and learning reward the method uses,
+:mod:`hdtsil.collect.control`), one iteration (the :class:`~hdtsil.collect.collector.Collector`
+steps all envs for ``ppo.num_steps`` steps, then the :class:`~hdtsil.agents.learner.Learner`
+updates the policy: PPO, then SL or SIL as the method asks), evaluation and persistence;
+:meth:`FlatDTSIL.train` is the shared run driver (:func:`hdtsil.agents.driver.train`). Usage
+and the schedule's horizon (``total_steps``): docs/training.md, "From Python".
 """
 
 from __future__ import annotations

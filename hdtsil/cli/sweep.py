@@ -6,27 +6,9 @@
         --set ppo.lr=1e-4,2.5e-4 --out sweeps/ag [--address ADDR] [--threshold 8.4]
     python -m hdtsil.cli.sweep --file sweep.json --out sweeps/ag
 
-The grid is tasks x algos x seeds x every ``--set PATH=V1,V2,...`` (a comma list makes an axis;
-a single value applies to every run); a JSON file gives the same keys (``tasks``, ``algos``,
-``seeds``, ``steps``, ``set``: ``{"ppo.lr": [1e-4, 2.5e-4]}``). Each run is an ordinary run
-directory ``OUT/<task>_<algo>_s<seed>[_<axis>=<value>...]`` made by ``python -m hdtsil.train``
-(its output in ``train.log`` there), run as one Ray task with ``--cpus-per-run`` CPUs (default
-1): on a local Ray started on this machine's cores (its workers at the ordinary niceness 0,
-not Ray's default 15), or on an existing cluster with
-``--address`` (the sweep directory must then be on storage every node sees, and the nodes need
-this repository's environment).
-
-Resumable: run the same command again and finished runs (metrics at the target step) are
-skipped, stopped ones resumed from their checkpoint (``--resume``), runs that never wrote a
-checkpoint start again. A failed run is reported with the end of its log and does not stop the
-others; the exit status is 1 when any failed.
-
-At the end: ``OUT/summary.json`` and ``OUT/summary.md``, one row per group of seeds (task,
-algo, overrides): runs, final average reward (last logged row) mean and spread over seeds, and
-with ``--threshold`` the steps at which each seed's ``--metric`` first reached it (``evaluation
-reach``), with the code's commit and clean tree (``provenance``); and
-``OUT/curves[_<group>].png`` through ``evaluation curves``. A run whose directory another
-process holds fails (``hdtsil.train`` exits 2 naming it) without stopping the others.
+Each run is an ordinary ``python -m hdtsil.train`` run directory under OUT; the same command
+again skips finished runs and resumes stopped ones. Exit status 1 when any run failed, 2 on a
+usage error. The grid, Ray, resuming and the summaries: docs/training.md, "Sweeps".
 """
 
 from __future__ import annotations
@@ -259,7 +241,7 @@ def _train_task(argv: list[str], log: str, cwd: str) -> tuple[int, str]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m hdtsil.cli.sweep",
-        description="Run a grid of training runs as Ray tasks; see the module docstring.",
+        description="Run a grid of training runs as Ray tasks; see docs/training.md, Sweeps.",
     )
     p.add_argument("--tasks", default=None, help="comma-separated task names")
     p.add_argument("--algos", default=None, help="comma-separated methods")

@@ -1,39 +1,11 @@
 """Training command line: ``python -m hdtsil.train --tasks apple_gold --algo dtsil --steps 5e6``.
 
-Options:
-
-- ``--tasks`` task or suite name from the registry (default ``apple_gold``), ``--algo`` one of
-  dtsil, ppo, ppo_exp, ppo_sil, dtra, hdtsil (the hierarchical agent, the default of the maze
-  suites train12 and test6), ``--steps`` total environment steps (``5e6`` accepted),
-  ``--eval_every STEPS`` (hierarchical agent: zero-shot evaluation on test6 at that interval),
-  ``--seed``, ``--out`` run directory (default ``runs/<task>_<algo>_s<seed>``);
-- ``--resume``: continue the run in ``--out`` from its checkpoint (its saved config is used;
-  ``--steps`` may raise the total, and ``--set`` may change how it runs: logging, checkpoint
-  cadence, threads, device, collector backend, ``net.cnn_dtype``; anything else that would
-  change the run is an error); a
-  run stopped before its first checkpoint (config.json only) starts again from step 0 with
-  its config, its metrics rewritten;
-- config fields: ``--set ppo.lr=1e-4`` (repeatable), or one flag per field, ``--ppo.lr 1e-4``
-  (``--help`` lists them all with their docstrings);
-- ``--config FILE``: start from a config.json instead of the task family's defaults;
-- task options: ``--set task.obs_type=rgb`` (``task.sticky_prob=0.25``,
-  ``task.start_anywhere=true``, ...), checked against the options the task declares;
-- ``--set device=cuda``: policy and learner on a GPU (default cpu).
-
-The agent class is picked by ``--algo`` (:data:`hdtsil.agents.AGENTS`); without ``--algo`` the
-task's default method is trained.
-
-The run directory receives ``config.json``, ``metrics.csv`` (one row per iteration),
-``checkpoint.pt`` and the buffer (every ``checkpoint_every`` steps and at the end; Ctrl-C
-finishes the iteration, saves and exits with status 130), and ``tb/`` when tensorboard is
-installed. An unknown task, a bad value, a directory that cannot be written, a directory in use
-by another run (``run.lock``: the message names its pid, host, start time and command line), a
-checkpoint that cannot be resumed (damaged, of an unknown task) or an agent that cannot be built
-is reported in one line (naming the file where there is one) and the exit status is 2; nothing
-is written into a directory in use. A run that stops on a
-non-finite loss or on a checkpoint it cannot write (disk full) says which loss or file, and
-which checkpoint is on disk, in one line, with exit status 1; ``--resume`` continues from that
-checkpoint.
+``--tasks`` and ``--algo`` pick the task and the method (without ``--algo``, the task's default;
+the agent class is :data:`hdtsil.agents.AGENTS`'s), config fields are set with ``--set
+PATH=VALUE`` or ``--PATH VALUE`` (``--help`` lists them all), ``--resume`` continues the run in
+``--out``. Exit status: 2 for a usage error (one line; nothing is written into a directory in
+use), 1 when a run stops on a non-finite loss or a checkpoint it cannot write, 130 after Ctrl-C
+(the iteration finished and saved). Options, the run directory and errors: docs/training.md.
 """
 
 from __future__ import annotations

@@ -1,48 +1,12 @@
 """Following a demonstration: the imitation reward (Eq. 1) and demonstration parts (B.1, B.2).
 
-DTSIL conditions its policy on a demonstration g, a sequence of high-level state embeddings
-``g[0] .. g[L]`` (``L`` = number of demo steps; ``g[0]`` is the demo's start state), and pays
-the agent for visiting those states in order. :class:`DemoFollower` does this bookkeeping for
-``N`` environments at once, with arrays and no Python loop over environments in :meth:`step`.
-
-Per environment it keeps:
-
-- ``u``: the index of the last demo state the agent has visited. It starts at **0**: an
-  episode begins in the demo's start state ``g[0]`` (the buffer only hands out demos whose
-  start is similar to the episode's), so ``g[0]`` counts as visited and staying in the start
-  cell earns nothing. This is the paper's "u = -1" convention written for a demo that
-  includes its start state, and it is what the official release does.
-- ``p``: the start index of the part of the demonstration shown to the policy, ``g[p .. p+m]``
-  (``m + 1`` states, ``m = part_len``), zero-padded past ``g[L]``, with a mask that is True
-  on real states.
-
-Imitation reward (Eq. 1 of the paper, Appendix B.1). After a step ``t`` that arrived at
-``e_{t+1}`` with environment reward ``r_t``, the cell of ``e_{t+1}``
-(:meth:`EmbeddingSpec.cell_keys`, the same definition of "similar" as the buffer's) is
-compared with the cells of ``g[u+1] .. g[min(u+Δt, L)]`` (``Δt = lookahead``). If any matches,
-``u`` jumps to the *furthest* matching index and the reward is ``f(r_t) + r_im``; otherwise it
-is 0 and ``u`` stays. ``f`` is per task: :func:`identity` (Apple-Gold), :func:`atari_reward`
-(``2 * clip(r, 0, 1)``).
-
-Part switching (B.2). After a step that moved ``u`` and left it short of ``L``, if
-``u >= p + m - switch_margin`` the next part starts at ``p = u``. With ``switch_margin = 0``
-(default, as the official Apple-Gold release does) that is "u reached the last state of the
-part, or jumped beyond it"; ``switch_margin = Δt - 1`` switches as soon as the look-ahead
-window ``u+1 .. u+Δt`` reaches past the part's last state ``p + m``, the strict reading of
-"u reaches the last Δt states of the part". Unlike the release, a part near the end of the
-demo is shown zero-padded rather than the switch being skipped.
-
-Demonstration completed: once ``u == L`` no demo state is left to match, so the reward is 0
-from then on, and the policy is shown the all-zero part with an all-False mask, exactly as
-for the empty demonstration (``L = 0``, B.2), which tells it to explore freely. (The release
-keeps showing the last part; the reward is the same.)
-
-``reset_hidden`` is True for an environment exactly when :meth:`part` changed during the step
-(a part switch, or completion): the policy then resets its recurrent state.
-
-Order of calls per vector-env step: ``step(info["final_embedding"], rewards)`` (the state the
-step arrived at, also where an episode just ended), read ``success_ratio`` for the envs whose
-episode ended, then ``set_demo(ended_env_ids, new_demos)``.
+:class:`DemoFollower` keeps, for N environments at once (arrays, no Python loop over the envs
+in :meth:`~DemoFollower.step`), the index ``u`` of the last demo state visited (0: the start
+state ``g[0]``) and the start ``p`` of the part ``g[p .. p+m]`` shown to the policy. A step
+whose state has the cell of one of ``g[u+1 .. u+Δt]`` pays ``f(r_t) + r_im`` (Eq. 1) and may
+switch the part (B.2); ``f`` is per task: :func:`identity` (Apple-Gold), :func:`atari_reward`.
+The rules, the order of calls and where they depart from the official release:
+docs/interfaces.md, "DemoFollower".
 """
 
 from __future__ import annotations

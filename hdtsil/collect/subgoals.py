@@ -1,30 +1,11 @@
 """The sub-goal mechanics of the hierarchical agent (Appendix C.9), vectorised over N worlds.
 
-One implementation serves the agent's collector (:mod:`hdtsil.agents.hierarchical`) and the
-PettingZoo view of the hierarchy (:mod:`tasks.hierarchy_env`); a test checks they agree step
-for step.
-
-Sub-goal proposals (the high level's action space)
-    Every sub-goal is a cell in the ``(2c+1) x (2c+1)`` window around the agent, action
-    ``w = (dr + c) * (2c + 1) + (dc + c)`` for the offset ``(dr, dc)``. Only cells the agent can
-    reach in 1 to c steps (fewest steps, walls blocking; the map is in the observation) are
-    valid (:meth:`SubgoalGeometry.window_mask`): a valid sub-goal can always be reached before
-    its c steps run out, and the current cell (0 steps) is never one.
-
-A sub-goal ends (:meth:`SubgoalMechanics.step`) when the agent stands on it (reached), after c
-steps (timed out), when the long-term goal is reached, or when the episode ends; a new one is
-due at the next step.
-
-Rewards
-    The low level gets ``reach_reward`` on the step that reaches its sub-goal and nothing else.
-    The high level gets, at every step, the environment reward times ``env_reward_scale``, plus
-    ``goal_bonus`` on the step the agent first stands on the long-term goal's cell; a
-    decision's reward is the sum over the steps of its sub-goal. Once the long-term goal is
-    reached (or when there is none) it is no longer active: the hierarchy explores from there
-    with sub-goals drawn uniformly among the valid ones, as DTSIL's agent explores after the
-    end of its demonstration.
-
-Cells are ``(row, col)`` int64 pairs; a structure index picks the world's terrain.
+:class:`SubgoalGeometry`: the high level's action space, the cells of the window around the
+agent and which of them are valid; :class:`SubgoalMechanics`: when sub-goals end and both
+levels' rewards. One implementation serves the agent's collector
+(:mod:`hdtsil.agents.hierarchical`) and the PettingZoo view (:mod:`tasks.hierarchy_env`); a
+test checks they agree step for step. Cells are ``(row, col)`` int64 pairs; a structure index
+picks the world's terrain. The rules: docs/hierarchy.md, "The decision process".
 """
 
 from __future__ import annotations
@@ -50,7 +31,13 @@ def cells_from_embedding(emb: np.ndarray, height: int, width: int) -> np.ndarray
 
 
 class SubgoalGeometry:
-    """Window offsets and, per structure and cell, which window cells are valid sub-goals."""
+    """Window offsets and, per structure and cell, which window cells are valid sub-goals.
+
+    Every sub-goal is a cell in the ``(2c+1) x (2c+1)`` window around the agent, action
+    ``w = (dr + c) * (2c + 1) + (dc + c)`` for the offset ``(dr, dc)``. Only cells the agent
+    can reach in 1 to c steps (fewest steps, walls blocking; the map is in the observation)
+    are valid (:meth:`window_mask`): a valid sub-goal can always be reached before its c steps
+    run out, and the current cell (0 steps) is never one."""
 
     def __init__(self, structures: Sequence[Structure], radius: int) -> None:
         if not structures:
@@ -136,7 +123,18 @@ class SubgoalStep(NamedTuple):
 
 
 class SubgoalMechanics:
-    """Sub-goals and long-term goals of N worlds; the rules are in the module docstring."""
+    """Sub-goals and long-term goals of N worlds.
+
+    A sub-goal ends (:meth:`step`) when the agent stands on it (reached), after c steps (timed
+    out), when the long-term goal is reached, or when the episode ends; a new one is due at
+    the next step. The low level gets ``reach_reward`` on the step that reaches its sub-goal
+    and nothing else. The high level gets, at every step, the environment reward times
+    ``env_reward_scale``, plus ``goal_bonus`` on the step the agent first stands on the
+    long-term goal's cell; a decision's reward is the sum over the steps of its sub-goal. Once
+    the long-term goal is reached (or when there is none) it is no longer active: sub-goals
+    are then drawn uniformly among the valid ones, as DTSIL's agent explores after the end of
+    its demonstration.
+    """
 
     def __init__(
         self,

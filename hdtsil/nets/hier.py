@@ -1,39 +1,12 @@
 """The two networks of the hierarchical agent (Appendix C.9): small CNNs over the map image.
 
-Both read the Apple-Gold RGB observation as one pixel per cell (``rgb_scale`` squares are
-sampled at their top-left pixel) and are feed-forward: the map shows everything the levels
-need (agent, apples left, gold, terrain), so there is no recurrent state (``hidden_size`` 0).
-
-:class:`SubgoalNet` (high level) sees the map and the long-term goal as a gray image marking
-its cell, and proposes a sub-goal in the window of cells around the agent
-(``hdtsil.collect.subgoals``):
-
-1. two 1x1 convolutions over [map, goal image] give per-cell features f (what a cell is:
-   wall, floor, rock, apple, gold, the goal);
-2. from f, a per-cell reward map ``u0 = log sigmoid(r(f) + w_g [goal cell])`` (w_g a
-   learned scalar: the goal's cell starts at a logit of about +5, every other cell at
-   ``HierConfig.reward_floor``, -40, below the cost of any path the time limit allows) and step cost
-   ``log p = -softplus(k(f))`` (1x1 convolutions too);
-3. K rounds of value propagation in log space (a value-propagation network, max-plus form):
-   ``u <- max(u, max over the 4 neighbours of (u + log p))``, so u(s) is the best of
-   ``u0(s') - (cost of the cells entered on the way)`` over cells s' within K steps;
-4. the logit of window cell s is ``a * u(s) + l(f)(s)`` (a > 0 learned, l a 1x1 convolution),
-   invalid cells masked; the value head reads u and f around the agent.
-
-Propagation is what makes the proposal generalise to unseen mazes: the same local rule plans
-on any map, and what is learned is which cells are rewarding (the goal) and costly (rock,
-walls). :class:`ReachNet` (low level) sees the map and the sub-goal cropped to the
-``(2c+1) x (2c+1)`` window around the agent (walls beyond the border), through two
-fully-connected layers; sub-goals are at most c steps away, so the window holds everything
-needed to reach one, the same way on every map.
-
-What the collector and the learner call on a level is the :class:`Level` protocol. Inputs
-follow the batch layout of :class:`hdtsil.learn.ppo.RolloutBatch`, so the shared PPO learns
-either level: ``obs`` (T, B, H*s, W*s, 3) uint8; the level's condition in the batch's
-condition slot (``demo``), (T, B, 5) float ``[agent_row, agent_col, target_row, target_col,
-has_target]`` (target: the long-term goal for the high level, the sub-goal for the low level);
-the high level's valid window cells in the ``demo_mask`` slot, (T, B, W2) bool. ``emb``,
-``reset`` and ``h0`` are accepted and unused.
+:class:`SubgoalNet` (high level) proposes a sub-goal in the window of cells around the agent
+by value propagation over the map toward the long-term goal; :class:`ReachNet` (low level)
+acts toward the sub-goal from the window around the agent. Both read the RGB observation as
+one pixel per cell (each ``rgb_scale`` square sampled at its top-left pixel) and are
+feed-forward (``hidden_size`` 0): the map shows everything the levels need. Both keep the
+:class:`Level` protocol, whose inputs follow :class:`hdtsil.learn.ppo.RolloutBatch`, so the
+shared PPO learns either. Design: docs/hierarchy.md, "Networks".
 """
 
 from __future__ import annotations
@@ -82,7 +55,13 @@ def _plane(rows: Tensor, cols: Tensor, on: Tensor, height: int, width: int) -> T
 class Level(Protocol):
     """A level of the hierarchy (:class:`SubgoalNet`, :class:`ReachNet`) as the two-level
     controller, the learner and the agent call it. ``cond`` is (..., 5) ``[agent cell, target
-    cell, has target]``, ``mask`` (..., W2) the valid window cells or None."""
+    cell, has target]``, ``mask`` (..., W2) the valid window cells or None.
+
+    In the PPO calls the inputs follow :class:`hdtsil.learn.ppo.RolloutBatch`: ``obs`` (T, B,
+    H*s, W*s, 3) uint8; the condition in the batch's condition slot (``demo``), (T, B, 5)
+    float (target: the long-term goal for the high level, the sub-goal for the low level);
+    the high level's valid window cells in the ``demo_mask`` slot, (T, B, W2) bool. ``emb``,
+    ``reset`` and ``h0`` are accepted and unused."""
 
     hidden_size: int
     """0: a level is feed-forward."""
@@ -453,7 +432,27 @@ def _init(module: nn.Module, gen: torch.Generator) -> None:
 
 
 class SubgoalNet(_Level):
-    """High level: value propagation over the map toward the goal (module docstring)."""
+    """High level: value propagation over the map toward the goal.
+
+    Sees the map and the long-term goal as a gray image marking its cell, and proposes a
+    sub-goal in the window of cells around the agent (:mod:`hdtsil.collect.subgoals`):
+
+    1. two 1x1 convolutions over [map, goal image] give per-cell features f (what a cell is:
+       wall, floor, rock, apple, gold, the goal);
+    2. from f, a per-cell reward map ``u0 = log sigmoid(r(f) + w_g [goal cell])`` (w_g a
+       learned scalar: the goal's cell starts at a logit of about +5, every other cell at
+       ``reward_floor``, -40, below the cost of any path the time limit allows) and step cost
+       ``log p = -softplus(k(f))`` (1x1 convolutions too);
+    3. K rounds of value propagation in log space (a value-propagation network, max-plus
+       form): ``u <- max(u, max over the 4 neighbours of (u + log p))``, so u(s) is the best
+       of ``u0(s') - (cost of the cells entered on the way)`` over cells s' within K steps;
+    4. the logit of window cell s is ``a * u(s) + l(f)(s)`` (a > 0 learned, l a 1x1
+       convolution), invalid cells masked; the value head reads u and f around the agent.
+
+    Propagation is what makes the proposal generalise to unseen mazes: the same local rule
+    plans on any map, and what is learned is which cells are rewarding (the goal) and costly
+    (rock, walls).
+    """
 
     def __init__(
         self,
@@ -602,7 +601,11 @@ class SubgoalNet(_Level):
 
 
 class ReachNet(_Level):
-    """Low level: the map and the sub-goal in the window around the agent, two FC layers."""
+    """Low level: the map and the sub-goal in the window around the agent, two FC layers.
+
+    The map and the sub-goal image are cropped to the ``(2c+1) x (2c+1)`` window around the
+    agent (walls beyond the border); sub-goals are at most c steps away, so the window holds
+    everything needed to reach one, the same way on every map."""
 
     def __init__(
         self,
