@@ -82,10 +82,10 @@ PALETTE: Final = np.array(
 )
 """RGB colour per code: wall, floor, rock, apple, gold, agent (the agent is painted last)."""
 PALETTE.setflags(write=False)
-MAP_COLORS: Final = {
-    "wall": tuple(int(c) for c in PALETTE[_C_WALL]),
-    "gold": tuple(int(c) for c in PALETTE[_C_GOLD]),
-}
+MAP_COLORS: Final = (
+    ("wall", tuple(int(c) for c in PALETTE[_C_WALL])),
+    ("gold", tuple(int(c) for c in PALETTE[_C_GOLD])),
+)
 """The map's colours the hierarchical agent reads (``TaskSpec.map_colors``)."""
 
 OBS_TYPES: Final = ("vector", "rgb")

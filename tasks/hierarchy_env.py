@@ -71,7 +71,7 @@ class HierarchyParallelEnv(ParallelEnv):
         self.height, self.width = structures[0].shape
         self.geometry = SubgoalGeometry(structures, horizon)
         mech = SubgoalMechanics(self.geometry, 1, goal_bonus, reach_reward, env_reward_scale)
-        self.goals = GoalSource(None, mech, task.map_colors["gold"], _AGENT.gold_reward,
+        self.goals = GoalSource(None, mech, dict(task.map_colors)["gold"], _AGENT.gold_reward,
                                 zero_shot=True)  # fmt: skip
         self.mech = mech
         self.possible_agents = ["manager", "worker"]

@@ -142,10 +142,11 @@ class TaskSpec:
     frames_per_step: int | None = None
     """Emulator frames per agent step, for learning curves drawn over frames (Atari: 4, the
     action repeat); None: the task has no frames (curves over agent steps only)."""
-    map_colors: Mapping[str, tuple[int, int, int]] = field(default_factory=dict)
-    """RGB of the parts of an RGB map observation the hierarchical agent reads: ``wall`` (what
-    the low level's window shows beyond the map) and ``gold`` (the cell the zero-shot goal and
-    the relabelled exploitation goals aim at, docs/hierarchy.md); empty for other tasks."""
+    map_colors: tuple[tuple[str, tuple[int, int, int]], ...] = ()
+    """``(part, RGB)`` pairs: the colours of the parts of an RGB map observation the
+    hierarchical agent reads: ``wall`` (what the low level's window shows beyond the map) and
+    ``gold`` (the cell the zero-shot goal and the relabelled exploitation goals aim at,
+    docs/hierarchy.md); empty for other tasks."""
     imitation_rewards: tuple[tuple[str, RewardFn], ...] = ()
     """``(name, f)`` pairs: the transforms f(r) of Eq. 1 this task offers beyond ``identity``
     (f(r) = r), by the name ``imitation.reward_fn`` gives (Atari: ``atari``, 2 clip(r, 0, 1))."""

@@ -132,7 +132,7 @@ class HierarchicalDTSIL(AgentBase):
         env = self._make_env(self.task, 1 if cfg.collectors else a.num_envs)
         self.obs_shape = tuple(env.single_observation_space.shape)
         high, low = build_levels(
-            env, self.geometry, h, seeds.policy_init, self.task.map_colors, self.device
+            env, self.geometry, h, seeds.policy_init, dict(self.task.map_colors), self.device
         )
         self.high = _Level(HIGH, high, make_optimizer(high, a.ppo))
         self.low = _Level(LOW, low, make_optimizer(low, a.ppo))
@@ -211,7 +211,7 @@ class HierarchicalDTSIL(AgentBase):
             record_obs=learn and a.buffer.store_obs,
             learn=learn,
             seed=seed,
-            colors=self.task.map_colors,
+            colors=dict(self.task.map_colors),
             deterministic=deterministic,
         )
 

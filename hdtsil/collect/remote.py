@@ -111,13 +111,15 @@ class CollectorWorker:
         self.policy: torch.nn.Module | None = None
         if algo.agent == "hierarchical":
             geometry = SubgoalGeometry(tuple(task.structures), a.hier.horizon)
-            high, low = build_levels(env, geometry, a.hier, seeds.policy_init, task.map_colors)
+            high, low = build_levels(
+                env, geometry, a.hier, seeds.policy_init, dict(task.map_colors)
+            )
             self.policy = level_modules(high, low)
             self.policy.requires_grad_(False)
             self.collector = build_hierarchy_collector(
                 env, spec, geometry, high, low, self.buffer, a.hier, num_steps=a.rollout_steps,
                 record_obs=a.buffer.store_obs, learn=True, seed=env_seed,
-                colors=task.map_colors, torch_seed=action_seed, random_seed=explore_seed,
+                colors=dict(task.map_colors), torch_seed=action_seed, random_seed=explore_seed,
             )  # fmt: skip
         else:
             if algo.learns:

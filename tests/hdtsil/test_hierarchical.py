@@ -37,7 +37,7 @@ from maze_generator.scoring import score_episodes
 from tasks import default_config
 
 ROOT = Path(__file__).resolve().parents[2]
-WALL = tasks.resolve("train12").map_colors["wall"]
+WALL = dict(tasks.resolve("train12").map_colors)["wall"]
 
 # A 5x7 maze: a wall splits the floor; the only way between the halves is the door at (2, 3).
 SMALL = loads(
@@ -142,10 +142,10 @@ def test_the_maze_tasks_declare_the_map_colours_of_their_palette():
     from tasks.apple_gold import PALETTE
 
     for name in ("apple_gold", "train12", "test6"):
-        colors = tasks.resolve(name).map_colors
+        colors = dict(tasks.resolve(name).map_colors)
         assert colors["gold"] == tuple(int(c) for c in PALETTE[4])
         assert colors["wall"] == tuple(int(c) for c in PALETTE[0])
-    assert tasks.resolve("deepsea10").map_colors == {}
+    assert tasks.resolve("deepsea10").map_colors == ()
 
 
 def test_visible_cells_finds_the_gold_at_any_scale():
