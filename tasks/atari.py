@@ -26,7 +26,7 @@ from hdtsil.config import AgentConfig, uses_demo
 from hdtsil.embedding import EmbeddingSpec
 from tasks import apple_gold
 from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
-from tasks.registry import TaskSpec, register
+from tasks.registry import TaskSpec, optional_module, register
 
 if TYPE_CHECKING:
     from ale_py import ALEInterface
@@ -97,13 +97,7 @@ GAMES: Final[dict[str, Game]] = {
 
 def _ale_py() -> Any:
     """The ``ale_py`` module (the ``atari`` extra), imported when a game is first built."""
-    try:
-        import ale_py
-    except ImportError as exc:  # pragma: no cover - the optional extra
-        raise ImportError(
-            "the Atari games need the `atari` extra: pip install -e '.[atari]'"
-        ) from exc
-    return ale_py
+    return optional_module("ale_py", "atari", "the Atari games")
 
 
 def _ale(game: Game, sticky: float, seed: int) -> ALEInterface:

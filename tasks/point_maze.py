@@ -23,7 +23,7 @@ from hdtsil.config import AgentConfig, uses_demo
 from hdtsil.embedding import EmbeddingSpec
 from tasks import apple_gold
 from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
-from tasks.registry import TaskSpec, register
+from tasks.registry import TaskSpec, optional_module, register
 
 if TYPE_CHECKING:
     import mujoco
@@ -178,13 +178,7 @@ _MODELS: dict[str, mujoco.MjModel] = {}
 
 def _mujoco() -> Any:
     """The ``mujoco`` module (the ``mujoco`` extra), imported when a maze is first built."""
-    try:
-        import mujoco
-    except ImportError as exc:  # pragma: no cover - the optional extra
-        raise ImportError(
-            "the point mazes need the `mujoco` extra: pip install -e '.[mujoco]'"
-        ) from exc
-    return mujoco
+    return optional_module("mujoco", "mujoco", "the point mazes")
 
 
 def _model(name: str) -> mujoco.MjModel:

@@ -8,6 +8,7 @@ Design and the steps to add a family: docs/tasks.md.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,9 +34,22 @@ __all__ = [
     "default_config",
     "get",
     "names",
+    "optional_module",
     "register",
     "resolve",
 ]
+
+
+def optional_module(name: str, extra: str, needed_by: str) -> Any:
+    """The module ``name`` of the optional extra ``extra``, imported on first use by a family
+    whose envs need it (``needed_by``); an ImportError saying how to install it otherwise."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise ImportError(
+            f"{needed_by} need the `{extra}` extra: pip install -e '.[{extra}]'"
+        ) from exc
+
 
 Presets = Callable[[str], AgentConfig]
 """A family's agent defaults (Table 1) as a function of the method (``algo``)."""

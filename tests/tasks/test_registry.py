@@ -163,3 +163,11 @@ def test_suites_put_the_same_square_of_two_mazes_in_different_cells() -> None:
             spec.make_vector_env(2, embed_maze_id=False)
         with pytest.raises(ValueError, match="maze_id_offset is fixed"):
             spec.make_vector_env(2, maze_id_offset=first + 1)
+
+
+def test_an_optional_module_missing_names_the_extra_to_install():
+    from tasks.registry import optional_module
+
+    assert optional_module("json", "none", "this test").__name__ == "json"
+    with pytest.raises(ImportError, match=r"the robot tasks need the `robot` extra: pip install"):
+        optional_module("no_such_module_here", "robot", "the robot tasks")
