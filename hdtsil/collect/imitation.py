@@ -4,7 +4,8 @@
 in :meth:`~DemoFollower.step`), the index ``u`` of the last demo state visited (0: the start
 state ``g[0]``) and the start ``p`` of the part ``g[p .. p+m]`` shown to the policy. A step
 whose state has the cell of one of ``g[u+1 .. u+Δt]`` pays ``f(r_t) + r_im`` (Eq. 1) and may
-switch the part (B.2); ``f`` is per task: :func:`identity` (Apple-Gold), :func:`atari_reward`.
+switch the part (B.2); ``f`` is per task: :func:`identity`, or one the task offers
+(``TaskSpec.imitation_rewards``: Atari's ``tasks.atari.atari_reward``).
 The rules, the order of calls and where they depart from the official release:
 docs/interfaces.md, "DemoFollower".
 """
@@ -26,11 +27,6 @@ RewardFn = Callable[[np.ndarray], np.ndarray]
 def identity(rewards: np.ndarray) -> np.ndarray:
     """f(r) = r: the environment reward as it is (Apple-Gold)."""
     return np.asarray(rewards, dtype=np.float64)
-
-
-def atari_reward(rewards: np.ndarray) -> np.ndarray:
-    """f(r) = 2 * clip(r, 0, 1) (Atari)."""
-    return 2.0 * np.clip(np.asarray(rewards, dtype=np.float64), 0.0, 1.0)
 
 
 @runtime_checkable

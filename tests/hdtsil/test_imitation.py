@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hdtsil.collect.imitation import DemoFollower, RewardFn, atari_reward, identity
+from hdtsil.collect.imitation import DemoFollower, RewardFn, identity
 from hdtsil.embedding import EmbeddingSpec
+from tasks.atari import atari_reward
 from tests.hypothesis_profiles import examples
 
 # One exact dimension: an embedding value is its own cell, which keeps hand-made demos legible.
