@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.nn.utils import parameters_to_vector
 
 from hdtsil.learn.guards import check_finite
 from hdtsil.learn.ppo import (
@@ -75,8 +76,7 @@ def svgd_direction(
 
 def flat_params(modules: Sequence[nn.Module]) -> Tensor:
     """(K, P) the parameters of K modules of one architecture, each flattened."""
-    return torch.stack([torch.cat([p.detach().reshape(-1) for p in m.parameters()])
-                        for m in modules])  # fmt: skip
+    return torch.stack([parameters_to_vector(m.parameters()).detach() for m in modules])
 
 
 def flat_grads(modules: Sequence[nn.Module]) -> Tensor:
