@@ -1,5 +1,5 @@
 """Command line of the evaluation package:
-``python -m evaluation {curves,trajectories,reach,generalization}``.
+``python -m evaluation {curves,trajectories,trajectory-grid,reach,generalization}``.
 
 Errors (a missing run directory, a malformed metrics file) print one line naming the file and
 exit with status 2.
@@ -20,7 +20,18 @@ from evaluation.curves import (
     sustained,
 )
 from evaluation.generalization import evaluate_run, format_table
-from evaluation.trajectories import plot_run_trajectories
+from evaluation.trajectories import plot_run_trajectories, plot_trajectory_grid
+
+
+def _steps(text: str) -> int:
+    """A number of steps written as an integer or in float notation (``2.5e6``)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of steps") from None
+    if not value >= 0 or value != int(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole, non-negative number of steps")
+    return int(value)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -63,6 +74,22 @@ def _parser() -> argparse.ArgumentParser:
         metavar="STEPS",
         help="draw the buffer snapshot at STEPS (snapshots/buffer_STEPS) instead of the last",
     )
+
+    g = sub.add_parser(
+        "trajectory-grid",
+        help="Figure 17: the buffers' trajectories, one row per run, one column per step",
+    )
+    g.add_argument("runs", nargs="+", metavar="LABEL=RUN", help="row label and run directory")
+    g.add_argument(
+        "--steps",
+        nargs="+",
+        type=_steps,
+        required=True,
+        help="points of training (each panel: the run's buffer snapshot nearest to it)",
+    )
+    g.add_argument("--out", required=True, help="figure file")
+    g.add_argument("--maze", type=int, default=0, help="structure index for multi-maze tasks")
+    g.add_argument("--max", type=int, default=64, help="draw at most this many per panel")
 
     r = sub.add_parser("reach", help="steps each run needed for a metric to reach a value")
     r.add_argument("runs", nargs="+", help="run directories")
@@ -115,6 +142,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             out = plot_run_trajectories(
                 args.run, args.out, maze=args.maze, limit=args.max, snapshot=args.snapshot
             )
+            print(f"wrote {out}")
+        elif args.command == "trajectory-grid":
+            rows = []
+            for item in args.runs:
+                label, sep, run = item.partition("=")
+                if not sep or not label or not run:
+                    raise ValueError(f"{item!r}: expected LABEL=RUN_DIR")
+                rows.append((label, run))
+            out = plot_trajectory_grid(rows, args.steps, args.out, maze=args.maze, limit=args.max)
             print(f"wrote {out}")
         elif args.command == "generalization":
             doc = evaluate_run(

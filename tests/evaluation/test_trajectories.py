@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from evaluation.__main__ import main
-from evaluation.trajectories import plot_run_trajectories, select_trajectories
+from evaluation.trajectories import (
+    load_panel,
+    nearest_snapshot,
+    plot_run_trajectories,
+    plot_trajectory_grid,
+    select_trajectories,
+    snapshot_steps,
+)
 from hdtsil.agents.flat import FlatDTSIL
 from hdtsil.buffer import Demo
 from hdtsil.config import apply_overrides
@@ -63,6 +70,27 @@ def test_a_snapshot_is_drawn_by_its_steps(run_dir, tmp_path, capsys):
     assert (tmp_path / "s.png").read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(FileNotFoundError, match="buffer_300"):
         plot_run_trajectories(run_dir, tmp_path / "x.png", snapshot=300)
+
+
+def test_the_grid_picks_the_nearest_snapshot_of_each_run(run_dir, tmp_path, capsys):
+    assert snapshot_steps(run_dir) == [256, 512]
+    assert snapshot_steps(tmp_path) == []
+    assert [nearest_snapshot(run_dir, s) for s in (0, 300, 384, 400, 10_000)] == [
+        256, 256, 256, 512, 512,
+    ]  # fmt: skip  (384 is a tie: the earlier)
+    panel = load_panel(run_dir, limit=5, snapshot=256)
+    assert len(panel.demos) <= 5 and panel.groups is None and panel.grid_shape is not None
+    out = plot_trajectory_grid([("a", run_dir), ("b", run_dir)], [256, 512], tmp_path / "g.png")
+    assert out.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="no buffer snapshot within 5% of 1000 steps"):
+        plot_trajectory_grid([("a", run_dir)], [1000], tmp_path / "h.png")
+    with pytest.raises(FileNotFoundError, match="no buffer snapshots"):
+        nearest_snapshot(tmp_path, 256)
+    args = ["trajectory-grid", f"DTRA={run_dir}", "--steps", "2.56e2", "512", "--out"]
+    assert main([*args, str(tmp_path / "i.png")]) == 0
+    assert (tmp_path / "i.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["trajectory-grid", str(run_dir), "--steps", "256", "--out", "j.png"]) == 2
+    assert "expected LABEL=RUN_DIR" in capsys.readouterr().err
 
 
 def test_cli(run_dir, tmp_path, capsys):
