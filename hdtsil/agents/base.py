@@ -84,6 +84,18 @@ class AgentBase:
     def _restore(self, ckpt: Any) -> None:  # pragma: no cover - provided by the agent
         raise NotImplementedError
 
+    def restart_from_checkpoint(self, run_dir: str | os.PathLike[str]) -> None:
+        """After a collector worker died: new workers, and the whole agent back to the state
+        of the run directory's checkpoint, so that the run goes on exactly as if nothing had
+        happened (the steps since the checkpoint are collected again). The run driver calls
+        it (``RunConfig.collector_restarts``)."""
+        restart = getattr(self.collector, "restart", None)  # type: ignore[attr-defined]
+        if restart is None:
+            raise TypeError(f"{type(self).__name__}'s collector has no workers to restart")
+        ckpt = load_checkpoint(Path(run_dir) / driver.CHECKPOINT_FILE)
+        restart()
+        self._restore(ckpt)
+
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write a checkpoint file atomically."""
         save_checkpoint(path, self.checkpoint())

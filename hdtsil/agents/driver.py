@@ -22,6 +22,7 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any, Protocol, runtime_checkable
 
+from hdtsil.collect.remote import CollectorWorkerDied
 from hdtsil.config import RunConfig, save_json
 from hdtsil.learn.guards import NonFiniteLossError
 from hdtsil.state.files import atomic_write_text
@@ -200,12 +201,7 @@ def _run(
         resumed = agent.env_steps > 0
         previous = (read_provenance(out / CONFIG_FILE) or {}) if resumed else None
         atomic_write_text(out / CONFIG_FILE, save_json(cfg, provenance(previous)))
-        logger = MetricsLogger(
-            out,
-            tensorboard=cfg.tensorboard,
-            resume_steps=agent.env_steps if resumed else None,
-            extra_columns=tuple(agent.extra_columns),
-        )
+        logger = _open_logger(agent, out, resumed)
     show = (cfg.progress and out is not None) if progress is None else progress
     batch = cfg.agent.batch_size
     end = agent.env_steps + max(math.ceil((target - agent.env_steps) / batch), 0) * batch
@@ -223,6 +219,9 @@ def _run(
             return f"no checkpoint in {out} yet (--resume starts again from step 0)"
         return f"the last checkpoint in {out} ({last_ckpt} steps) is kept; --resume continues it"
 
+    restarts = 0
+    can_restart = out is not None and cfg.collectors > 0 and cfg.collector_restarts > 0
+
     def save() -> None:
         assert out is not None
         try:
@@ -237,29 +236,59 @@ def _run(
             raise CheckpointWriteError(f"{exc}; {state}", exc.checkpoint_written) from exc
 
     try:
+        if can_restart and not (out / CHECKPOINT_FILE).is_file():  # type: ignore[operator]
+            save()  # a checkpoint to go back to if a collector worker dies before the first
         with stop:
             while agent.env_steps < target and not stop.requested:
                 try:
-                    m = agent.iterate()
-                except NonFiniteLossError as exc:
-                    raise NonFiniteLossError(
-                        f"{exc} in iteration {agent.updates + 1} (after {agent.env_steps} "
-                        f"environment steps); the run stops: {kept()}"
-                    ) from exc
-                rows.append(m)
-                if agent.updates % cfg.log_every == 0:
-                    if logger is not None:
-                        logger.log(m)
-                    bar.update(m)
-                if callback is not None:
-                    callback(m)
-                every = cfg.snapshot_every
-                if out is not None and every and agent.env_steps // every > last_snapshot:
-                    last_snapshot = agent.env_steps // every
-                    agent.save_snapshot(out)
-                if out is not None and agent.env_steps - last_ckpt >= cfg.checkpoint_every:
-                    save()
-                    last_ckpt = agent.env_steps
+                    try:
+                        m = agent.iterate()
+                    except NonFiniteLossError as exc:
+                        raise NonFiniteLossError(
+                            f"{exc} in iteration {agent.updates + 1} (after {agent.env_steps} "
+                            f"environment steps); the run stops: {kept()}"
+                        ) from exc
+                    rows.append(m)
+                    if agent.updates % cfg.log_every == 0:
+                        if logger is not None:
+                            logger.log(m)
+                        bar.update(m)
+                    if callback is not None:
+                        callback(m)
+                    every = cfg.snapshot_every
+                    if out is not None and every and agent.env_steps // every > last_snapshot:
+                        last_snapshot = agent.env_steps // every
+                        agent.save_snapshot(out)
+                    if out is not None and agent.env_steps - last_ckpt >= cfg.checkpoint_every:
+                        save()
+                        last_ckpt = agent.env_steps
+                except CollectorWorkerDied as exc:  # in the rollout or the checkpoint's state
+                    if not can_restart or restarts >= cfg.collector_restarts:
+                        why = (
+                            f"after {restarts} restart(s) (collector_restarts)"
+                            if can_restart
+                            else "no restart without a run directory"
+                            if out is None
+                            else "collector_restarts is 0"
+                        )
+                        raise CollectorWorkerDied(
+                            exc.worker, f"{exc.cause}; {why}, the run stops: {kept()}"
+                        ) from None
+                    assert out is not None and logger is not None
+                    restarts += 1
+                    print(
+                        f"{exc} at {agent.env_steps} steps: restarting the collector workers "
+                        f"from the checkpoint at {last_ckpt} steps (restart {restarts} of "
+                        f"{cfg.collector_restarts})",
+                        file=sys.stderr,
+                    )
+                    agent.restart_from_checkpoint(out)  # type: ignore[attr-defined]
+                    logger.close()
+                    logger = _open_logger(agent, out, resumed=True)
+                    rows = [r for r in rows if r.env_steps <= agent.env_steps]
+                    if cfg.snapshot_every:
+                        last_snapshot = agent.env_steps // cfg.snapshot_every
+                    bar.reset(agent.env_steps)
             # Only reached at an iteration boundary (target reached or Ctrl-C requested): an
             # exception skips this, and the last checkpoint on disk is kept.
             if out is not None and agent.env_steps != last_ckpt:
@@ -269,6 +298,17 @@ def _run(
         if logger is not None:
             logger.close()
     return rows
+
+
+def _open_logger(agent: Agent, out: Path, resumed: bool) -> MetricsLogger:
+    """The run's metrics log; resumed: the rows after the agent's steps dropped first."""
+    cfg = agent.config
+    return MetricsLogger(
+        out,
+        tensorboard=cfg.tensorboard,
+        resume_steps=agent.env_steps if resumed else None,
+        extra_columns=tuple(agent.extra_columns),
+    )
 
 
 __all__ = [

@@ -218,7 +218,7 @@ class Table:
             if c.dtype is None:
                 if not has[c.file]:
                     continue
-                self.grows[c.name] = _Grow(arr.dtype, arr.shape[1:])
+                self.grows[c.name] = _Grow(arr.dtype, arr.shape[1:], self.growth)
             g = self.grows[c.name]
             assert g is not None
             g.set(arr)

@@ -4,7 +4,8 @@
 the agent class is :data:`hdtsil.agents.AGENTS`'s), config fields are set with ``--set
 PATH=VALUE`` or ``--PATH VALUE`` (``--help`` lists them all), ``--resume`` continues the run in
 ``--out``. Exit status: 2 for a usage error (one line; nothing is written into a directory in
-use), 1 when a run stops on a non-finite loss or a checkpoint it cannot write, 130 after Ctrl-C
+use), 1 when a run stops on a non-finite loss, a checkpoint it cannot write or a collector worker
+that died past ``collector_restarts``, 130 after Ctrl-C
 (the iteration finished and saved). Options, the run directory and errors: docs/training.md.
 """
 
@@ -22,6 +23,7 @@ import tasks
 from hdtsil import runtime
 from hdtsil.agents import agent_class
 from hdtsil.agents.driver import CHECKPOINT_FILE, CheckpointWriteError
+from hdtsil.collect.remote import CollectorWorkerDied
 from hdtsil.config import (
     ALGOS,
     RESUMABLE,
@@ -275,7 +277,7 @@ def _train(
     except KeyboardInterrupt:
         print(f"interrupted at {agent.env_steps} steps; last checkpoint in {out}", file=sys.stderr)
         return 130
-    except (NonFiniteLossError, CheckpointWriteError) as exc:
+    except (NonFiniteLossError, CheckpointWriteError, CollectorWorkerDied) as exc:
         print(f"python -m hdtsil.train: error: {exc}", file=sys.stderr)
         return 1
     except StateError as exc:  # a component that cannot be checkpointed (found at the start)

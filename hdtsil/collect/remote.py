@@ -8,6 +8,7 @@ policy lag are in docs/training.md ("Collector workers").
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -32,6 +33,18 @@ from hdtsil.collect.subgoals import SubgoalGeometry
 from hdtsil.config import ConfigError, RunConfig, component_seeds
 from hdtsil.config.algos import algo_spec
 from hdtsil.runtime import configure, init_ray
+
+
+class CollectorWorkerDied(RuntimeError):
+    """A collector worker's process ended (killed, out of memory, its node lost) while the
+    learner waited on it. ``worker`` is its index; the run driver restarts the workers from
+    the run's last checkpoint (``RunConfig.collector_restarts``) or stops naming it."""
+
+    def __init__(self, worker: int, cause: str) -> None:
+        super().__init__(f"collector worker {worker} died ({cause})")
+        self.worker = int(worker)
+        self.cause = cause
+
 
 _ENV_AXIS = {"h0": 0, "last_values": 0}
 """Rollout fields whose env axis is 0 (every other field is time-major, env axis 1)."""
@@ -247,11 +260,25 @@ class _RayWorkers:
         return [getattr(w, method).remote(*a) for w, a in zip(self.workers, args, strict=True)]
 
     def wait(self, handle: Any) -> list[Any]:
-        return self.ray.get(handle)
+        """Every worker's result, in worker order; a dead worker raises
+        :class:`CollectorWorkerDied` naming it (an exception raised inside a worker's method
+        propagates as itself)."""
+        actor_error = self.ray.exceptions.RayActorError  # ActorDiedError and its kin
+        out = []
+        for w, ref in enumerate(handle):
+            try:
+                out.append(self.ray.get(ref))
+            except actor_error as exc:
+                first = str(exc).strip().splitlines()
+                raise CollectorWorkerDied(
+                    w, f"{type(exc).__name__}: {first[0] if first else ''}"
+                ) from None
+        return out
 
     def close(self) -> None:
         for w in self.workers:
-            self.ray.kill(w)
+            with contextlib.suppress(Exception):  # a dead actor is killed already
+                self.ray.kill(w)
         self.workers = []
 
 
@@ -289,8 +316,8 @@ class RemoteCollector:
         else:
             self.workers = _RayWorkers(k, config.ray_address)
         # task, config and the replica's first state are sent once for all workers
-        t, c, state = (self.workers.shared(x) for x in (task, config, replica_state(buffer)))
-        self.workers.start([(t, c, w, state) for w in range(k)])
+        self.task = task
+        self._start()
         self.observation_space, self.action_space = self.workers.call("spaces", [()] * k)[0]
         self.counter: CellCounter | None = None
         """The learner's visit counts (methods with a count bonus): every worker's summed."""
@@ -303,6 +330,23 @@ class RemoteCollector:
         """The backend's handle of the rollout requested and not yet received."""
         self._ready: list[Any] | None = None
         """Every worker's (CollectResult, visits) received and not yet returned (overlap)."""
+
+    def _start(self) -> None:
+        """Start the K workers: task and config sent once for all, the replica of the buffer
+        as it is now."""
+        k = self.num_workers
+        shared = (self.task, self.config, replica_state(self.buffer))
+        t, c, state = (self.workers.shared(x) for x in shared)
+        self.workers.start([(t, c, w, state) for w in range(k)])
+
+    def restart(self) -> None:
+        """Replace every worker by a new one (after one died): the old ones are stopped, a
+        rollout in flight is dropped. The new workers hold the start state of a run; the
+        caller restores them from a checkpoint (:meth:`load_state_dict`) before collecting."""
+        self.close()
+        self._pending = []
+        self._ready = None
+        self._start()
 
     def collect(self, progress: float = 0.0) -> CollectResult:
         """One rollout of every worker, merged; its finished episodes into the buffer. With

@@ -166,6 +166,7 @@ RESUMABLE = frozenset(
         "tune_allocator",
         "device",
         "collector_backend",
+        "collector_restarts",
         "ray_address",
         "agent.net.cnn_dtype",
     }

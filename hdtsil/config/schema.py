@@ -260,6 +260,11 @@ class RunConfig:
     """With collectors: the workers collect the next rollout while the learner updates on
     this one, with the weights from before that update (one update of policy lag; a
     departure from the paper, docs/training.md). Off: collect, then update, as in one process."""
+    collector_restarts: int = 3
+    """With collectors: how many times a run whose collector worker dies (killed, out of
+    memory, node lost) restarts every worker and goes back to its last checkpoint, so that
+    it continues exactly as without the fault (the steps since that checkpoint are redone);
+    past that, or without a checkpoint to go back to, the run stops naming the worker."""
     ray_address: str | None = None
     """Ray cluster to join (``auto``, ``ray://host:10001``); None starts a local Ray."""
     agent: AgentConfig = field(default_factory=AgentConfig)
@@ -287,6 +292,13 @@ class RunConfig:
         )
         _require(_valid_device(self.device), c, "device", "must be a torch device", self.device)
         _require(self.collectors >= 0, c, "collectors", "must be >= 0", self.collectors)
+        _require(
+            self.collector_restarts >= 0,
+            c,
+            "collector_restarts",
+            "must be >= 0",
+            self.collector_restarts,
+        )
         _require(
             self.collector_backend in ("ray", "inline"),
             c,

@@ -234,6 +234,13 @@ class Progress:
             refresh=False,
         )
 
+    def reset(self, steps: int) -> None:
+        """Go back to ``steps`` (a run that went back to a checkpoint)."""
+        if self._bar is not None:
+            self._bar.n = steps
+            self._bar.refresh()
+        self._last = steps
+
     def close(self) -> None:
         """Close the bar."""
         if self._bar is not None:

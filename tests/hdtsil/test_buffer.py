@@ -1028,3 +1028,22 @@ def test_entry_arrays_agree_with_the_entries():
     assert list(arr["visits"]) == [e.visits for e in entries]
     assert list(arr["holds_obs"]) == [e.demo.obs is not None for e in entries]
     assert list(arr["total_reward"]) == [e.demo.total_reward for e in entries]
+
+
+def test_a_restored_buffer_grows_its_observations_as_the_original():
+    """The observation store grows by 1.25 (table.obs_table); a buffer restored from a state
+    or a file keeps that factor, so its allocation (``nbytes``) follows the original's."""
+    a = TrajectoryBuffer(SPEC2, BufferConfig(), seed=0)
+    for k in range(1, 40):
+        a.add_episode(ep2([(0, 0), *[(i, k % 7) for i in range(1, 4)]], obs=True))
+    b = TrajectoryBuffer(SPEC2, BufferConfig(), seed=0)
+    b.load_state_dict(a.state_dict())
+    c = TrajectoryBuffer.from_bytes(a.to_bytes(compact=False))
+    for buf in (b, c):
+        assert buf._obs.grow("obs").growth == a._obs.grow("obs").growth == 1.25
+    assert b.nbytes == a.nbytes
+    for k in range(40, 200):  # new cells: every observation table extension
+        e = ep2([(0, 0), *[(i, k) for i in range(1, 3 + k % 4)]], obs=True)
+        a.add_episode(e)
+        b.add_episode(e)
+        assert b.nbytes == a.nbytes
