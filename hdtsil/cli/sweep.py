@@ -15,9 +15,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import ctypes
+import functools
 import itertools
 import json
+import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -225,14 +229,35 @@ def run_state(run_dir: Path, steps: int) -> str:
     return "finished" if _last_step(run_dir) >= steps else "stopped"
 
 
+def _stop_with_parent(parent: int) -> None:
+    """In the training process, before it starts: on Linux, have the kernel send it SIGINT
+    when the Ray worker that started it dies, so that the run finishes its iteration, saves
+    it and stops (``python -m hdtsil.train``'s Ctrl-C) instead of living on as an orphan
+    that holds its run directory. Elsewhere nothing is done."""
+    # a Ray worker's thread may block or ignore SIGINT, and a child inherits both
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    if not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    pr_set_pdeathsig = 1
+    libc.prctl(pr_set_pdeathsig, int(signal.SIGINT))
+    if os.getppid() != parent:  # the worker died before the request was made
+        os.kill(os.getpid(), signal.SIGINT)
+
+
 def _train_task(argv: list[str], log: str, cwd: str) -> tuple[int, str]:
-    """Body of the Ray task: one training run as a subprocess, its output to ``log``."""
+    """Body of the Ray task: one training run as a subprocess, its output to ``log``. The
+    subprocess has its own session (a worker's death does not kill it with the worker's
+    group) and stops, saving its iteration, when the worker dies (:func:`_stop_with_parent`)."""
+    parent = os.getpid()
     with open(log, "a") as f:
         f.write(f"$ python -m hdtsil.train {' '.join(argv)}\n")
         f.flush()
         p = subprocess.run(
             [sys.executable, "-m", "hdtsil.train", *argv], stdout=f, stderr=subprocess.STDOUT,
-            cwd=cwd,
+            cwd=cwd, start_new_session=True,
+            preexec_fn=functools.partial(_stop_with_parent, parent),
         )  # fmt: skip
     tail = Path(log).read_text().splitlines()[-5:]
     return p.returncode, "\n".join(tail)

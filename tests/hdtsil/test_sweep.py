@@ -100,3 +100,79 @@ def test_run_state(tmp_path):
     assert run_state(d, 10) == "stopped"
     (d / "metrics.csv").write_text("env_steps,updates\n5,1\n12,2\n")
     assert run_state(d, 10) == "finished"
+
+
+def _train_processes(run_dir: Path) -> list[int]:
+    """Pids of the ``hdtsil.train`` processes training in ``run_dir``."""
+    found = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            cmd = (p / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"hdtsil.train" in cmd and str(run_dir).encode() in cmd:
+            found.append(int(p.name))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds processes through /proc")
+def test_a_killed_sweep_worker_fails_its_run_only_and_a_rerun_resumes_it(tmp_path, ray_ok, capsys):
+    """SIGKILL to the Ray worker process running one run of a two-run sweep: that run is
+    reported failed while the other finishes; its training process does not live on as an
+    orphan holding the run directory (it gets SIGINT, saves its iteration and stops); the
+    same sweep again resumes it from that checkpoint."""
+    import os
+    import signal
+    import threading
+    import time
+
+    out = tmp_path / "sw"
+    base = ["--tasks", "apple_gold", "--seeds", "0", "--out", str(out), "--num-cpus", "2",
+            *TINY_SET]  # fmt: skip
+    victim, other = out / "apple_gold_ppo_s0", out / "apple_gold_dtra_s0"
+    result = {}
+    sweep = threading.Thread(
+        target=lambda: result.setdefault(
+            "code", main([*base, "--algos", "ppo,dtra", "--steps", "200000"])
+        ),  # fmt: skip
+    )
+    sweep.start()
+
+    def rows(d: Path) -> int:
+        try:
+            return len(read_metrics(d / "metrics.csv")["env_steps"])
+        except (OSError, ValueError, KeyError):
+            return 0
+
+    deadline = time.time() + 120
+    while time.time() < deadline and (rows(victim) < 2 or rows(other) < 1):
+        time.sleep(0.2)
+    pids = _train_processes(victim)
+    assert len(pids) == 1, "the run did not start"
+    ray_worker = int(Path(f"/proc/{pids[0]}/stat").read_text().split(") ")[1].split()[1])
+    os.kill(ray_worker, signal.SIGKILL)
+    deadline = time.time() + 60
+    while time.time() < deadline and _train_processes(victim):
+        time.sleep(0.2)
+    assert not _train_processes(victim), "the run's training process outlived its worker"
+    at_kill = rows(other)
+    deadline = time.time() + 60
+    while time.time() < deadline and rows(other) <= at_kill + 1:
+        time.sleep(0.2)
+    assert rows(other) > at_kill + 1, "the other run did not go on"
+    for pid in _train_processes(other):  # then stop it: the test needs only that it went on
+        os.kill(pid, signal.SIGINT)
+    sweep.join(timeout=180)
+    assert not sweep.is_alive() and result["code"] == 1
+    printed = capsys.readouterr().out
+    assert "apple_gold_ppo_s0: FAILED (exit -1)\nWorkerCrashedError" in printed
+    log = (victim / "train.log").read_text()
+    assert "interrupted at" in log  # saved its iteration on the way out
+    stopped = read_metrics(victim / "metrics.csv")["env_steps"][-1]
+    assert run_state(victim, 200_000) == "stopped"
+    target = stopped + 128
+    assert main([*base, "--algos", "ppo", "--steps", str(target)]) == 0
+    steps = read_metrics(victim / "metrics.csv")["env_steps"]
+    assert steps[-1] >= target and steps == sorted(set(steps))
