@@ -1,8 +1,11 @@
-"""The fixed task suites: ``train12`` (12 structures) and ``test6`` (6 held-out structures).
+"""The fixed task suites: ``train12`` (12 structures), ``val6`` (6 validation structures) and
+``test6`` (6 held-out test structures).
 
-Both come from seeds (:data:`SPLITS`) through :func:`maze_generator.generator.generate`;
-``test6`` excludes every near-duplicate of a ``train12`` structure, and their seeds are far
-apart, so the splits are disjoint. The generated files are committed under
+All come from seeds (:data:`SPLITS`) through :func:`maze_generator.generator.generate`;
+``test6`` excludes every near-duplicate of a ``train12`` structure, ``val6`` every
+near-duplicate of a ``train12`` or ``test6`` one, and their seeds are far apart, so the splits
+are disjoint. ``val6`` is for every choice made while developing (periodic evaluation during
+training, hyperparameters, protocols); ``test6`` is evaluated once per final run. The generated files are committed under
 ``maze_generator/data/<split>/NN_<name>.txt`` (package data) and :func:`split` loads those, so a
 split is identical on every machine and release even if numpy's random streams ever change;
 :func:`split` also verifies the files against :data:`SHA256`. After a deliberate change to the
@@ -39,12 +42,14 @@ class SplitSpec:
 SPLITS: dict[str, SplitSpec] = {
     "train12": SplitSpec(seed=1000, count=12),
     "test6": SplitSpec(seed=2000, count=6, exclude=("train12",)),
+    "val6": SplitSpec(seed=3000, count=6, exclude=("train12", "test6")),
 }
 """The named splits."""
 
 SHA256: dict[str, str] = {
     "train12": "3fb80eebdbc449909098668062aa80eae6a29a756584126589efdf5cc32d805b",
     "test6": "e165288534dc2bae2d69733468891d1299627176e7a66f7c2b5f5d370840b8c7",
+    "val6": "3b1ecb12eb58697b21b70561936f87c247cec0d9aa870a4b0f6aeba16a18fb32",
 }
 """Digest of each split's committed files (see :func:`digest`)."""
 
@@ -71,7 +76,7 @@ def digest(paths: list[Path]) -> str:
 
 
 def split(name: str, root: Path = DATA_DIR) -> list[Structure]:
-    """The structures of split ``name`` ("train12" or "test6"), loaded from the package data.
+    """The structures of split ``name`` ("train12", "val6" or "test6"), loaded from the package data.
 
     Raises:
         KeyError: unknown split name.

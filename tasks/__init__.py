@@ -27,7 +27,7 @@ from tasks.registry import (
 )
 
 FAMILIES: tuple[str, ...] = (
-    "tasks.apple_gold",  # apple_gold, apple_gold_fixed, train12, test6
+    "tasks.apple_gold",  # apple_gold, apple_gold_fixed, train12, test6, val6
     "tasks.deep_sea",  # deepsea10, deepsea30
     "tasks.point_maze",  # pointmaze1, pointmaze2 (their envs need the mujoco extra)
     "tasks.atari",  # montezuma, pitfall, venture and their -sticky variants (the atari extra)

@@ -4,7 +4,7 @@
 spec), and :class:`AppleGoldVectorEnv`, N worlds stepped as numpy arrays with same-step
 autoreset. Both draw their randomness through :class:`EpisodeSampler`, so for the same seeds
 (sub-env i seeded with ``seed + i``) they give exactly the same transitions (tested). The
-family: ``apple_gold``, ``apple_gold_fixed``, ``train12``, ``test6``, registered with their agent
+family: ``apple_gold``, ``apple_gold_fixed``, ``train12``, ``test6``, ``val6``, registered with their agent
 presets, and :func:`maze_suite` for a user's own mazes.
 """
 
@@ -89,6 +89,8 @@ MAP_COLORS: Final = (
 """The map's colours the hierarchical agent reads (``TaskSpec.map_colors``)."""
 
 OBS_TYPES: Final = ("vector", "rgb")
+STRUCTURE_ORDERS: Final = ("random", "cycle")
+"""How an episode's structure is chosen: drawn (training), or in turn (evaluation)."""
 
 
 def as_structures(structures: Structure | Sequence[Structure] | str) -> tuple[Structure, ...]:
@@ -195,12 +197,14 @@ class EpisodeSampler:
             table[k, : len(r)] = r
         return table, np.array([len(r) for r in regions], dtype=np.int64)
 
-    def decode(self, u: np.ndarray) -> EpisodeBatch:
-        """Episodes from a (B, num_uniforms) block of uniforms."""
-        j = 0
-        if self.num_structures > 1:
+    def decode(self, u: np.ndarray, maze: np.ndarray | None = None) -> EpisodeBatch:
+        """Episodes from a (B, num_uniforms) block of uniforms; ``maze`` (B,): the structures
+        given instead of drawn (their uniform is still consumed, unused)."""
+        j = 1 if self.num_structures > 1 else 0
+        if maze is not None:
+            maze = np.asarray(maze, dtype=np.int64)
+        elif self.num_structures > 1:
             maze = _uniform_index(u[:, 0], np.int64(self.num_structures))
-            j = 1
         else:
             maze = np.zeros(u.shape[0], dtype=np.int64)
         start = self._start_table[maze, _uniform_index(u[:, j], self._num_starts[maze])]
@@ -208,14 +212,24 @@ class EpisodeSampler:
         sticky_u = u[:, j + 2 :] if self.sticky else None
         return EpisodeBatch(maze, start, gold, sticky_u)
 
-    def draw(self, rng: np.random.Generator, count: int = 1) -> EpisodeBatch:
-        """The next ``count`` episodes of generator ``rng``."""
-        return self.decode(rng.random(count * self.num_uniforms).reshape(count, -1))
+    def draw(
+        self, rng: np.random.Generator, count: int = 1, maze: np.ndarray | None = None
+    ) -> EpisodeBatch:
+        """The next ``count`` episodes of generator ``rng`` (``maze``: as in :meth:`decode`)."""
+        return self.decode(rng.random(count * self.num_uniforms).reshape(count, -1), maze)
 
 
 def _check_options(
-    obs_type: str, rgb_scale: int, sticky_prob: float, render_mode: str | None
+    obs_type: str,
+    rgb_scale: int,
+    sticky_prob: float,
+    render_mode: str | None,
+    structure_order: str = "random",
 ) -> None:
+    if structure_order not in STRUCTURE_ORDERS:
+        raise ValueError(
+            f"structure_order must be one of {STRUCTURE_ORDERS}, got {structure_order!r}"
+        )
     if obs_type not in OBS_TYPES:
         raise ValueError(f"obs_type must be one of {OBS_TYPES}, got {obs_type!r}")
     if isinstance(rgb_scale, bool) or not isinstance(rgb_scale, int | np.integer) or rgb_scale < 1:
@@ -306,7 +320,13 @@ class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
             (exact) dimension, ``(x/W, y/H, cumulative positive reward, structure id)``.
         maze_id_offset: the structure id is ``maze_id_offset`` + the structure's index in
             ``structures``, so that ids are global across suites (the registry gives test6
-            the ids 12-17 after train12's 0-11); ``info["maze_id"]`` stays the local index.
+            the ids 12-17 after train12's 0-11, val6 18-23); ``info["maze_id"]`` stays the
+            local index.
+        structure_order: ``"random"`` (the structure drawn, as above) or ``"cycle"``: the
+            k-th episode since the env was seeded plays structure ``k mod M`` (its uniform is
+            still drawn, unused), so any M consecutive episodes visit every structure once
+            (evaluation in equal numbers per structure; :class:`AppleGoldVectorEnv` for the
+            vector env's order).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
@@ -321,9 +341,12 @@ class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
         render_mode: str | None = None,
         embed_maze_id: bool = False,
         maze_id_offset: int = 0,
+        structure_order: str = "random",
     ) -> None:
-        _check_options(obs_type, rgb_scale, sticky_prob, render_mode)
+        _check_options(obs_type, rgb_scale, sticky_prob, render_mode, structure_order)
         self.structures = as_structures(structures)
+        self.structure_order = structure_order
+        self._episode_index = 0  # episodes since seeding (structure_order "cycle")
         self.embed_maze_id = bool(embed_maze_id)
         self.maze_id_offset = _check_offset(maze_id_offset)
         self.obs_type = obs_type
@@ -373,7 +396,13 @@ class AppleGoldEnv(gymnasium.Env[np.ndarray, np.int64]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        draw = self._sampler.draw(self.np_random)
+        if seed is not None:
+            self._episode_index = 0
+        maze = None
+        if self.structure_order == "cycle":
+            maze = np.array([self._episode_index % len(self.structures)])
+        self._episode_index += 1
+        draw = self._sampler.draw(self.np_random, 1, maze)
         self._maze = int(draw.maze[0])
         self._agent = divmod(int(draw.start[0]), self.width)
         self._gold = divmod(int(draw.gold[0]), self.width)
@@ -585,6 +614,13 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
     and ``info`` holds (``docs/interfaces.md``, "Vector environments"): ``embedding`` (N, D),
     ``final_embedding`` (N, D) (D = 3, or 4 with ``embed_maze_id``), ``final_obs``, ``maze_id``
     (N,), ``episode_return`` (N,) and ``episode_length`` (N,) (valid where done, 0 elsewhere).
+
+    ``structure_order="cycle"``: sub-env i's k-th episode since it was seeded plays structure
+    ``(i + k * N) mod M`` instead of a drawn one (the uniform is still drawn, unused): taking
+    the first P episodes of every sub-env, the N * P episodes are the numbers 0 .. N * P - 1
+    (episode k of sub-env i is number i + k * N), so each structure gets exactly N * P / M of
+    them when M divides N * P, and never one more than another. Sub-env i then no longer
+    equals a single env seeded ``seed + i`` (whose k-th episode plays ``k mod M``).
     """
 
     metadata = {
@@ -605,13 +641,16 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
         episodes_ahead: int = 64,
         embed_maze_id: bool = False,
         maze_id_offset: int = 0,
+        structure_order: str = "random",
     ) -> None:
         for arg, value in (("num_envs", num_envs), ("episodes_ahead", episodes_ahead)):
             if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
                 raise ValueError(f"{arg} must be a positive integer, got {value!r}")
-        _check_options(obs_type, rgb_scale, sticky_prob, render_mode)
+        _check_options(obs_type, rgb_scale, sticky_prob, render_mode, structure_order)
         self.num_envs = n = int(num_envs)
         self.structures = as_structures(structures)
+        self.structure_order = structure_order
+        self._drawn = np.zeros(n, dtype=np.int64)  # episodes pre-drawn since seeding
         self.obs_type = obs_type
         self.rgb_scale = k = int(rgb_scale)
         self.sticky_prob = float(sticky_prob)
@@ -683,6 +722,8 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
         state.setdefault("embed_maze_id", False)
         state.setdefault("_embed_dim", 3)
         state.setdefault("maze_id_offset", 0)
+        state.setdefault("structure_order", "random")
+        state.setdefault("_drawn", np.zeros(state["num_envs"], dtype=np.int64))
         self.__dict__.update(state)
         self._bind_state_rows()
 
@@ -700,16 +741,24 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
             digest.update(repr((s.name, s.grid.shape, s.start_cells, s.gold_cells,
                                 s.time_limit)).encode())  # fmt: skip
             digest.update(s.grid.tobytes())
-        return {
+        layout = {
             "num_envs": self.num_envs, "structures": digest.hexdigest(),
             "obs_type": self.obs_type, "rgb_scale": self.rgb_scale,
             "sticky_prob": self.sticky_prob, "start_anywhere": self.start_anywhere,
             "episodes_ahead": self._ahead, "embed_maze_id": self.embed_maze_id,
             "maze_id_offset": self.maze_id_offset,
         }  # fmt: skip
+        if self.structure_order != "random":  # absent from the states of drawn structures
+            layout["structure_order"] = self.structure_order
+        return layout
+
+    def _before_state(self) -> dict[str, Any]:
+        return {"drawn": self._drawn.tolist()} if self.structure_order != "random" else {}
 
     def _after_state(self, extra: dict[str, Any]) -> None:
         self._gold_cell = self.gold_cells
+        if self.structure_order != "random":
+            self._drawn[:] = np.asarray(extra["drawn"], dtype=np.int64)
 
     # -- state accessors -------------------------------------------------------------------------
     def _local(self, keys: np.ndarray) -> np.ndarray:
@@ -746,6 +795,7 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
         n = self.num_envs
         self._rngs, fresh = reseed_sub_envs(self._rngs, seed, n)
         for i in fresh:
+            self._drawn[i] = 0
             self._refill(i)
         rows = self._start_episodes(np.arange(n))
         self._started = True
@@ -867,7 +917,12 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
         """Pre-draw sub-env i's next episodes from its generator."""
         assert self._rngs is not None
         tb, b = self._tables, self._ahead
-        ep = self._sampler.draw(self._rngs[i], b)
+        maze = None
+        if self.structure_order == "cycle":  # episode k of sub-env i: number i + k * N
+            k = self._drawn[i] + np.arange(b, dtype=np.int64)
+            maze = (i + k * self.num_envs) % len(self.structures)
+        self._drawn[i] += b
+        ep = self._sampler.draw(self._rngs[i], b, maze)
         cols = slice(i * b, (i + 1) * b)
         base = ep.maze * tb.num_cells
         pre = self._pre_state[:, cols]
@@ -1173,6 +1228,17 @@ register(
         functools.partial(_split_structures, "test6"),
         embed_maze_id=True,
         first_id=12,
+        count=6,
+    )
+)
+register(
+    apple_gold_task(
+        "val6",
+        "the 6 procedural validation structures of maze_generator.splits (choices, periodic "
+        "evaluation)",
+        functools.partial(_split_structures, "val6"),
+        embed_maze_id=True,
+        first_id=18,
         count=6,
     )
 )

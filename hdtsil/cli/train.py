@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval_every",
         default=None,
         metavar="STEPS",
-        help="hierarchical agent: evaluate zero-shot on hier.eval_task (test6) every STEPS "
+        help="hierarchical agent: evaluate zero-shot on hier.eval_task (val6) every STEPS "
         "environment steps (same as --set hier.eval_every=STEPS)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -146,10 +146,13 @@ class HierConfig:
     """States per supervised update of each level (from buffer trajectories, C.9)."""
     eval_every: int = 0
     """Environment steps between zero-shot evaluations on ``eval_task`` (0: never)."""
-    eval_task: str = "test6"
-    """Task of the periodic zero-shot evaluation (its structures never enter the buffer)."""
+    eval_task: str = "val6"
+    """Task of the periodic zero-shot evaluation (its structures never enter the buffer):
+    the validation suite, so that test6 is evaluated only once per final run (``python -m
+    evaluation generalization``); runs before 2026-12-22 evaluated test6."""
     eval_episodes: int = 60
-    """Episodes of each periodic evaluation."""
+    """Episodes of each periodic evaluation, spread evenly over the task's structures (60 on
+    val6: 10 per structure)."""
     eval_greedy: str = "high"
     """Actions of the periodic evaluation: ``high`` (the high level's most probable proposal,
     the low level sampling: the protocol of the results), ``none`` (both sampled), ``low``,

@@ -16,6 +16,7 @@ from gymnasium.vector import AutoresetMode
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import tasks
 import tasks.apple_gold as ag
 from hdtsil.state.plain import from_bytes, to_bytes
 from maze_generator import APPLE, FLOOR, ROCK, WALL, Structure, builtin, from_lines
@@ -572,3 +573,85 @@ def test_vector_env_copied_mid_episode_continues_identically(copier: str, kw: di
         for key in out[4]:
             np.testing.assert_array_equal(out[4][key], twin_out[4][key])
         np.testing.assert_array_equal(vec.agent_cells, twin.agent_cells)
+
+
+# ----------------------------------------------------------------------------- structure order
+
+
+def _episode_mazes(vec: AppleGoldVectorEnv, per_env: int, seed: int) -> list[list[int]]:
+    """The structure index of each sub-env's first ``per_env`` episodes, in order."""
+    _, info = vec.reset(seed=seed)
+    mazes = [[int(m)] for m in info["maze_id"]]
+    rng = np.random.default_rng(0)
+    while any(len(m) <= per_env for m in mazes):
+        _, _, term, trunc, info = vec.step(rng.integers(0, 5, size=vec.num_envs))
+        for i in np.flatnonzero(term | trunc).tolist():
+            mazes[i].append(int(info["maze_id"][i]))
+    return [m[:per_env] for m in mazes]
+
+
+@pytest.mark.parametrize(("num_envs", "per_env"), [(4, 3), (6, 2), (5, 6), (1, 12)])
+def test_cycle_order_gives_every_structure_in_equal_numbers(num_envs: int, per_env: int) -> None:
+    """Episode k of sub-env i plays structure (i + k * N) mod M, across refills of the
+    pre-drawn table (episodes_ahead 2), so the first P episodes of every sub-env hold each
+    structure N * P / M times; start and gold still come from that structure's regions."""
+    structures = list(tasks.get("val6").structures)
+    vec = AppleGoldVectorEnv(
+        num_envs, structures, structure_order="cycle", episodes_ahead=2, embed_maze_id=True
+    )
+    mazes = _episode_mazes(vec, per_env, seed=5)
+    m = len(structures)
+    assert mazes == [[(i + k * num_envs) % m for k in range(per_env)] for i in range(num_envs)]
+    counts = np.bincount(np.concatenate(mazes), minlength=m)
+    assert counts.tolist() == [num_envs * per_env // m] * m
+    # the drawn order gives unequal numbers for the same seed (what evaluation used to get)
+    drawn = _episode_mazes(AppleGoldVectorEnv(num_envs, structures, episodes_ahead=2), per_env, 5)
+    assert np.bincount(np.concatenate(drawn), minlength=m).tolist() != counts.tolist()
+    # a new seed starts the turn again; the start cells are the structure's
+    vec.reset(seed=9)
+    np.testing.assert_array_equal(vec.maze_ids, np.arange(num_envs) % m)
+    for i, maze in enumerate(vec.maze_ids.tolist()):
+        assert tuple(vec.agent_cells[i]) in structures[maze].start_cells
+        assert tuple(vec.gold_cells[i]) in structures[maze].gold_cells
+
+
+def test_cycle_order_keeps_the_uniforms_of_start_and_gold() -> None:
+    """The structure's uniform is still drawn: start and gold are those the drawn order would
+    pick from the same uniforms for the structure given (one block per reset); a reseed
+    starts the turn again."""
+    structures = [builtin("original_random"), builtin("original")]
+    env = AppleGoldEnv(structures, structure_order="cycle")
+    for seed in (11, 12):
+        env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        for k in range(7):
+            u = rng.random(3)
+            s = structures[k % 2]
+            assert env.structure is s
+            assert env.agent_cell == s.start_cells[int(u[1] * len(s.start_cells))]
+            assert env.gold_cell == s.gold_cells[int(u[2] * len(s.gold_cells))]
+            env.reset()
+    with pytest.raises(ValueError, match="structure_order"):
+        AppleGoldEnv(structures, structure_order="sorted")
+    with pytest.raises(ValueError, match="structure_order"):
+        AppleGoldVectorEnv(2, structures, structure_order="sorted")
+
+
+def test_cycle_order_state_continues_and_is_told_apart() -> None:
+    structures = list(tasks.get("val6").structures)
+    vec = AppleGoldVectorEnv(3, structures, structure_order="cycle", episodes_ahead=2)
+    vec.reset(seed=2)
+    rng = np.random.default_rng(3)
+    for _ in range(100):  # past several refills
+        vec.step(rng.integers(0, 5, size=3))
+    twin = AppleGoldVectorEnv(3, structures, structure_order="cycle", episodes_ahead=2)
+    twin.load_state_dict(from_bytes(to_bytes(vec.state_dict()), "env"))
+    for _ in range(200):
+        a = rng.integers(0, 5, size=3)
+        out, twin_out = vec.step(a), twin.step(a)
+        np.testing.assert_array_equal(out[4]["maze_id"], twin_out[4]["maze_id"])
+        np.testing.assert_array_equal(out[4]["embedding"], twin_out[4]["embedding"])
+    drawn = AppleGoldVectorEnv(3, structures, episodes_ahead=2)
+    with pytest.raises(ValueError, match="structure_order"):
+        drawn.load_state_dict(vec.state_dict())
+    assert "structure_order" not in drawn.state_dict()["config"]  # old states still load

@@ -28,6 +28,7 @@ BUILTIN = {
     "apple_gold_fixed": "apple_gold",
     "train12": "apple_gold",
     "test6": "apple_gold",
+    "val6": "apple_gold",
     "deepsea10": "deep_sea",
     "deepsea30": "deep_sea",
     "pointmaze1": "point_maze",
@@ -55,8 +56,12 @@ APPLE_GOLD = {
 
 APPLE_GOLD_BY_ALGO = {
     "flat": {"sl.min_demos": 33, "buffer.group_dims": (), "buffer.store_obs": True},
-    "hdtsil": {"sl.min_demos": 1, "buffer.group_dims": (3,), "buffer.store_obs": True},
-}
+    "hdtsil": {
+        "sl.min_demos": 1, "buffer.group_dims": (3,), "buffer.store_obs": True,
+        # periodic evaluation on the validation suite, never on test6 (issue 30)
+        "hier.eval_task": "val6", "hier.eval_episodes": 60, "hier.eval_greedy": "high",
+    },
+}  # fmt: skip
 """What the hierarchical agent's Apple-Gold defaults change."""
 
 CHANGES: dict[str, dict[str, Any]] = {
@@ -129,7 +134,7 @@ def test_every_default_is_apple_gold_with_the_family_changes(name, algo):
     assert cfg.task == name and cfg.total_steps == RunConfig().total_steps
     algo = algo or spec.default_algo
     assert cfg.agent.algo == algo
-    assert spec.default_algo == ("hdtsil" if name in ("train12", "test6") else "dtsil")
+    assert spec.default_algo == ("hdtsil" if name in ("train12", "test6", "val6") else "dtsil")
     assert cfg.agent.ppo.bootstrap_truncated == (not spec.time_limit_terminal)
     family = BUILTIN[name]
     want = dict(CHANGES[family])

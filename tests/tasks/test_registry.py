@@ -103,7 +103,7 @@ def test_registry_register_get_and_duplicates() -> None:
         spec.name = "changed"
 
 
-@pytest.mark.parametrize("name, count", [("train12", 12), ("test6", 6)])
+@pytest.mark.parametrize("name, count", [("train12", 12), ("test6", 6), ("val6", 6)])
 def test_suites_take_their_structures_from_the_splits(name: str, count: int) -> None:
     spec = tasks.get(name)
     structures = spec.structures
@@ -122,11 +122,11 @@ def test_suites_take_their_structures_from_the_splits(name: str, count: int) -> 
 def test_suites_put_the_same_square_of_two_mazes_in_different_cells() -> None:
     """train12 / test6 embed the structure id (exact dim 3): a grid square of one maze is
     never the same cell as that square in another maze; single-structure tasks keep 3 dims.
-    The ids are global: train12 has 0-11, test6 12-17 (info["maze_id"] stays the index in the
+    The ids are global: train12 has 0-11, test6 12-17, val6 18-23 (info["maze_id"] stays the index in the
     suite); networks are not given the id."""
     assert tasks.get("apple_gold").embedding_spec.dim == 3
     assert tasks.get("apple_gold").embedding_spec.net_dims == (0, 1, 2)
-    for name, first in (("train12", 0), ("test6", 12)):
+    for name, first in (("train12", 0), ("test6", 12), ("val6", 18)):
         spec = tasks.get(name)
         es = spec.embedding_spec
         assert es == EmbeddingSpec(dim=4, location_dims=(0, 1), delta=(1 / 17, 1 / 13))
