@@ -5,12 +5,13 @@ All come from seeds (:data:`SPLITS`) through :func:`maze_generator.generator.gen
 ``test6`` excludes every near-duplicate of a ``train12`` structure, ``val6`` every
 near-duplicate of a ``train12`` or ``test6`` one, and their seeds are far apart, so the splits
 are disjoint. ``val6`` is for every choice made while developing (periodic evaluation during
-training, hyperparameters, protocols); ``test6`` is evaluated once per final run. The generated files are committed under
-``maze_generator/data/<split>/NN_<name>.txt`` (package data) and :func:`split` loads those, so a
-split is identical on every machine and release even if numpy's random streams ever change;
-:func:`split` also verifies the files against :data:`SHA256`. After a deliberate change to the
-generator, rewrite the files with ``python -m maze_generator --write-splits`` and update
-:data:`SHA256` (the command prints the new digests; ``--check-splits`` compares files and seeds).
+training, hyperparameters, protocols); ``test6`` is evaluated once per final run. The
+generated files are committed under ``maze_generator/data/<split>/NN_<name>.txt`` (package
+data) and :func:`split` loads those, so a split is identical on every machine and release
+even if numpy's random streams ever change; :func:`split` also verifies the files against
+:data:`SHA256`. After a deliberate change to the generator, rewrite the files with ``python
+-m maze_generator --write-splits`` and update :data:`SHA256` (the command prints the new
+digests; ``--check-splits`` compares files and seeds).
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def digest(paths: list[Path]) -> str:
 
 
 def split(name: str, root: Path = DATA_DIR) -> list[Structure]:
-    """The structures of split ``name`` ("train12", "val6" or "test6"), loaded from the package data.
+    """The structures of split ``name`` ("train12", "val6" or "test6"), from the package data.
 
     Raises:
         KeyError: unknown split name.

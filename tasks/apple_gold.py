@@ -4,8 +4,8 @@
 spec), and :class:`AppleGoldVectorEnv`, N worlds stepped as numpy arrays with same-step
 autoreset. Both draw their randomness through :class:`EpisodeSampler`, so for the same seeds
 (sub-env i seeded with ``seed + i``) they give exactly the same transitions (tested). The
-family: ``apple_gold``, ``apple_gold_fixed``, ``train12``, ``test6``, ``val6``, registered with their agent
-presets, and :func:`maze_suite` for a user's own mazes.
+family: ``apple_gold``, ``apple_gold_fixed``, ``train12``, ``test6``, ``val6``, registered with
+their agent presets, and :func:`maze_suite` for a user's own mazes.
 """
 
 from __future__ import annotations

@@ -120,10 +120,10 @@ def test_suites_take_their_structures_from_the_splits(name: str, count: int) -> 
 
 
 def test_suites_put_the_same_square_of_two_mazes_in_different_cells() -> None:
-    """train12 / test6 embed the structure id (exact dim 3): a grid square of one maze is
-    never the same cell as that square in another maze; single-structure tasks keep 3 dims.
-    The ids are global: train12 has 0-11, test6 12-17, val6 18-23 (info["maze_id"] stays the index in the
-    suite); networks are not given the id."""
+    """train12 / test6 / val6 embed the structure id (exact dim 3): a grid square of one maze
+    is never the same cell as that square in another maze; single-structure tasks keep 3
+    dims. The ids are global: train12 has 0-11, test6 12-17, val6 18-23 (info["maze_id"]
+    stays the index in the suite); networks are not given the id."""
     assert tasks.get("apple_gold").embedding_spec.dim == 3
     assert tasks.get("apple_gold").embedding_spec.net_dims == (0, 1, 2)
     for name, first in (("train12", 0), ("test6", 12), ("val6", 18)):
