@@ -1,5 +1,6 @@
 """Command line of the evaluation package:
-``python -m evaluation {curves,trajectories,trajectory-grid,reach,generalization}``.
+``python -m evaluation {curves,trajectories,trajectory-grid,reach,generalization,
+generalization-table}``.
 
 Errors (a missing run directory, a malformed metrics file) print one line naming the file and
 exit with status 2.
@@ -19,7 +20,15 @@ from evaluation.curves import (
     steps_to_reach,
     sustained,
 )
-from evaluation.generalization import evaluate_run, format_table
+from evaluation.generalization import (
+    DEFAULT_SEED,
+    combine,
+    evaluate_run,
+    format_combined,
+    format_table,
+    write_combined,
+)
+from evaluation.intervals import BOOTSTRAP_SAMPLES, BOOTSTRAP_SEED, Bootstrap
 from evaluation.trajectories import plot_run_trajectories, plot_trajectory_grid
 
 
@@ -103,13 +112,29 @@ def _parser() -> argparse.ArgumentParser:
         "LAST steps, and the step from which the metric stays there (default 1e6)",
     )
     g = sub.add_parser(
-        "generalization", help="zero-shot evaluation of a hierarchical run on unseen mazes"
+        "generalization",
+        help="zero-shot evaluation of a trained agent on unseen mazes, with 95 %% intervals",
     )
-    g.add_argument("run", help="run directory (config.json + checkpoint.pt)")
+    g.add_argument(
+        "source",
+        help="run directory (config.json + checkpoint.pt), checkpoint file (agent.save) or "
+        "agent file (networks only: agent.save_agent, python -m hdtsil.cli.export agent)",
+    )
     g.add_argument("--tasks", default="test6", help="task to evaluate on (default test6)")
-    g.add_argument("--episodes", type=int, default=100, help="episodes in all (default 100)")
-    g.add_argument("--mazes", default=None, help="evaluate on every *.txt structure of a dir")
-    g.add_argument("--seed", type=int, default=1_000_003, help="seed of the evaluation envs")
+    g.add_argument(
+        "--episodes", type=int, default=100,
+        help="episodes on every structure, per evaluation seed (default 100)",
+    )  # fmt: skip
+    g.add_argument(
+        "--mazes", default=None,
+        help="evaluate on every *.txt structure file of a directory instead of --tasks",
+    )  # fmt: skip
+    g.add_argument(
+        "--seeds", "--seed", dest="seeds", type=int, nargs="+", default=[DEFAULT_SEED],
+        metavar="SEED",
+        help=f"evaluation seeds (default {DEFAULT_SEED}); env i of seed s is seeded s + i, so "
+        "seeds must lie at least ppo.num_envs apart and away from the training envs' seeds",
+    )  # fmt: skip
     g.add_argument(
         "--greedy",
         nargs="?",
@@ -119,7 +144,36 @@ def _parser() -> argparse.ArgumentParser:
         help="most probable actions instead of sampled ones: of both levels (the default when "
         "given alone), or of the low or the high level only",
     )
+    g.add_argument(
+        "--out", default=None, metavar="FILE",
+        help="JSON file to write (the CSV beside it, same name .csv); default "
+        "generalization_<task>[_greedy...].json in the run directory, or beside the agent file",
+    )  # fmt: skip
+    _bootstrap_args(g)
+
+    tb = sub.add_parser(
+        "generalization-table",
+        help="several runs' generalization JSON files as one table (mean and interval over "
+        "training seeds, and each seed)",
+    )
+    tb.add_argument("files", nargs="+", help="JSON files of python -m evaluation generalization")
+    tb.add_argument(
+        "--out", default=None, metavar="FILE.md",
+        help="markdown file to write (JSON and CSV beside it); default: print the markdown",
+    )  # fmt: skip
+    _bootstrap_args(tb)
     return p
+
+
+def _bootstrap_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--bootstrap-samples", type=int, default=BOOTSTRAP_SAMPLES,
+        help=f"resamples per interval (default {BOOTSTRAP_SAMPLES})",
+    )  # fmt: skip
+    p.add_argument(
+        "--bootstrap-seed", type=int, default=BOOTSTRAP_SEED,
+        help=f"seed of the resampling, recorded in the output (default {BOOTSTRAP_SEED})",
+    )  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -154,16 +208,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {out}")
         elif args.command == "generalization":
             doc = evaluate_run(
-                args.run,
+                args.source,
                 task=args.tasks,
                 episodes=args.episodes,
                 mazes=args.mazes,
-                seed=args.seed,
+                seeds=args.seeds,
                 greedy=args.greedy,
+                out=args.out,
                 command="python -m evaluation "
                 + " ".join(argv if argv is not None else sys.argv[1:]),
+                bootstrap=Bootstrap(args.bootstrap_samples, args.bootstrap_seed),
             )
             print(format_table(doc))
+            print(f"wrote {doc['out']} and its .csv")
+        elif args.command == "generalization-table":
+            doc = combine(args.files, Bootstrap(args.bootstrap_samples, args.bootstrap_seed))
+            if args.out is None:
+                print(format_combined(doc), end="")
+            else:
+                print("wrote " + ", ".join(str(p) for p in write_combined(doc, args.out)))
         else:
             for d in args.runs:
                 run = load_run(d)

@@ -241,7 +241,7 @@ def _build(
                 raise StructureFormatError(
                     source,
                     numbers[r],
-                    f"open border: cell {chars[r, c]!r} at column {c} of the outer ring "
+                    f"open border: cell {str(chars[r, c])!r} at column {c} of the outer ring "
                     "(must be '#')",
                 )
     for upper, lower in (("S", "s"), ("G", "g")):

@@ -17,12 +17,16 @@ from typing import Any, TypeVar
 from hdtsil.agents import driver
 from hdtsil.config import RESUMABLE, ConfigError, RunConfig, changed_fields, from_dict
 from hdtsil.datasets import lerobot
-from hdtsil.state.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hdtsil.state.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from hdtsil.state.files import atomic_write_bytes
 from hdtsil.state.metrics import Metrics
 from hdtsil.state.rundir import SNAPSHOT_DIR, lock_run_dir
 
 A = TypeVar("A", bound="AgentBase")
+
+AGENT_FILE_CONTENTS = "networks"
+"""``Checkpoint.extra["contents"]`` of a file from :meth:`AgentBase.save_agent`: the networks
+and the config, without buffer, optimiser or collector state."""
 
 
 def eval_envs(num_episodes: int, max_envs: int) -> tuple[int, int]:
@@ -31,6 +35,13 @@ def eval_envs(num_episodes: int, max_envs: int) -> tuple[int, int]:
     and short episodes are not favoured over long ones."""
     envs = max(k for k in range(1, min(max_envs, num_episodes) + 1) if num_episodes % k == 0)
     return envs, num_episodes // envs
+
+
+def evaluation_env_options(task: Any) -> dict[str, Any]:
+    """Env options of an evaluation on ``task``: a suite's structures in turn
+    (``structure_order="cycle"``, docs/interfaces.md), so that with every env running the same
+    number of episodes (:func:`eval_envs`), N * M episodes are exactly N per structure."""
+    return {"structure_order": "cycle"} if len(task.structures) > 1 else {}
 
 
 def _without_seed(cfg: RunConfig) -> RunConfig:
@@ -99,6 +110,50 @@ class AgentBase:
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write a checkpoint file atomically."""
         save_checkpoint(path, self.checkpoint())
+
+    def save_agent(self, path: str | os.PathLike[str]) -> None:
+        """Write the trained agent without its buffer: the networks, the config and the
+        counters (atomically; the checkpoint format, ``extra["contents"] = "networks"``).
+
+        Such a file is for acting and evaluating (:meth:`load_agent`), not for resuming: the
+        buffer, the optimiser and the collector's state are not in it. What needs the buffer
+        (a flat DTSIL or DTRA agent's exploitation demonstrations) cannot run from it."""
+        ckpt = self.checkpoint()
+        save_checkpoint(
+            path,
+            Checkpoint(
+                config=ckpt.config,
+                counters=dict(ckpt.counters),
+                policy=ckpt.policy,
+                optimizer={},
+                extra={"contents": AGENT_FILE_CONTENTS},
+            ),
+        )
+
+    @classmethod
+    def load_agent(cls: type[A], path: str | os.PathLike[str], task: Any = None) -> A:
+        """An agent with the networks and counters of ``path`` (a :meth:`save_agent` file, a
+        checkpoint file or a run directory) and an empty buffer: built from the file's
+        config, every other state fresh. ``task``: as for :meth:`load`."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / driver.CHECKPOINT_FILE
+        ckpt = load_checkpoint(path)
+        try:
+            cfg = from_dict(RunConfig, ckpt.config)
+        except ConfigError as exc:
+            raise CheckpointError(f"{path}: its config cannot be read ({exc})") from exc
+        agent = cls(cfg.task if task is None else task, _without_seed(cfg))  # type: ignore[call-arg]
+        agent.config = cfg
+        fresh = agent.checkpoint()  # the new agent's own state, with the file's networks
+        fresh.policy, fresh.counters = ckpt.policy, dict(ckpt.counters)
+        try:
+            agent._restore(fresh)
+        except Exception as exc:  # networks of another shape, or written by other code
+            raise CheckpointError(
+                f"{path}: cannot load its networks ({type(exc).__name__}: {exc})"
+            ) from exc
+        return agent
 
     def save_run(self, run_dir: str | os.PathLike[str]) -> None:
         """Checkpoint, then buffer file, into a run directory, each written atomically.
@@ -175,6 +230,11 @@ class AgentBase:
         if path.is_dir():
             path = path / driver.CHECKPOINT_FILE
         ckpt = load_checkpoint(path)
+        if ckpt.extra.get("contents") == AGENT_FILE_CONTENTS:
+            raise CheckpointError(
+                f"{path}: an agent file (networks and config, no buffer or optimiser state): "
+                f"read it with {cls.__name__}.load_agent; it cannot be resumed"
+            )
         try:
             cfg = from_dict(RunConfig, ckpt.config)
         except ConfigError as exc:

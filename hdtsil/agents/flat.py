@@ -22,7 +22,7 @@ import torch
 import tasks
 from hdtsil import runtime
 from hdtsil.agents import driver
-from hdtsil.agents.base import AgentBase, eval_envs
+from hdtsil.agents.base import AgentBase, eval_envs, evaluation_env_options
 from hdtsil.agents.learner import (
     EpisodeWindow,
     Learner,
@@ -284,9 +284,10 @@ class FlatDTSIL(AgentBase):
         self.history: list[Metrics] = []
         """Metrics of every iteration trained by this object (not restored by load)."""
 
-    def _make_env(self, task: Any, num_envs: int) -> Any:
-        """A vector env of ``task`` with the run's task options."""
-        return task.make_vector_env(num_envs, **task.env_options(self.config.task_options))
+    def _make_env(self, task: Any, num_envs: int, **extra: Any) -> Any:
+        """A vector env of ``task`` with the run's task options (and ``extra`` env options)."""
+        options = task.env_options(self.config.task_options)
+        return task.make_vector_env(num_envs, **options, **extra)
 
     def _make_follower(self, num_envs: int) -> DemoFollower:
         return make_follower(self.task, self.spec, self.config.agent, num_envs)
@@ -420,7 +421,9 @@ class FlatDTSIL(AgentBase):
 
         Every env runs the same number of episodes (the envs are as many as the largest
         divisor of ``num_episodes`` not above ``ppo.num_envs``), so short episodes are not
-        favoured over long ones. With ``exploit``, every episode follows an exploitation
+        favoured over long ones, and a suite's structures come in turn
+        (:func:`~hdtsil.agents.base.evaluation_env_options`): N * M episodes on M structures
+        are N per structure. With ``exploit``, every episode follows an exploitation
         demonstration (the buffer's schedule at progress 1); otherwise demonstrations are
         sampled at the current progress. ``task``: another task with the same embedding
         width and action space (e.g. ``test6`` for an agent trained on ``train12``), run with
@@ -440,7 +443,7 @@ class FlatDTSIL(AgentBase):
         num_envs, per_env = eval_envs(num_episodes, a.num_envs)
         if self.policy is not None:
             self.policy.clear_demo_cache()
-        env = _GoldAtStart(self._make_env(task, num_envs))
+        env = _GoldAtStart(self._make_env(task, num_envs, **evaluation_env_options(task)))
         if env.single_action_space != self.collector.action_space:
             raise ValueError(
                 f"evaluate: task {task.name!r} acts in {env.single_action_space}, the agent in "

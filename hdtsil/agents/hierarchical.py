@@ -24,7 +24,7 @@ import torch
 import tasks
 from hdtsil import runtime
 from hdtsil.agents import driver
-from hdtsil.agents.base import AgentBase, eval_envs
+from hdtsil.agents.base import AgentBase, eval_envs, evaluation_env_options
 from hdtsil.agents.flat import _resolve_config
 from hdtsil.agents.learner import HIGH, LOW, EpisodeWindow, Learner, PPOLevel, SubgoalImitation
 from hdtsil.buffer import TrajectoryBuffer
@@ -332,7 +332,8 @@ class HierarchicalDTSIL(AgentBase):
                 f"evaluate: task {task.name!r} is not a suite of {self.height}x{self.width} mazes"
             )
         num_envs, per_env = eval_envs(num_episodes, self.config.agent.num_envs)
-        env = self._make_env(task, num_envs)
+        # the structures in turn: N * M episodes are N per structure (evaluation_env_options)
+        env = task.make_vector_env(num_envs, **self._options(task), **evaluation_env_options(task))
         geometry = SubgoalGeometry(structs, self.geometry.radius)
         col = self._make_collector(env, None, seed, learn=False, geometry=geometry,
                                    deterministic=greedy)  # fmt: skip

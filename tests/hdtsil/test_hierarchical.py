@@ -576,7 +576,7 @@ def test_cli_train_and_generalization(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "overall" in p.stdout
     doc = json.loads((run / "generalization_test6.json").read_text())
-    assert doc["overall"]["episodes"] == 6
+    assert doc["overall"]["episodes"] == 36  # --episodes is per structure: 6 x 6
     assert (run / "generalization_test6.csv").read_text().splitlines()[-1].startswith("overall")
     p = subprocess.run([*ev, "--greedy", "low"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
