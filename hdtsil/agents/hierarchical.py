@@ -318,7 +318,7 @@ class HierarchicalDTSIL(AgentBase):
         """Zero-shot episodes: the long-term goal is the gold the observation shows, the buffer
         is neither read nor written, the networks are not updated.
 
-        ``task``: default ``hier.eval_task`` (test6); any maze task with the same map size and
+        ``task``: default ``hier.eval_task`` (val6); any maze task with the same map size and
         actions (``train12`` too). Every env runs the same number of episodes. ``greedy``:
         ``True`` / ``"both"``: both levels take their most probable action (training samples);
         ``"low"`` / ``"high"``: only that level does.

@@ -25,6 +25,7 @@ from evaluation.generalization import (
 )
 from evaluation.intervals import Bootstrap, bootstrap_ci, resample_means
 from hdtsil import FlatDTSIL, HierarchicalDTSIL
+from hdtsil.cli.export import main as export_main
 from hdtsil.config import apply_overrides, component_seeds
 from hdtsil.state.checkpoint import CheckpointError
 from maze_generator.io import StructureFormatError, save
@@ -156,6 +157,22 @@ def test_both_agents_evaluate_every_structure_equally():
     assert np.bincount(res.local_structure, minlength=6).tolist() == [2] * 6
 
 
+def test_periodic_evaluation_runs_on_val6_in_equal_numbers(monkeypatch):
+    agent = HierarchicalDTSIL("train12", hier_config("hier.eval_episodes=12"))
+    assert agent.config.agent.hier.eval_task == "val6"  # the default, never test6
+    seen = []
+    evaluate = agent.evaluate
+
+    def spy(*args, **kwargs):
+        res = evaluate(*args, **kwargs)
+        seen.append((kwargs["task"].name, np.bincount(res.local_structure).tolist()))
+        return res
+
+    monkeypatch.setattr(agent, "evaluate", spy)
+    agent._periodic_eval()
+    assert seen == [("val6", [2] * 6)]
+
+
 # ----------------------------------------------------------------------------- maze dirs
 
 GOOD = [
@@ -268,8 +285,9 @@ def test_cli_evaluates_n_per_structure_with_intervals_and_writes_where_asked(tmp
     assert float(rows[6]["normalized_return_lo"]) == doc["overall"]["normalized_return_ci"][0]
     assert not (hier_run / "generalization_val6_greedy_high.json").exists()  # --out only
     # the same evaluation from an agent file (networks only) gives the same numbers
-    agent_file = tmp_path / "agent.pt"
-    HierarchicalDTSIL.load(hier_run).save_agent(agent_file)
+    agent_file = tmp_path / "agents" / "agent.pt"
+    assert export_main(["agent", str(hier_run), "--out", str(agent_file)]) == 0
+    assert export_main(["agent", str(tmp_path / "nowhere"), "--out", str(agent_file)]) == 2
     assert agent_file.stat().st_size < (hier_run / "checkpoint.pt").stat().st_size
     out2 = tmp_path / "from_file.json"
     assert main(["generalization", str(agent_file), *opts, "--out", str(out2)]) == 0
