@@ -39,6 +39,7 @@ ALGO_COLOURS = {
     "ppo": "#1f77b4",
     "ppo_sil": "#2ca02c",
     "ppo_exp": "#ff7f0e",
+    "dtsil_exp": "#e377c2",
     "dtra": "#9467bd",
     "hdtsil": "#8c564b",
 }

@@ -1,7 +1,7 @@
 """Agents: one collect-then-update loop (Alg. 1) and the methods as configurations of it.
 
-- :mod:`hdtsil.config.algos`: :class:`AlgoSpec` per method (dtsil, ppo, ppo_exp,
-  ppo_sil, dtra);
+- :mod:`hdtsil.config.algos`: :class:`AlgoSpec` per method (dtsil, dtsil_exp, ppo, ppo_exp,
+  ppo_sil, dtra, svpg);
 - :mod:`hdtsil.agents.learner`: the update half (:class:`Learner`) and episode statistics;
 - :mod:`hdtsil.agents.flat`: :class:`FlatDTSIL`, the agent on one task;
 - :mod:`hdtsil.agents.hierarchical`: :class:`HierarchicalDTSIL`, the two-level agent on

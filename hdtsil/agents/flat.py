@@ -150,7 +150,8 @@ class FlatDTSIL(AgentBase):
         config: a :class:`RunConfig` or :class:`AgentConfig`; default: the Table-1 defaults of
             the task's family (``TaskSpec.presets``, :func:`hdtsil.config.default_config_for`)
             for ``algo``.
-        algo: method when ``config`` is not given (dtsil, ppo, ppo_exp, ppo_sil, dtra).
+        algo: method when ``config`` is not given (dtsil, dtsil_exp, ppo, ppo_exp, ppo_sil, dtra,
+            svpg).
         seed: overrides ``config.seed``.
         total_steps: overrides ``config.total_steps``, the length of the run and the horizon
             of the explore/exploit schedule (p reaches 1 at 87.5 % of it with the Apple-Gold

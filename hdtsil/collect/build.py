@@ -15,6 +15,7 @@ from torch import nn
 from hdtsil.buffer import TrajectoryBuffer
 from hdtsil.collect.collector import Collector
 from hdtsil.collect.control import (
+    BonusRegion,
     CountBonusReward,
     DemoSource,
     EnvReward,
@@ -35,12 +36,20 @@ from hdtsil.nets.ensemble import PolicyEnsemble
 from hdtsil.nets.hier import Level, ReachNet, SubgoalNet
 
 
-def learning_reward(algo: AlgoSpec, spec: EmbeddingSpec, count_coef: float) -> LearningReward:
-    """The learning-reward component of a method."""
+def learning_reward(
+    algo: AlgoSpec,
+    spec: EmbeddingSpec,
+    count_coef: float,
+    count_region: BonusRegion = "after_demo",
+) -> LearningReward:
+    """The learning-reward component of a method (``count_region``: where DTSIL+EXP's bonus
+    is paid, ``exploration.region``)."""
     if algo.reward == "imitation":
         return ImitationReward()
     if algo.reward == "env_count":
         return CountBonusReward(spec, count_coef)
+    if algo.reward == "imitation_count":
+        return CountBonusReward(spec, count_coef, ImitationReward(), count_region)
     return EnvReward()
 
 
@@ -53,6 +62,7 @@ def build_collector(
     follower: DemoFollower | None,
     num_steps: int,
     count_coef: float = 0.0,
+    count_region: BonusRegion = "after_demo",
     obs_input: bool = False,
     bootstrap_truncated: bool = False,
     env_seed: int = 0,
@@ -69,8 +79,9 @@ def build_collector(
     The policy acts for every method that learns (conditioned on the demo part when the method
     is demo-conditioned; with ``random_after_demo``, uniform random actions once the
     demonstration is completed, each draw held for ``random_hold`` steps); DTRA replays the
-    demo's actions, then acts at random. Every method hands its finished episodes to the
-    buffer.
+    demo's actions, then acts at random. The count bonus (``count_coef``; ``count_region``
+    for DTSIL+EXP) is in the learning reward of the methods that have one. Every method hands
+    its finished episodes to the buffer.
     """
     if algo.uses_demo and follower is None:
         raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
@@ -96,7 +107,7 @@ def build_collector(
         env,
         spec,
         controller,
-        learning_reward(algo, spec, count_coef),
+        learning_reward(algo, spec, count_coef, count_region),
         demos,
         sinks=[buffer],
         num_steps=num_steps,
@@ -119,6 +130,7 @@ def collector_options(task: Any, agent: AgentConfig, algo: AlgoSpec) -> dict[str
     return {
         "num_steps": agent.rollout_steps,
         "count_coef": agent.exploration.coef,
+        "count_region": agent.exploration.region,
         "obs_input": obs_input,
         "bootstrap_truncated": agent.ppo.bootstrap_truncated,
         # observations kept in finished episodes only where they are used: by the buffer

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Sequence
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -446,7 +446,8 @@ class DemoSource:
         return Condition(self.follower.part(), self.follower.part_mask)
 
     def step(self, final_emb: np.ndarray, env_reward: np.ndarray, ended: np.ndarray) -> StepResult:
-        return self.follower.step(final_emb, env_reward)
+        """The follower's account of the step, with each env's exploit flag."""
+        return self.follower.step(final_emb, env_reward)._replace(exploit=self.exploit.copy())
 
     def finished(self, ids: np.ndarray) -> Followed:
         """Demo lengths, success ratios and exploit flags of the episodes ending in ``ids``."""
@@ -521,23 +522,67 @@ class ImitationReward:
         pass
 
 
-class CountBonusReward:
-    """PPO+EXP: ``r + coef / sqrt(N(cell))``, N counted per cell after the visit."""
+BonusRegion = Literal["every_step", "after_demo", "episode"]
+"""Where :class:`CountBonusReward` pays its bonus (``ExplorationConfig.region``)."""
 
-    def __init__(self, spec: EmbeddingSpec, coef: float) -> None:
+
+class CountBonusReward:
+    """A base reward plus the count bonus ``coef / sqrt(N(cell))`` of the state a step
+    arrived at, N counted per cell after the visit, over every step of every episode.
+
+    PPO+EXP: the env reward plus the bonus on every step (``region = "every_step"``, the
+    default). DTSIL+EXP: Eq. 1's imitation reward (``base = ImitationReward()``) plus the
+    bonus in exploration episodes only: on the steps taken once nothing is left of the
+    demonstration to follow (``"after_demo"``: ``StepResult.after_demo``) or on all of their
+    steps (``"episode"``). Every step's visit is counted wherever the bonus is paid. The base
+    reward holds no state (the checkpoint holds the counts only).
+    """
+
+    def __init__(
+        self,
+        spec: EmbeddingSpec,
+        coef: float,
+        base: LearningReward | None = None,
+        region: BonusRegion = "every_step",
+    ) -> None:
+        if region not in ("every_step", "after_demo", "episode"):
+            raise ValueError(
+                f"CountBonusReward.region must be every_step, after_demo or episode, got {region!r}"
+            )
         self.spec = spec
         self.coef = float(coef)
+        self.base: LearningReward = EnvReward() if base is None else base
+        self.region = region
         self.counter = CellCounter(spec.dim)
         self.fresh: CellCounter | None = None
         """Visits since the last :meth:`take_fresh` (only once :meth:`track_fresh` was called:
         a remote collector reports them to the learner, which sums every collector's)."""
+
+    def where(self, step: StepOutcome) -> np.ndarray | None:
+        """(N,) bool: the envs whose step is paid the bonus; None: every one."""
+        if self.region == "every_step":
+            return None
+        scored = step.scored
+        if not isinstance(scored, StepResult) or scored.exploit is None:
+            raise ValueError(
+                f"CountBonusReward(region={self.region!r}) needs a demo source's account of the "
+                "step (StepResult with exploit flags)"
+            )
+        exploring = ~np.asarray(scored.exploit, dtype=bool)
+        if self.region == "after_demo":
+            return exploring & np.asarray(scored.after_demo, dtype=bool)
+        return exploring
 
     def __call__(self, step: StepOutcome) -> np.ndarray:
         keys = self.spec.cell_keys(step.final_emb)
         visits = self.counter.visit(keys)
         if self.fresh is not None:
             self.fresh.visit(keys)
-        return step.env_reward + self.coef / np.sqrt(visits)
+        bonus = self.coef / np.sqrt(visits)
+        paid = self.where(step)
+        if paid is not None:
+            bonus = np.where(paid, bonus, 0.0)
+        return self.base(step) + bonus
 
     def track_fresh(self) -> None:
         """Also count the visits made since the last :meth:`take_fresh` on their own."""

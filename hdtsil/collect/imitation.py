@@ -48,6 +48,12 @@ class StepResult(NamedTuple):
     """(N,) bool: the part shown to the policy changed (switch or completion)."""
     matched: np.ndarray
     """(N,) bool: e_{t+1} matched a demo state in the look-ahead window (u moved)."""
+    after_demo: np.ndarray
+    """(N,) bool: nothing was left to follow before this step (u == L: the demo completed on
+    an earlier step, or empty); the step that completes it is not one of them."""
+    exploit: np.ndarray | None = None
+    """(N,) bool: the demonstration is an exploitation draw (a demo source's account of the
+    step, :class:`hdtsil.collect.control.DemoSource`); None from the follower alone."""
 
 
 class DemoFollower:
@@ -268,6 +274,7 @@ class DemoFollower:
         query = self.spec.cell_keys(e)  # (N, D)
 
         u, length = self._u, self._length
+        after_demo = u == length
         idx = u[:, None] + self._window  # (N, Δt): demo states u+1 .. u+Δt
         hit = idx <= length[:, None]
         flat = self._row_base + np.minimum(idx, self._cap - 1)  # into each (N * capacity,)
@@ -293,4 +300,6 @@ class DemoFollower:
         changed = np.flatnonzero(reset_hidden)
         if changed.size:
             self._refresh_parts(changed)
-        return StepResult(reward=reward, reset_hidden=reset_hidden, matched=matched)
+        return StepResult(
+            reward=reward, reset_hidden=reset_hidden, matched=matched, after_demo=after_demo
+        )

@@ -161,7 +161,8 @@ class CollectorWorker:
         counts: dict[str, Any] | None,
     ) -> tuple[CollectResult, dict[str, Any] | None]:
         """Apply the learner's last episodes to the replica, take its weights (and visit
-        counts), collect one rollout; returns it with the visits made in it (PPO+EXP)."""
+        counts), collect one rollout; returns it with the visits made in it (the methods with
+        a count bonus: PPO+EXP, DTSIL+EXP)."""
         self.apply(episodes)
         if weights is not None and self.policy is not None:
             self.policy.load_state_dict(weights)
@@ -294,7 +295,7 @@ class RemoteCollector:
         self.observation_space, self.action_space = self.workers.call("spaces", [()] * k)[0]
         self.counter: CellCounter | None = None
         """The learner's visit counts (methods with a count bonus): every worker's summed."""
-        if algo_spec(config.agent.algo).reward == "env_count":
+        if algo_spec(config.agent.algo).count_bonus:
             self.counter = CellCounter(buffer.spec.dim)
         self.overlap = bool(config.collector_overlap)
         self._pending: list[Episode] = []

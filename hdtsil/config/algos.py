@@ -18,8 +18,11 @@ class AlgoSpec:
     """The ``algo`` name."""
     uses_demo: bool
     """Sample a demonstration per episode and track it with the DemoFollower."""
-    reward: Literal["imitation", "env", "env_count"]
-    """Reward PPO learns from: Eq. 1, the env's, or the env's plus the count bonus."""
+    reward: Literal["imitation", "env", "env_count", "imitation_count"]
+    """Reward PPO learns from: Eq. 1, the env's, the env's plus the count bonus
+    lambda / sqrt(N(cell)) on every step (PPO+EXP), or Eq. 1's plus the count bonus in the
+    part of an exploration episode after its demonstration ends (DTSIL+EXP;
+    ``exploration.region``)."""
     actor: Literal["policy", "replay_random"]
     """Who picks actions: the policy, or DTRA's replay-then-random rule."""
     sl: bool
@@ -40,6 +43,12 @@ class AlgoSpec:
         return self.actor == "policy"
 
     @property
+    def count_bonus(self) -> bool:
+        """Whether the learning reward holds the count bonus (its visit counts N(cell) are
+        checkpointed and, with collector workers, summed by the learner)."""
+        return self.reward in ("env_count", "imitation_count")
+
+    @property
     def policy_sees_demo(self) -> bool:
         """Whether the policy network is conditioned on the demonstration part."""
         return self.uses_demo and self.actor == "policy"
@@ -49,6 +58,10 @@ ALGO_SPECS: dict[str, AlgoSpec] = {
     spec.name: spec
     for spec in (
         AlgoSpec("dtsil", True, "imitation", "policy", sl=True, sil=False, label="DTSIL"),
+        # DTSIL with PPO+EXP's count bonus where it explores on its own (docs/training.md)
+        AlgoSpec(
+            "dtsil_exp", True, "imitation_count", "policy", sl=True, sil=False, label="DTSIL+EXP"
+        ),  # fmt: skip
         AlgoSpec("ppo", False, "env", "policy", sl=False, sil=False, label="PPO"),
         AlgoSpec("ppo_exp", False, "env_count", "policy", sl=False, sil=False, label="PPO+EXP"),
         AlgoSpec("ppo_sil", False, "env", "policy", sl=False, sil=True, label="PPO+SIL"),

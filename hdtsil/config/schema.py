@@ -88,13 +88,23 @@ class ImitationConfig:
 
 @dataclass(frozen=True)
 class ExplorationConfig:
-    """Count-based exploration bonus of the PPO+EXP baseline: coef / sqrt(N(cell))."""
+    """Count-based exploration bonus coef / sqrt(N(cell)) of PPO+EXP and DTSIL+EXP."""
 
     coef: float = 0.1
-    """λ: bonus for arriving in a cell visited N times (N counted after the visit)."""
+    """λ: bonus for arriving in a cell visited N times (N counted after the visit, over every
+    step of every episode)."""
+    region: Literal["after_demo", "episode"] = "after_demo"
+    """DTSIL+EXP: where the bonus is paid, always in exploration episodes only:
+    ``after_demo``, on the steps taken once nothing is left of the demonstration to follow
+    (the demo completed, or empty); ``episode``, on every step (docs/training.md,
+    departures). PPO+EXP follows no demonstration: every step, either way."""
 
     def __post_init__(self) -> None:
         _require(self.coef >= 0, type(self), "coef", "must be >= 0", self.coef)
+        _require(
+            self.region in ("after_demo", "episode"), type(self), "region",
+            "must be 'after_demo' or 'episode'", self.region,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -175,7 +185,7 @@ class AgentConfig:
     """Everything that defines an agent and how it learns (but not the run around it)."""
 
     algo: Algo = "dtsil"
-    """Method: dtsil, ppo, ppo_exp, ppo_sil, dtra, svpg or hdtsil (config/algos.py)."""
+    """Method: dtsil, dtsil_exp, ppo, ppo_exp, ppo_sil, dtra, svpg or hdtsil (config/algos.py)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO and rollout: envs, steps per rollout, GAE, clipping, optimiser."""
     net: NetConfig = field(default_factory=NetConfig)
@@ -189,7 +199,7 @@ class AgentConfig:
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     """Imitation reward and demonstration parts."""
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
-    """Count-based bonus (PPO+EXP only)."""
+    """Count-based bonus (PPO+EXP and DTSIL+EXP only)."""
     hier: HierConfig = field(default_factory=HierConfig)
     """The hierarchy: sub-goal horizon, networks, rewards, periodic evaluation (hdtsil only)."""
     svpg: SVPGConfig = field(default_factory=SVPGConfig)
