@@ -19,7 +19,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from hdtsil.config import AgentConfig, uses_demo
+from hdtsil.config import AgentConfig, algo_spec, uses_demo
 from hdtsil.embedding import EmbeddingSpec
 from tasks import apple_gold
 from tasks._vector import NativeVectorState, reseed_sub_envs, step_info
@@ -652,9 +652,15 @@ def presets(algo: str, two_keys: bool = False) -> AgentConfig:
     pointmaze1 keeps a draw every step and the normalisation: with both changes its three
     seeds ended at 8.78 / 7.8 / 8.35 after 3M steps against 9.0 in all three without them
     (docs/tasks.md, bench/results/point_maze/README.md).
+
+    DTSIL+EXP (``dtsil_exp``) keeps the policy acting after the demonstration
+    (``imitation.after_demo = "policy"``, no hold): its count bonus is paid there, and on
+    random actions, left out of the policy loss, it could shape only the value function.
     """
     demo = uses_demo(algo)
     held_raw = two_keys and demo  # held random actions, unnormalised advantages
+    # DTSIL+EXP: the policy explores after the demonstration, where its count bonus is paid
+    policy_after = demo and algo_spec(algo).count_bonus
     base = apple_gold.presets(algo)
     return replace(
         base,
@@ -677,8 +683,8 @@ def presets(algo: str, two_keys: bool = False) -> AgentConfig:
             base.imitation,
             part_len=10,
             lookahead=10,
-            after_demo="random",
-            random_hold=10 if held_raw else 1,
+            after_demo="policy" if policy_after else "random",
+            random_hold=10 if held_raw and not policy_after else 1,
         ),
         buffer=replace(base.buffer, top_k=10, exploit_gap=0.0),
         exploration=replace(base.exploration, coef=1.0),

@@ -159,12 +159,14 @@ def test_dtsil_exp_is_dtsil_with_the_count_bonus():
     assert spec.label == "DTSIL+EXP" and spec.count_bonus and not dtsil.count_bonus
     assert (spec.uses_demo, spec.sl, spec.sil, spec.actor) == (True, True, False, "policy")
     assert algo_spec("ppo_exp").count_bonus
-    for task in ("apple_gold", "deepsea10", "pointmaze1", "montezuma", "train12"):
+    for task in ("apple_gold", "deepsea10", "pointmaze1", "pointmaze2", "montezuma", "train12"):
         a = tasks.default_config(task, "dtsil_exp").agent
-        b = tasks.default_config(task, "dtsil").agent
+        b = replace(tasks.default_config(task, "dtsil").agent, algo="dtsil_exp")
         assert a.exploration == tasks.default_config(task, "ppo_exp").agent.exploration, task
-        assert a.exploration.region == "after_demo"
-        assert a.net.use_demo and a == replace(b, algo="dtsil_exp"), task
+        assert a.exploration.region == "after_demo" and a.imitation.after_demo == "policy"
+        if task.startswith("pointmaze"):  # DTSIL acts at random there once the demo is done
+            b = replace(b, imitation=replace(b.imitation, after_demo="policy", random_hold=1))
+        assert a.net.use_demo and a == b, task
 
 
 def test_the_counts_are_checkpointed_and_resume_is_exact(tmp_path):
@@ -235,6 +237,8 @@ CLI_SMALL = ["--no-progress", "--tensorboard", "false", "--set", "ppo.num_envs=4
              "--set", "net.hidden_size=16", "--set", "net.attention_units=16",
              "--set", "net.embed_units=8", "--set", "sl.min_demos=1",
              "--set", "sl.num_segments=4", "--set", "sl.updates_below=1"]  # fmt: skip
+ATARI_SMALL = ["--set", "ppo.minibatches=2", "--set", "ppo.num_envs=2", "--set", "ppo.num_steps=16",
+               "--set", "net.cnn_units=16"]  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -242,8 +246,7 @@ CLI_SMALL = ["--no-progress", "--tensorboard", "false", "--set", "ppo.num_envs=4
     [
         ("deepsea10", 240, []),
         ("pointmaze1", 256, ["--set", "ppo.num_steps=32"]),
-        ("montezuma", 64, ["--set", "ppo.minibatches=2", "--set", "ppo.num_envs=2",
-                           "--set", "ppo.num_steps=16", "--set", "net.cnn_units=16"]),  # fmt: skip
+        ("montezuma", 64, ATARI_SMALL),
         ("train12", 256, ["--set", "ppo.num_steps=32"]),
     ],
 )
@@ -263,9 +266,8 @@ def test_a_short_run_on_every_family(tmp_path, task, steps, extra):
     assert cfg.agent.algo == "dtsil_exp"
     assert cfg.agent.exploration == default_config_for(tasks.get(task), "ppo_exp").agent.exploration
     ckpt = load_checkpoint(out / "checkpoint.pt")
-    assert int(ckpt.state["collector"]["reward"]["counts"].sum()) == int(
-        ckpt.counters["env_steps"]
-    )
+    counts = ckpt.state["collector"]["reward"]["counts"]
+    assert int(counts.sum()) == int(ckpt.counters["env_steps"])
 
 
 def test_region_override_reaches_the_collector_and_the_config_file():

@@ -19,7 +19,7 @@ import pytest
 
 import tasks
 from hdtsil.buffer.schedules import OFFICIAL_RELEASE_SCHEDULE, StepSchedule
-from hdtsil.config import ALGOS, RunConfig, default_config_for, to_dict, uses_demo
+from hdtsil.config import ALGOS, RunConfig, algo_spec, default_config_for, to_dict, uses_demo
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -84,7 +84,14 @@ DEMO_CHANGES: dict[str, dict[str, Any]] = {
         "net.demo_offset_scale": 10.0, "ppo.norm_adv": False, "imitation.random_hold": 10,
     },
 }  # fmt: skip
-"""Further changes for the demo-conditioned methods (dtsil, dtra)."""
+"""Further changes for the demo-conditioned methods (dtsil, dtsil_exp, dtra)."""
+
+COUNT_DEMO_CHANGES: dict[str, dict[str, Any]] = {
+    "point_maze": {"imitation.after_demo": "policy"},
+    "point_maze2": {"imitation.after_demo": "policy", "imitation.random_hold": 1},
+}
+"""And for the demo-conditioned method with a count bonus (dtsil_exp): the policy acts after
+the demonstration, where the bonus is paid."""
 
 
 def _leaves(cfg: RunConfig) -> dict[str, Any]:
@@ -135,6 +142,8 @@ def test_every_default_is_apple_gold_with_the_family_changes(name, algo):
     want = dict(CHANGES[family])
     if uses_demo(algo):
         want.update(DEMO_CHANGES.get(family, {}))
+    if uses_demo(algo) and algo_spec(algo).count_bonus:
+        want.update(COUNT_DEMO_CHANGES.get(family, {}))
     base = _leaves(tasks.default_config("apple_gold", algo))
     got = _leaves(cfg)
     assert {k: v for k, v in got.items() if base[k] != v} == {
