@@ -2,7 +2,7 @@
 
 Agents ``manager`` (proposes sub-goals) and ``worker`` (moves) act in one Apple-Gold world of a
 maze task (``train12`` by default), through the pieces the hierarchical agent's collector uses:
-its zero-shot goal source (:class:`hdtsil.collect.hierarchy.GoalSource`) and the sub-goal
+its goal source with a given goal (:class:`hdtsil.collect.hierarchy.GoalSource`) and the sub-goal
 mechanics (:class:`hdtsil.collect.subgoals.SubgoalMechanics`: same proposal window, reaching
 test and rewards). Spaces and rewards: :class:`HierarchyParallelEnv`. Registered as
 :data:`ENV_NAME` (:func:`make`).
@@ -69,10 +69,10 @@ class HierarchyParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         structures = tuple(task.structures)
         self.height, self.width = structures[0].shape
-        self.geometry = SubgoalGeometry(structures, horizon)
+        colors = dict(task.map_colors)
+        self.geometry = SubgoalGeometry.for_structures(structures, horizon, colors["wall"])
         mech = SubgoalMechanics(self.geometry, 1, goal_bonus, reach_reward, env_reward_scale)
-        self.goals = GoalSource(None, mech, dict(task.map_colors)["gold"], _AGENT.gold_reward,
-                                zero_shot=True)  # fmt: skip
+        self.goals = GoalSource(None, mech, "given", gold_color=colors["gold"])
         self.mech = mech
         self.possible_agents = ["manager", "worker"]
         self.agents: list[str] = []
@@ -111,7 +111,7 @@ class HierarchyParallelEnv(ParallelEnv):
 
     def _observe(self) -> dict[str, dict[str, Any]]:
         cell = self.cells
-        mask = self.geometry.window_mask(self.structure, cell)[0].astype(np.int8)
+        mask = self.geometry.window_mask(self.frame, cell)[0].astype(np.int8)
         return {
             "manager": {
                 "map": self.frame[0].copy(),
@@ -154,7 +154,7 @@ class HierarchyParallelEnv(ParallelEnv):
         infos: dict[str, dict[str, Any]] = {a: {} for a in self.agents}
         if self.mech.due[0]:
             a = int(actions["manager"])
-            mask = self.geometry.window_mask(self.structure, self.cells)
+            mask = self.geometry.window_mask(self.frame, self.cells)
             invalid = not (0 <= a < mask.shape[1] and mask[0, a])
             if invalid:
                 a = int(self.geometry.random_actions(mask, self._rng)[0])

@@ -7,6 +7,7 @@ learner (two PPO levels, the relabelled supervised objective); docs/hierarchy.md
     agent.train(run_dir="runs/h")                 # the shared run driver: metrics, checkpoints
     result = agent.evaluate(100, task="test6")     # zero-shot on the 6 unseen structures
     agent.save("agent.pt"); agent = HierarchicalDTSIL.load("agent.pt")
+    pi = agent.policy(); pi.reset(obs, info); action = pi.act(obs, info)  # your own loop
 """
 
 from __future__ import annotations
@@ -25,12 +26,19 @@ import tasks
 from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs
-from hdtsil.agents.flat import _resolve_config
+from hdtsil.agents.flat import _GoldAtStart, _resolve_config
 from hdtsil.agents.learner import HIGH, LOW, EpisodeWindow, Learner, PPOLevel, SubgoalImitation
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.collect.build import build_hierarchy_collector, build_levels, level_modules
+from hdtsil.collect.build import (
+    build_goal_learner,
+    build_hierarchy_collector,
+    build_hierarchy_parts,
+    build_levels,
+    level_modules,
+)
 from hdtsil.collect.collector import Collector
-from hdtsil.collect.hierarchy import from_two_level_state
+from hdtsil.collect.hierarchy import OwnGoal, from_two_level_state
+from hdtsil.collect.policy import LoopPolicy
 from hdtsil.collect.remote import RemoteCollector
 from hdtsil.collect.subgoals import SubgoalGeometry, cells_from_embedding
 from hdtsil.config import ConfigError, RunConfig, component_seeds, to_dict
@@ -61,13 +69,42 @@ class ZeroShotResult(NamedTuple):
     start_cells: np.ndarray
     """(k, 2) start (row, col)."""
     gold_cells: np.ndarray
-    """(k, 2) the episode's gold (row, col)."""
+    """(k, 2) the episode's gold (row, col), as the env reports it (``info["gold_cell"]``,
+    read by the evaluation for scoring, never by the agent)."""
     local_structure: np.ndarray
     """(k,) index of the structure in the evaluated task's list."""
+    goal_cells: np.ndarray | None = None
+    """(k, 2) the long-term goal the agent pursued (own: its goal network's choice)."""
+    goal_reached: np.ndarray | None = None
+    """(k,) bool the episode reached that goal."""
 
     def per_structure(self) -> dict[int, np.ndarray]:
         """Returns grouped by structure id."""
         return {int(s): self.returns[self.structure == s] for s in np.unique(self.structure)}
+
+
+class _ShapeChecked:
+    """A :class:`LoopPolicy` that refuses frames of another shape than the agent's."""
+
+    def __init__(self, pi: LoopPolicy, shape: tuple[int, ...]) -> None:
+        self.pi = pi
+        self.shape = shape
+
+    def _check(self, obs: Any) -> None:
+        got = tuple(np.shape(obs))
+        if got != self.shape:
+            raise ValueError(
+                f"policy: observations of shape {got}, the agent sees {self.shape} (make the env "
+                "with obs_type='rgb' and the run's rgb_scale)"
+            )
+
+    def reset(self, obs: Any, info: dict[str, Any]) -> None:
+        self._check(obs)
+        self.pi.reset(obs, info)
+
+    def act(self, obs: Any, info: dict[str, Any]) -> Any:
+        self._check(obs)
+        return self.pi.act(obs, info)
 
 
 class _Level(NamedTuple):
@@ -126,8 +163,19 @@ class HierarchicalDTSIL(AgentBase):
         self.device = torch.device(cfg.device)
         self.seeds = seeds = component_seeds(cfg.seed)
         h = a.hier
+        colors = dict(self.task.map_colors)
+        if "wall" not in colors:
+            raise ConfigError(
+                f"HierarchicalDTSIL reads the walls off the map: task {self.task.name!r} "
+                "declares no wall colour (TaskSpec.map_colors)"
+            )
+        if not a.buffer.store_obs:
+            raise ConfigError(
+                "HierarchicalDTSIL learns from the frames of its episodes: agent.buffer.store_obs "
+                "must be true"
+            )
         self.height, self.width = self.structures[0].shape
-        self.geometry = SubgoalGeometry(self.structures, h.horizon)
+        self.geometry = SubgoalGeometry.for_structures(self.structures, h.horizon, colors["wall"])
         # With collector workers the learner's process steps no env: one env gives the spaces.
         env = self._make_env(self.task, 1 if cfg.collectors else a.num_envs)
         self.obs_shape = tuple(env.single_observation_space.shape)
@@ -136,6 +184,12 @@ class HierarchicalDTSIL(AgentBase):
         )
         self.high = _Level(HIGH, high, make_optimizer(high, a.ppo))
         self.low = _Level(LOW, low, make_optimizer(low, a.ppo))
+        self.goal_learner = build_goal_learner(
+            self.geometry, h, seeds.policy_init + 2, self.device
+        )
+        """The goal network and what it learns from: the own long-term goal (evaluation)."""
+        self.goal_never_trained = False
+        """Restored from a checkpoint written before the goal network existed."""
         self.buffer = TrajectoryBuffer(spec, a.buffer, seed=seeds.buffer)
         self._seed_from_config()
         self.collector: Collector | RemoteCollector
@@ -146,7 +200,7 @@ class HierarchicalDTSIL(AgentBase):
             self.collector = RemoteCollector(self.task, cfg, self.buffer, level_modules(high, low))
         else:
             self.collector = self._make_collector(env, self.buffer, seeds.env, learn=True)
-        self.imitation = SubgoalImitation(self.geometry, self.structure_ids, h.sl_samples)
+        self.imitation = SubgoalImitation(self.geometry, h.sl_samples)
         self.learner = Learner(
             [
                 PPOLevel(LOW, low, self.low.opt, "rollout", f"{LOW} PPO loss"),
@@ -170,6 +224,7 @@ class HierarchicalDTSIL(AgentBase):
         self.extra_columns: tuple[str, ...] = (
             "subgoal_success", "goal_success", "high_decisions", "high_policy_loss",
             "high_value_loss", "high_entropy", "high_sl_accuracy", "high_sl_loss",
+            "goal_net_loss", "goal_net_episodes",
             *(f"return_s{sid:02d}" for sid in self.structure_ids),
             "test_return", "test_norm_return", "test_gold_rate", "test_trap_rate",
         )  # fmt: skip
@@ -195,14 +250,15 @@ class HierarchicalDTSIL(AgentBase):
         buffer: TrajectoryBuffer | None,
         seed: int,
         learn: bool,
-        geometry: SubgoalGeometry | None = None,
         deterministic: bool | str = False,
+        goal: str | None = None,
     ) -> Collector:
         a = self.config.agent
+        goal = self._goal_mode(goal) if buffer is None else "own"
         return build_hierarchy_collector(
             env,
             self.spec,
-            self.geometry if geometry is None else geometry,
+            self.geometry,
             self.high.net,
             self.low.net,
             buffer,
@@ -213,7 +269,37 @@ class HierarchicalDTSIL(AgentBase):
             seed=seed,
             colors=dict(self.task.map_colors),
             deterministic=deterministic,
+            goal=goal,
+            picker=self.own_goal() if buffer is None and goal == "own" else None,
         )
+
+    def _goal_mode(self, goal: str | None) -> str:
+        goal = self.config.agent.hier.goal if goal is None else goal
+        if goal not in ("own", "given"):
+            raise ValueError(f"goal must be 'own' or 'given', got {goal!r}")
+        if goal == "own" and self.goal_never_trained:
+            raise ValueError(
+                f"goal='own': this agent, trained {self.env_steps} steps, has no goal network (a "
+                "checkpoint written before the own-goal agent); evaluate it with goal='given' "
+                "(navigation with a given goal)"
+            )
+        return goal
+
+    def own_goal(self) -> OwnGoal:
+        """The own long-term goal: the goal network's best-scored reachable cell."""
+        return OwnGoal(self.goal_learner.scores, self.geometry)
+
+    def _learn_goals(self, episodes: Sequence[Any]) -> tuple[float, int]:
+        """The goal network learns from the finished episodes (first frame, end cell,
+        return); returns its loss and the episodes it holds."""
+        eps = [fe for fe in episodes if fe.episode.obs is not None and len(fe.episode.actions)]
+        if eps:
+            first = np.stack([fe.episode.obs[0] for fe in eps])
+            last = np.stack([fe.episode.embeddings[-1] for fe in eps])
+            ends = cells_from_embedding(last, self.height, self.width)
+            self.goal_learner.add(first, ends, np.array([fe.env_return for fe in eps]))
+        st = self.goal_learner.update()
+        return st.loss, st.samples
 
     # ------------------------------------------------------------------ training
 
@@ -222,6 +308,7 @@ class HierarchicalDTSIL(AgentBase):
         t0 = time.perf_counter()
         res = self.collector.collect(self.progress)
         stats = self.learner.update(res)
+        goal_loss, goal_eps = self._learn_goals(res.episodes)
         low, high = stats.levels[LOW], stats.levels[HIGH]
         for fe in res.episodes:
             sid = self.structure_ids[fe.structure]
@@ -239,6 +326,8 @@ class HierarchicalDTSIL(AgentBase):
             "high_entropy": high.entropy,
             "high_sl_accuracy": high.sl_accuracy,
             "high_sl_loss": high.sl_loss,
+            "goal_net_loss": goal_loss,
+            "goal_net_episodes": goal_eps,
         }
         for sid, w in self.structure_windows.items():
             extra[f"return_s{sid:02d}"] = float(np.mean(w)) if w else NAN
@@ -294,7 +383,8 @@ class HierarchicalDTSIL(AgentBase):
         """Actions of one level for B worlds: ``obs`` (B, H*s, W*s, 3) map images, ``cells``
         (B, 2) the agents' cells, ``targets`` (B, 2) the sub-goals (``level="low"``: moves) or
         the long-term goals (``level="high"``: window actions; ``mask`` (B, W2), the valid
-        window cells, is then required, e.g. ``agent.geometry.window_mask(structure, cells)``).
+        window cells, default ``agent.geometry.window_mask(obs, cells)``, read off the maps).
+        One decision of one level; :meth:`policy` runs both in a loop.
         """
         b = len(cells)
         cond = np.empty((b, COND_DIM), dtype=np.float32)
@@ -303,7 +393,7 @@ class HierarchicalDTSIL(AgentBase):
             return self.low.net.act(obs, cond, None, deterministic=deterministic).action.numpy()
         if level == "high":
             if mask is None:
-                raise ValueError("act(level='high') needs the valid-sub-goal mask")
+                mask = self.geometry.window_mask(np.asarray(obs), np.asarray(cells))
             return self.high.net.act(obs, cond, mask, deterministic=deterministic).action.numpy()
         raise ValueError(f"act: level must be 'low' or 'high', got {level!r}")
 
@@ -314,17 +404,23 @@ class HierarchicalDTSIL(AgentBase):
         seed: int = 1_000_003,
         greedy: bool | str = False,
         structures: Sequence[Any] | None = None,
+        goal: str | None = None,
     ) -> ZeroShotResult:
-        """Zero-shot episodes: the long-term goal is the gold the observation shows, the buffer
-        is neither read nor written, the networks are not updated.
+        """Zero-shot episodes: the buffer is neither read nor written, the networks are not
+        updated.
 
-        ``task``: default ``hier.eval_task`` (test6); any maze task with the same map size and
-        actions (``train12`` too). Every env runs the same number of episodes. ``greedy``:
-        ``True`` / ``"both"``: both levels take their most probable action (training samples);
-        ``"low"`` / ``"high"``: only that level does.
+        ``goal``: the long-term goal of every episode, default ``hier.goal``: ``"own"`` (the
+        goal network's best-scored reachable cell of the episode's first frame) or
+        ``"given"`` (the gold's cell the observation shows: navigation with a given goal).
+        ``task``: default ``hier.eval_task``; any maze task with the same map size and actions
+        (``train12`` too). Every env runs the same number of episodes. ``greedy``: ``True`` /
+        ``"both"``: both levels take their most probable action (training samples); ``"low"``
+        / ``"high"``: only that level does. The gold's cell of each episode, for scoring, is
+        the env's ``info["gold_cell"]``, recorded beside the agent's loop.
         """
         if num_episodes < 1:
             raise ValueError(f"evaluate: num_episodes must be >= 1, got {num_episodes}")
+        goal = self._goal_mode(goal)
         task = tasks.resolve(self.config.agent.hier.eval_task if task is None else task)
         structs = tuple(task.structures)
         if not structs or structs[0].shape != (self.height, self.width):
@@ -332,21 +428,26 @@ class HierarchicalDTSIL(AgentBase):
                 f"evaluate: task {task.name!r} is not a suite of {self.height}x{self.width} mazes"
             )
         num_envs, per_env = eval_envs(num_episodes, self.config.agent.num_envs)
-        env = self._make_env(task, num_envs)
-        geometry = SubgoalGeometry(structs, self.geometry.radius)
-        col = self._make_collector(env, None, seed, learn=False, geometry=geometry,
-                                   deterministic=greedy)  # fmt: skip
+        env = _GoldAtStart(self._make_env(task, num_envs))
+        col = self._make_collector(env, None, seed, learn=False, deterministic=greedy,
+                                   goal=goal)  # fmt: skip
         ids = tuple(getattr(task, "structure_ids", ()) or range(len(structs)))
         per: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
+        done_per_env = [0] * num_envs
         while any(len(p) < per_env for p in per):
             res = col.collect(1.0)
             for fe in res.episodes:
-                if len(per[fe.env_id]) < per_env:
+                i = fe.env_id
+                k = done_per_env[i]
+                done_per_env[i] += 1
+                if len(per[i]) < per_env:
                     ep = fe.episode
-                    start = cells_from_embedding(ep.embeddings[0], self.height, self.width)
-                    per[fe.env_id].append((
+                    ends = cells_from_embedding(ep.embeddings[[0, -1]], self.height, self.width)
+                    gold = np.asarray(env.golds[i][k], dtype=np.int64)
+                    per[i].append((
                         fe.env_return, ids[fe.structure], len(ep.actions),
-                        bool(fe.success_ratio == 1.0), start, fe.goal, fe.structure,
+                        bool((ends[1] == gold).all()), ends[0], gold, fe.structure, fe.goal,
+                        bool(fe.success_ratio == 1.0),
                     ))  # fmt: skip
         rows = [r for p in per for r in p]
         c = list(zip(*rows, strict=True))
@@ -358,13 +459,36 @@ class HierarchicalDTSIL(AgentBase):
             start_cells=np.asarray(c[4], dtype=np.int64).reshape(-1, 2),
             gold_cells=np.asarray(c[5], dtype=np.int64).reshape(-1, 2),
             local_structure=np.asarray(c[6], dtype=np.int64),
+            goal_cells=np.asarray(c[7], dtype=np.int64).reshape(-1, 2),
+            goal_reached=np.asarray(c[8], dtype=bool),
         )
+
+    def policy(
+        self, goal: str | None = None, greedy: bool | str = "high", seed: int = 0
+    ) -> LoopPolicy:
+        """The agent acting in a user's own loop over one env of an Apple-Gold maze
+        (``gymnasium.make("hdtsil/AppleGold-v0", structures=..., obs_type="rgb")``, the
+        run's ``rgb_scale``): ``pi.reset(obs, info)`` at an episode's start, ``pi.act(obs,
+        info)`` before every step. It keeps the sub-goal timing, the long-term goal
+        (``goal``, as :meth:`evaluate`'s) and the masks itself, from the observation and
+        ``info["embedding"]`` alone. ``greedy``: as :meth:`evaluate`'s (default: the high
+        level's most probable sub-goal, the low level sampling); ``seed``: its samplers."""
+        goal = self._goal_mode(goal)
+        space = self._make_env(self.task, 1).single_observation_space
+        controller, source = build_hierarchy_parts(
+            1, space, self.geometry, self.high.net, self.low.net, None, self.config.agent.hier,
+            learn=False, seed=int(seed), colors=dict(self.task.map_colors),
+            deterministic=greedy, goal=goal,
+            picker=self.own_goal() if goal == "own" else None,
+        )  # fmt: skip
+        return _ShapeChecked(LoopPolicy(controller, source, obs_input=True), tuple(space.shape))
 
     def _periodic_eval(self) -> dict[str, float]:
         h = self.config.agent.hier
         task = tasks.resolve(h.eval_task)
         res = self.evaluate(
-            h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=h.eval_greedy
+            h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=h.eval_greedy,
+            goal=h.goal,
         )
         s = score_zero_shot(task.structures, res)
         while self.next_eval <= self.env_steps:
@@ -390,8 +514,10 @@ class HierarchicalDTSIL(AgentBase):
             "next_eval": float(self.next_eval),  # inf without periodic evaluation
             "last_eval": dict(self.last_eval),
         }
+        state["goal_learner"] = self.goal_learner.state_dict()
         policy = {f"high.{k}": v for k, v in self.high.net.state_dict().items()}
         policy.update({f"low.{k}": v for k, v in self.low.net.state_dict().items()})
+        policy.update({f"goal.{k}": v for k, v in self.goal_learner.net.state_dict().items()})
         return Checkpoint(
             config=to_dict(self.config),
             counters={"env_steps": self.env_steps, "updates": self.updates},
@@ -409,6 +535,14 @@ class HierarchicalDTSIL(AgentBase):
                 {k[len(pre) :]: v for k, v in ckpt.policy.items() if k.startswith(pre)}
             )
             level.opt.load_state_dict(ckpt.optimizer[name])
+        if "goal_learner" in state:  # else written before the goal network: it never learned
+            pre = "goal."
+            self.goal_learner.net.load_state_dict(
+                {k[len(pre) :]: v for k, v in ckpt.policy.items() if k.startswith(pre)}
+            )
+            self.goal_learner.load_state_dict(state["goal_learner"])
+        else:
+            self.goal_never_trained = int(ckpt.counters["env_steps"]) > 0
         self.buffer.load_state_dict(state["buffer"])  # the collector and goal source hold it
         collector = state["collector"]
         if "cells" in collector:  # written by the former two-level collector (in process)

@@ -385,16 +385,12 @@ class SubgoalImitation:
     of both levels (:meth:`samples`); J updates of each level, J by its own last accuracy.
 
     Args:
-        geometry: the sub-goal windows of the training structures.
-        structure_ids: the global structure id of each of them (the embedding's last dim).
+        geometry: the sub-goal windows (valid cells read off each step's observation).
         samples: steps drawn per update (``hier.sl_samples``).
     """
 
-    def __init__(
-        self, geometry: SubgoalGeometry, structure_ids: Sequence[int], samples: int
-    ) -> None:
+    def __init__(self, geometry: SubgoalGeometry, samples: int) -> None:
         self.geometry = geometry
-        self.structure_ids = tuple(int(s) for s in structure_ids)
         self.num_samples = int(samples)
 
     def samples(self, demos: Sequence[Any]) -> dict[str, np.ndarray]:
@@ -408,7 +404,6 @@ class SubgoalImitation:
         """
         geo = self.geometry
         c, height, width = geo.radius, geo.height, geo.width
-        ids = {sid: i for i, sid in enumerate(self.structure_ids)}
         cols: dict[str, list[np.ndarray]] = {
             k: [] for k in ("obs", "high_cond", "mask", "high_action", "low_cond", "low_action")
         }
@@ -423,11 +418,8 @@ class SubgoalImitation:
             if not keep.any():
                 continue
             t, target = t[keep], target[keep]
-            s_local = ids.get(int(round(float(d.embeddings[0, -1]))))
-            if s_local is None:
-                continue
             act = geo.action_of(x[t], target)
-            mask = geo.window_mask(np.full(t.size, s_local), x[t])
+            mask = geo.window_mask(d.obs[t], x[t])
             ok = (act >= 0) & mask[np.arange(t.size), np.maximum(act, 0)]
             t, target, act, mask = t[ok], target[ok], act[ok], mask[ok]
             hc = np.empty((t.size, COND_DIM), dtype=np.float32)

@@ -1,6 +1,6 @@
 """Builders of a run's collection pieces, shared by the agents and the collector workers: the
 flat agent's policy, demo follower, learning reward and collector; the hierarchical agent's
-levels and collector.
+levels, goal network and collector.
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ from hdtsil.config.algos import AlgoSpec
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.nets import TrajectoryPolicy
 from hdtsil.nets.ensemble import PolicyEnsemble
-from hdtsil.nets.hier import Level, ReachNet, SubgoalNet
+from hdtsil.learn.goal import GoalLearner
+from hdtsil.nets.hier import GoalNet, Level, ReachNet, SubgoalNet
 
 
 def learning_reward(algo: AlgoSpec, spec: EmbeddingSpec, count_coef: float) -> LearningReward:
@@ -189,7 +190,7 @@ def build_levels(
     device: torch.device | str = "cpu",
 ) -> tuple[SubgoalNet, ReachNet]:
     """The hierarchical agent's high and low level for ``env``'s spaces (seeds ``seed`` and
-    ``seed + 1``; ``colors``: the task's ``map_colors``)."""
+    ``seed + 1``; ``colors``: the task's ``map_colors``, of which the wall's is read)."""
     obs_shape = tuple(env.single_observation_space.shape)
     h, w = geometry.height, geometry.width
     high = SubgoalNet(
@@ -203,10 +204,71 @@ def build_levels(
     return high, low
 
 
+def build_goal_learner(
+    geometry: SubgoalGeometry, hier: HierConfig, seed: int, device: torch.device | str = "cpu"
+) -> GoalLearner:
+    """The goal network (initialised from ``seed``) and its learner (sampling from
+    ``seed + 1``), with the hierarchy's settings (``hier.goal_*``)."""
+    net = GoalNet(geometry.height, geometry.width, hier.goal_channels, seed=seed).to(device)
+    return GoalLearner(
+        net, hier.goal_memory, hier.goal_batch, hier.goal_updates, hier.goal_lr, seed + 1
+    )
+
+
 def level_modules(high: Level, low: Level) -> nn.ModuleDict:
     """The two levels as one module (``high.*``, ``low.*``): the weights the learner sends to
     collector workers."""
     return nn.ModuleDict({"high": high, "low": low})  # type: ignore[dict-item]
+
+
+def build_hierarchy_parts(
+    num_envs: int,
+    obs_space: Any,
+    geometry: SubgoalGeometry,
+    high: Level,
+    low: Level,
+    buffer: TrajectoryBuffer | None,
+    hier: HierConfig,
+    learn: bool,
+    seed: int,
+    colors: Mapping[str, Sequence[int]],
+    deterministic: bool | str = False,
+    torch_seed: int | None = None,
+    random_seed: int | None = None,
+    goal: str = "own",
+    picker: Any = None,
+) -> tuple[TwoLevelController, GoalSource]:
+    """The hierarchical agent's controller and goal source for ``num_envs`` worlds (the
+    collector's, and a user's loop's: :class:`hdtsil.collect.policy.LoopPolicy`).
+
+    With a ``buffer`` (training) the goals come from it (``hier.exploit_goal``: ``buffer``,
+    Alg. 2, or the former ``gold`` relabel); without one, by ``goal``: ``own`` (``picker``,
+    the goal network's :class:`~hdtsil.collect.hierarchy.OwnGoal`) or ``given`` (the gold the
+    observation shows). ``colors``: the task's ``map_colors``; the gold's is read only by the
+    ``gold`` relabel and the ``given`` goal. The levels sample with ``torch_seed`` (default
+    ``seed + 1``), the uniform sub-goals use ``random_seed`` (default ``seed + 2``)."""
+    mech = SubgoalMechanics(
+        geometry, num_envs, hier.goal_bonus, hier.reach_reward, hier.env_reward_scale
+    )
+    if buffer is not None:
+        mode = "buffer_gold" if hier.exploit_goal == "gold" else "buffer"
+    elif goal in ("own", "given"):
+        mode = goal
+    else:
+        raise ValueError(f"the evaluation's goal must be 'own' or 'given', got {goal!r}")
+    gold = colors.get("gold") if mode in ("buffer_gold", "given") else None
+    if mode in ("buffer_gold", "given") and gold is None:
+        raise ValueError(f"goals {mode!r} read the gold's colour: the task declares none")
+    goals = GoalSource(
+        buffer, mech, mode, gold_color=gold, gold_reward=hier.gold_reward, picker=picker
+    )
+    controller = TwoLevelController(
+        high, low, geometry, mech, obs_space,
+        seed + 1 if torch_seed is None else torch_seed,
+        seed + 2 if random_seed is None else random_seed,
+        learns=learn, deterministic=deterministic,
+    )  # fmt: skip
+    return controller, goals
 
 
 def build_hierarchy_collector(
@@ -225,22 +287,15 @@ def build_hierarchy_collector(
     deterministic: bool | str = False,
     torch_seed: int | None = None,
     random_seed: int | None = None,
+    goal: str = "own",
+    picker: Any = None,
 ) -> Collector:
     """The collector of the hierarchical agent: the two-level controller, the long-term goal
-    source (the buffer's, or zero-shot when ``buffer`` is None: the gold the observation
-    shows) and the sub-goal reward. Env i is reset with ``seed + i``; the levels sample with
-    ``torch_seed`` (default ``seed + 1``), the uniform sub-goals use ``random_seed`` (default
-    ``seed + 2``). Finished episodes go to the buffer (none without one); ``colors``: the
-    task's ``map_colors`` (the gold's)."""
-    mech = SubgoalMechanics(
-        geometry, env.num_envs, hier.goal_bonus, hier.reach_reward, hier.env_reward_scale
-    )
-    goals = GoalSource(buffer, mech, colors["gold"], hier.gold_reward, zero_shot=buffer is None)
-    controller = TwoLevelController(
-        high, low, geometry, mech, env.single_observation_space,
-        seed + 1 if torch_seed is None else torch_seed,
-        seed + 2 if random_seed is None else random_seed,
-        learns=learn, deterministic=deterministic,
+    source and the sub-goal reward (:func:`build_hierarchy_parts`). Env i is reset with
+    ``seed + i``. Finished episodes go to the buffer (none without one)."""
+    controller, goals = build_hierarchy_parts(
+        env.num_envs, env.single_observation_space, geometry, high, low, buffer, hier, learn,
+        seed, colors, deterministic, torch_seed, random_seed, goal, picker,
     )  # fmt: skip
     return Collector(
         env,

@@ -24,8 +24,10 @@ from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.plain import StateError, check_stamp, restore_generator, stamp
 
 __all__ = [
+    "GOAL_MODES",
     "Decisions",
     "GoalSource",
+    "OwnGoal",
     "SubgoalReward",
     "TwoLevelController",
     "greedy_levels",
@@ -61,16 +63,55 @@ def goal_condition(cells: np.ndarray, targets: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- goal source
 
 
+GOAL_MODES = ("buffer", "buffer_gold", "own", "given")
+"""Where a :class:`GoalSource` takes the long-term goals from."""
+
+
+class OwnGoal:
+    """The own long-term goal of an episode on any structure: the reachable cell of its first
+    frame that the goal network scores best (a learned scorer, :class:`hdtsil.nets.hier.
+    GoalNet`; reachability by the observation's wall rule, :meth:`SubgoalGeometry.reachable`).
+    The agent's own cell is never its goal; ties go to the first cell in row-major order.
+
+    Args:
+        scores: frames (k, H*s, W*s, 3) -> (k, H, W) scores (the goal network's).
+        geometry: the wall rule of the map.
+    """
+
+    def __init__(self, scores: Any, geometry: SubgoalGeometry) -> None:
+        self.scores = scores
+        self.geometry = geometry
+
+    def __call__(self, obs: np.ndarray, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(goal cells (k, 2), has goal (k,)) of agents at ``cells`` (k, 2) on frames ``obs``."""
+        k = len(cells)
+        if k == 0:
+            return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=bool)
+        reach = self.geometry.reachable(obs, cells)
+        reach[np.arange(k), cells[:, 0], cells[:, 1]] = False
+        sc = np.asarray(self.scores(obs), dtype=np.float64).reshape(k, -1)
+        sc = np.where(reach.reshape(k, -1), sc, -np.inf)
+        best = sc.argmax(axis=1)
+        goals = np.stack(np.divmod(best, self.geometry.width), axis=1).astype(np.int64)
+        return goals, reach.reshape(k, -1).any(axis=1)
+
+
 class GoalSource:
     """Long-term goals of the episodes and the sub-goal mechanics of the N worlds (a
     :class:`~hdtsil.collect.control.ConditionSource`).
 
-    ``zero_shot``: every goal is the gold's cell as the observation shows it (evaluation on
-    unseen structures; the buffer is never read). Otherwise the buffer draws, within the
-    episode's structure group, an entry by the exploit/explore rule of Alg. 2 at ``progress``;
-    the goal is its end cell, but an exploitation draw of a trajectory that found the gold
-    (total >= ``gold_reward``) aims at this episode's gold, which the observation shows. No
-    entry yet for the structure: no goal (the hierarchy explores).
+    ``mode`` (:data:`GOAL_MODES`):
+
+    - ``buffer`` (training): the buffer draws, within the episode's structure group, an entry
+      by the exploit/explore rule of Alg. 2 at ``progress``; the goal is its end cell. No
+      entry yet for the structure: no goal (the hierarchy explores).
+    - ``buffer_gold`` (training, the rule before the own-goal agent): as ``buffer``, but an
+      exploitation draw of a trajectory that found the gold (total >= ``gold_reward``) aims at
+      this episode's gold, found in the observation by ``gold_color``.
+    - ``own`` (evaluation): the goal is ``picker(first frames, start cells)`` (:class:`OwnGoal`);
+      the buffer is never read.
+    - ``given`` (evaluation, navigation with a given goal): the gold's cell as the observation
+      shows it (``gold_color``); the buffer is never read.
 
     Each env step is accounted by the :class:`SubgoalMechanics` (its ``SubgoalStep`` is the
     step's ``StepOutcome.scored``); the two-level controller proposes the sub-goals into the
@@ -81,16 +122,27 @@ class GoalSource:
         self,
         buffer: Any,
         mechanics: SubgoalMechanics,
-        gold_color: Sequence[int],
-        gold_reward: float,
-        zero_shot: bool = False,
+        mode: str = "buffer",
+        *,
+        gold_color: Sequence[int] | None = None,
+        gold_reward: float = 10.0,
+        picker: Any = None,
     ) -> None:
+        if mode not in GOAL_MODES:
+            raise ValueError(f"GoalSource: mode must be one of {GOAL_MODES}, got {mode!r}")
+        if mode in ("buffer", "buffer_gold") and buffer is None:
+            raise ValueError(f"GoalSource: mode {mode!r} draws goals from a buffer; none given")
+        if mode in ("buffer_gold", "given") and gold_color is None:
+            raise ValueError(f"GoalSource: mode {mode!r} reads the gold's colour; none given")
+        if mode == "own" and picker is None:
+            raise ValueError("GoalSource: mode 'own' needs the goal picker (OwnGoal)")
         self.buffer = buffer
         self.mech = mechanics
+        self.mode = mode
         self.height, self.width = mechanics.geometry.height, mechanics.geometry.width
-        self.gold_color = tuple(int(c) for c in gold_color)
+        self.gold_color = None if gold_color is None else tuple(int(c) for c in gold_color)
         self.gold_reward = float(gold_reward)
-        self.zero_shot = bool(zero_shot)
+        self.picker = picker
         n = mechanics.num_envs
         self.exploit = np.zeros(n, dtype=bool)
         self.had_goal = np.zeros(n, dtype=bool)
@@ -98,14 +150,25 @@ class GoalSource:
         self.episode_goal = np.zeros((n, 2), dtype=np.int64)
         """(N, 2) the long-term goal each running episode started with."""
 
+    @property
+    def zero_shot(self) -> bool:
+        """Goals without the buffer (an evaluation's)."""
+        return self.mode in ("own", "given")
+
     def draw(
         self, start_emb: np.ndarray, obs: np.ndarray, progress: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(goal cells (k, 2), has goal (k,), exploit (k,)) for k starting episodes."""
         k = len(start_emb)
-        gold = visible_cells(obs, self.gold_color, self.height, self.width)
-        if self.zero_shot:
+        if self.mode == "own":
+            cells = cells_from_embedding(start_emb, self.height, self.width)
+            goals, has = self.picker(obs, cells)
+            return goals, has, np.ones(k, dtype=bool)
+        if self.mode == "given":
+            gold = visible_cells(obs, self.gold_color, self.height, self.width)
             return gold, (gold >= 0).all(axis=1), np.ones(k, dtype=bool)
+        relabel = self.mode == "buffer_gold"
+        gold = visible_cells(obs, self.gold_color, self.height, self.width) if relabel else None
         demos = self.buffer.sample(k, progress, start_embeddings=start_emb)
         goals = np.zeros((k, 2), dtype=np.int64)
         has = np.zeros(k, dtype=bool)
@@ -114,7 +177,10 @@ class GoalSource:
             if d.is_zero:
                 continue
             exploit[i] = d.exploit
-            if d.exploit and d.total_reward >= self.gold_reward and (gold[i] >= 0).all():
+            if (
+                gold is not None and d.exploit and d.total_reward >= self.gold_reward
+                and (gold[i] >= 0).all()
+            ):  # fmt: skip
                 goals[i] = gold[i]
             else:
                 goals[i] = cells_from_embedding(d.embeddings[-1], self.height, self.width)
@@ -360,7 +426,7 @@ class TwoLevelController:
 
     Args:
         high, low: the level networks.
-        geometry: sub-goal windows of the env's structures (local structure indices).
+        geometry: sub-goal windows and their valid cells (read off the observed map).
         mechanics: the goal source's sub-goal mechanics of the env's N worlds.
         obs_space: the env's single observation space (the decisions keep the maps).
         torch_seed: the levels' sampler (one torch generator for both).
@@ -398,6 +464,7 @@ class TwoLevelController:
         self.rng = np.random.default_rng(int(random_seed))
         self.num_envs = 0
         self.structure = np.zeros(0, dtype=np.int64)
+        """Unused (-1), kept in the state for the checkpoints of earlier versions."""
         self.log = DecisionLog(0, self.obs_shape, self.obs_dtype, geometry.num_actions)
         self.subgoals = self.reached = 0
 
@@ -419,7 +486,7 @@ class TwoLevelController:
         return self.high.demo_cache()
 
     def on_new_demos(self, starts: EpisodeStarts, demos: Sequence[Any]) -> None:
-        self.structure[starts.ids] = starts.structure
+        pass  # nothing of the env's structure is read: the masks come from the observation
 
     def on_step(self, t_in_episode: np.ndarray) -> None:
         pass
@@ -430,7 +497,7 @@ class TwoLevelController:
         if not due.any():
             return
         ids = np.flatnonzero(due)
-        masks = self.geometry.window_mask(self.structure[ids], cells[ids])
+        masks = self.geometry.window_mask(obs[ids], cells[ids])
         actions = np.empty(ids.size, dtype=np.int64)
         by_policy = cond.goal_active[ids]
         if by_policy.any():
@@ -498,7 +565,7 @@ class TwoLevelController:
                 assert obs is not None
                 es, js = worlds[need], last[need]
                 cells = cells_from_embedding(emb[es], self.height, self.width)
-                masks = self.geometry.window_mask(self.structure[es], cells)
+                masks = self.geometry.window_mask(obs[es], cells)
                 goal = goal_condition(cells, cond.goal[es])
                 next_v[js] = self.high.value(obs[es], goal, masks).cpu().numpy()
         out = Decisions(

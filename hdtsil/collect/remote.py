@@ -110,7 +110,9 @@ class CollectorWorker:
         env_seed = seeds.env + self.index * n  # env i of the run gets seeds.env + i
         self.policy: torch.nn.Module | None = None
         if algo.agent == "hierarchical":
-            geometry = SubgoalGeometry(tuple(task.structures), a.hier.horizon)
+            geometry = SubgoalGeometry.for_structures(
+                tuple(task.structures), a.hier.horizon, dict(task.map_colors)["wall"]
+            )
             high, low = build_levels(
                 env, geometry, a.hier, seeds.policy_init, dict(task.map_colors)
             )

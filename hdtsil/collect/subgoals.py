@@ -1,11 +1,11 @@
 """The sub-goal mechanics of the hierarchical agent (Appendix C.9), vectorised over N worlds.
 
 :class:`SubgoalGeometry`: the high level's action space, the cells of the window around the
-agent and which of them are valid; :class:`SubgoalMechanics`: when sub-goals end and both
-levels' rewards. One implementation serves the agent's collector
+agent and which of them are valid, read off the observed map; :class:`SubgoalMechanics`: when
+sub-goals end and both levels' rewards. One implementation serves the agent's collector
 (:mod:`hdtsil.agents.hierarchical`) and the PettingZoo view (:mod:`tasks.hierarchy_env`); a
-test checks they agree step for step. Cells are ``(row, col)`` int64 pairs; a structure index
-picks the world's terrain. The rules: docs/hierarchy.md, "The decision process".
+test checks they agree step for step. Cells are ``(row, col)`` int64 pairs. The rules:
+docs/hierarchy.md, "The decision process".
 """
 
 from __future__ import annotations
@@ -16,8 +16,6 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from hdtsil.state.check import checked_arrays
-from maze_generator.planner import step_distances
-from maze_generator.structure import Structure
 
 __all__ = ["SubgoalGeometry", "SubgoalMechanics", "SubgoalStep", "cells_from_embedding"]
 
@@ -31,54 +29,119 @@ def cells_from_embedding(emb: np.ndarray, height: int, width: int) -> np.ndarray
 
 
 class SubgoalGeometry:
-    """Window offsets and, per structure and cell, which window cells are valid sub-goals.
+    """Window offsets and which window cells are valid sub-goals, read off the observation.
 
     Every sub-goal is a cell in the ``(2c+1) x (2c+1)`` window around the agent, action
     ``w = (dr + c) * (2c + 1) + (dc + c)`` for the offset ``(dr, dc)``. Only cells the agent
-    can reach in 1 to c steps (fewest steps, walls blocking; the map is in the observation)
-    are valid (:meth:`window_mask`): a valid sub-goal can always be reached before its c steps
-    run out, and the current cell (0 steps) is never one."""
+    can reach in 1 to c steps (fewest steps, walls blocking) are valid (:meth:`window_mask`):
+    a valid sub-goal can always be reached before its c steps run out, and the current cell
+    (0 steps) is never one.
 
-    def __init__(self, structures: Sequence[Structure], radius: int) -> None:
-        if not structures:
-            raise ValueError("SubgoalGeometry needs at least one structure")
+    Reachability comes from the frame the agent sees, by one documented rule on wall pixels
+    (docs/hierarchy.md, "Reachability from the observation"): a cell is a wall when its pixel
+    (the top-left one of its ``rgb_scale`` square) has the task's wall colour
+    (``TaskSpec.map_colors["wall"]``); every other cell is passable, and so is nothing beyond
+    the map's border. The fewest steps are then a breadth-first search over the passable
+    cells; within c steps it never leaves the window, so the search runs on the window alone.
+
+    Args:
+        height, width: the map's cells.
+        radius: c, the sub-goal horizon.
+        wall_rgb: the wall colour of the map image.
+    """
+
+    def __init__(self, height: int, width: int, radius: int, wall_rgb: Sequence[int]) -> None:
         if isinstance(radius, bool) or not isinstance(radius, int | np.integer) or radius < 1:
             raise ValueError(f"SubgoalGeometry: radius (c) must be an int >= 1, got {radius!r}")
-        shapes = {s.shape for s in structures}
-        if len(shapes) != 1:
-            raise ValueError(f"SubgoalGeometry: structures of different shapes {sorted(shapes)}")
-        self.height, self.width = shapes.pop()
+        if int(height) < 1 or int(width) < 1:
+            raise ValueError(f"SubgoalGeometry: a map of {height}x{width} cells")
+        wall = tuple(int(v) for v in wall_rgb)
+        if len(wall) != 3 or not all(0 <= v <= 255 for v in wall):
+            raise ValueError(f"SubgoalGeometry: wall_rgb must be three values in 0..255, got {wall_rgb!r}")
+        self.height, self.width = int(height), int(width)
+        self.wall_rgb = wall
         self.radius = c = int(radius)
         self.side = side = 2 * c + 1
         dr, dc = np.divmod(np.arange(side * side), side)
         self.offsets = np.stack([dr - c, dc - c], axis=1).astype(np.int64)
         """(W2, 2) (d_row, d_col) of each window action."""
-        h, w = self.height, self.width
-        cells = [(r, q) for r in range(h) for q in range(w)]
-        valid = np.zeros((len(structures), h * w, side * side), dtype=bool)
-        for s, st in enumerate(structures):
-            dist = step_distances(st, cells).reshape(h * w, h, w)  # (from, H, W), -1 unreachable
-            pad = np.full((h * w, h + 2 * c, w + 2 * c), -1, dtype=np.int64)
-            pad[:, c : c + h, c : c + w] = dist
-            rows, cols = np.divmod(np.arange(h * w), w)
-            win = pad[
-                np.arange(h * w)[:, None],
-                rows[:, None] + self.offsets[None, :, 0] + c,
-                cols[:, None] + self.offsets[None, :, 1] + c,
-            ]  # (from, W2): steps from the cell to each window cell
-            valid[s] = (win >= 1) & (win <= c)
-        self.valid = valid
-        """(S, H*W, W2) bool: window cell w is a valid sub-goal from cell k of structure s."""
+
+    @classmethod
+    def for_structures(
+        cls, structures: Sequence[Any], radius: int, wall_rgb: Sequence[int]
+    ) -> SubgoalGeometry:
+        """The geometry of a suite's maps (only their common shape is read)."""
+        if not structures:
+            raise ValueError("SubgoalGeometry needs at least one structure")
+        shapes = {tuple(s.shape) for s in structures}
+        if len(shapes) != 1:
+            raise ValueError(f"SubgoalGeometry: structures of different shapes {sorted(shapes)}")
+        h, w = shapes.pop()
+        return cls(h, w, radius, wall_rgb)
+
+    def passable(self, obs: np.ndarray) -> np.ndarray:
+        """(N, H, W) bool: the cells of RGB frames ``obs`` (N, H*s, W*s, 3) that are not walls."""
+        obs = np.asarray(obs)
+        if obs.ndim != 4 or obs.shape[-1] != 3:
+            raise ValueError(f"SubgoalGeometry: frames of shape {obs.shape}, expected (N, H*s, W*s, 3)")
+        s = obs.shape[1] // self.height
+        if s < 1 or obs.shape[1] != self.height * s or obs.shape[2] != self.width * s:
+            raise ValueError(
+                f"SubgoalGeometry: frames of {obs.shape[1]}x{obs.shape[2]} pixels are not a "
+                f"{self.height}x{self.width} map"
+            )
+        cells = obs[:, ::s, ::s, :] if s > 1 else obs
+        return ~(cells == np.asarray(self.wall_rgb, dtype=obs.dtype)).all(axis=-1)
+
+    def window_mask(self, obs: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """(N, W2) bool valid sub-goals of agents at ``cells`` (N, 2) on frames ``obs``."""
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        free = self.passable(obs)
+        n, c, side = len(cells), self.radius, self.side
+        if n == 0:
+            return np.zeros((0, side * side), dtype=bool)
+        pad = np.zeros((n, self.height + 2 * c, self.width + 2 * c), dtype=bool)
+        pad[:, c : c + self.height, c : c + self.width] = free
+        rows = cells[:, 0:1, None] + np.arange(side)[None, :, None]
+        cols = cells[:, 1:2, None] + np.arange(side)[None, None, :]
+        win = pad[np.arange(n)[:, None, None], rows, cols]  # (N, side, side) passable
+        reach = np.zeros_like(win)
+        reach[:, c, c] = True
+        for _ in range(c):  # breadth-first: the cells within k steps after round k
+            grow = reach.copy()
+            grow[:, 1:, :] |= reach[:, :-1, :]
+            grow[:, :-1, :] |= reach[:, 1:, :]
+            grow[:, :, 1:] |= reach[:, :, :-1]
+            grow[:, :, :-1] |= reach[:, :, 1:]
+            reach = grow & win
+            reach[:, c, c] = True
+        reach[:, c, c] = False
+        return reach.reshape(n, side * side)
+
+    def reachable(self, obs: np.ndarray, cells: np.ndarray) -> np.ndarray:
+        """(N, H, W) bool: the cells of frames ``obs`` an agent at ``cells`` (N, 2) can reach
+        in any number of steps (the same wall rule; the agent's own cell included)."""
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        free = self.passable(obs)
+        n = len(cells)
+        reach = np.zeros_like(free)
+        reach[np.arange(n), cells[:, 0], cells[:, 1]] = True
+        while True:
+            grow = reach.copy()
+            grow[:, 1:, :] |= reach[:, :-1, :]
+            grow[:, :-1, :] |= reach[:, 1:, :]
+            grow[:, :, 1:] |= reach[:, :, :-1]
+            grow[:, :, :-1] |= reach[:, :, 1:]
+            grow &= free
+            grow[np.arange(n), cells[:, 0], cells[:, 1]] = True
+            if np.array_equal(grow, reach):
+                return reach
+            reach = grow
 
     @property
     def num_actions(self) -> int:
         """Size of the high level's action space, (2c + 1)^2."""
         return self.side * self.side
-
-    def window_mask(self, structure: np.ndarray, cells: np.ndarray) -> np.ndarray:
-        """(N, W2) bool valid sub-goals of agents at ``cells`` (N, 2) in ``structure`` (N,)."""
-        k = cells[:, 0] * self.width + cells[:, 1]
-        return self.valid[np.asarray(structure, dtype=np.int64), k]
 
     def target(self, cells: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """(N, 2) sub-goal cells of window ``actions`` (N,) taken at ``cells``."""

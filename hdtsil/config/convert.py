@@ -138,6 +138,9 @@ def from_dict(cls: type, data: Mapping[str, Any], prefix: str = "") -> Any:
             return custom(dict(data))
         except (TypeError, ValueError) as exc:
             raise ConfigError(f"{prefix or cls.__name__}: {exc}") from None
+    upgrade = getattr(cls, "upgrade_dict", None)
+    if callable(upgrade):  # a section written by an earlier version, read as this one reads it
+        data = upgrade(data)
     hints = _hints(cls)
     names = {f.name for f in fields(cls) if f.init}
     unknown = set(data) - names

@@ -139,9 +139,29 @@ class HierConfig:
     """Low-level reward on the step the agent reaches its sub-goal."""
     env_reward_scale: float = 0.1
     """Factor on the environment reward in the high level's reward."""
+    exploit_goal: str = "buffer"
+    """The long-term goal of a training episode drawn for exploitation: ``buffer`` (the end
+    cell of the structure's best buffer entry, Alg. 2, as the paper's) or ``gold`` (the
+    former rule, runs before the own-goal agent: a trajectory that found the gold, total >=
+    ``gold_reward``, aims at the gold the observation shows, by its colour)."""
     gold_reward: float = 10.0
-    """A stored trajectory whose total reaches this found the gold: exploitation then aims at
-    the gold the observation shows (its cell varies per episode)."""
+    """With ``exploit_goal = gold``: a stored trajectory whose total reaches this found the
+    gold."""
+    goal: str = "own"
+    """The long-term goal of an evaluation (periodic and ``HierarchicalDTSIL.evaluate``'s
+    default): ``own`` (the goal network's best-scored reachable cell of the episode's first
+    frame) or ``given`` (the gold's cell read off the observation by its colour: navigation
+    with a given goal, the protocol before the own-goal agent)."""
+    goal_channels: int = 16
+    """Feature channels of the goal network (the own goal's cell scorer)."""
+    goal_memory: int = 4096
+    """Finished training episodes the goal network learns from (the most recent)."""
+    goal_batch: int = 256
+    """Episodes per update of the goal network."""
+    goal_updates: int = 4
+    """Updates of the goal network per iteration."""
+    goal_lr: float = 1e-3
+    """Adam's step size for the goal network."""
     sl_samples: int = 256
     """States per supervised update of each level (from buffer trajectories, C.9)."""
     eval_every: int = 0
@@ -157,7 +177,8 @@ class HierConfig:
 
     def __post_init__(self) -> None:
         c = type(self)
-        for name in ("horizon", "iterations", "channels", "low_units", "sl_samples"):
+        for name in ("horizon", "iterations", "channels", "low_units", "sl_samples",
+                     "goal_channels", "goal_memory", "goal_batch"):  # fmt: skip
             _require(getattr(self, name) >= 1, c, name, "must be >= 1", getattr(self, name))
         _require(self.eval_every >= 0, c, "eval_every", "must be >= 0", self.eval_every)
         _require(self.eval_episodes >= 1, c, "eval_episodes", "must be >= 1", self.eval_episodes)
@@ -166,8 +187,41 @@ class HierConfig:
             self.eval_greedy in ("none", "high", "low", "both"), c, "eval_greedy",
             "must be one of none, high, low, both", self.eval_greedy,
         )  # fmt: skip
-        for name in ("goal_bonus", "reach_reward", "env_reward_scale"):
+        for name in ("goal_bonus", "reach_reward", "env_reward_scale", "goal_updates"):
             _require(getattr(self, name) >= 0, c, name, "must be >= 0", getattr(self, name))
+        _require(
+            self.exploit_goal in ("buffer", "gold"), c, "exploit_goal", "must be buffer or gold",
+            self.exploit_goal,
+        )  # fmt: skip
+        _require(self.goal in ("own", "given"), c, "goal", "must be own or given", self.goal)
+        _require(self.goal_lr > 0, c, "goal_lr", "must be > 0", self.goal_lr)
+        _require(
+            self.goal_batch <= self.goal_memory, c, "goal_batch", "must be <= goal_memory",
+            self.goal_batch,
+        )  # fmt: skip
+
+    @classmethod
+    def upgrade_dict(cls, data: Mapping[str, Any]) -> dict[str, Any]:
+        """A ``hier`` section as this version reads it (called by ``from_dict`` before the
+        fields are read). A section with every field of the version before the own-goal agent
+        (2026-12-22) and none of its new ones was written by that version: it keeps that
+        version's rules (``exploit_goal = gold``, ``goal = given``), so that such a run resumes
+        and evaluates as it was trained."""
+        out = dict(data)
+        if _BEFORE_OWN_GOAL <= set(out) and not set(out) & _OWN_GOAL_FIELDS:
+            out["exploit_goal"], out["goal"] = "gold", "given"
+        return out
+
+
+_BEFORE_OWN_GOAL = frozenset(
+    {"horizon", "iterations", "channels", "reward_floor", "low_units", "goal_bonus",
+     "reach_reward", "env_reward_scale", "gold_reward", "sl_samples", "eval_every",
+     "eval_task", "eval_episodes", "eval_greedy"}
+)  # fmt: skip
+_OWN_GOAL_FIELDS = frozenset(
+    {"exploit_goal", "goal", "goal_channels", "goal_memory", "goal_batch", "goal_updates",
+     "goal_lr"}
+)  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -664,3 +664,36 @@ class ReachNet(_Level):
         target.scatter_(1, (dr * s + dc)[:, None], (cond[:, 4] > 0.5).float()[:, None])
         z = self.body(torch.cat([win.flatten(1), target], dim=1))
         return self.pi(z), self.v(z).squeeze(-1)
+
+
+class GoalNet(nn.Module):
+    """The long-term goal's scorer: every cell of an episode's first frame gets the return an
+    episode that ends on that cell is expected to have.
+
+    Three convolutions over the map read as one pixel per cell (3x3, 3x3, then 1x1 to one
+    score per cell), so a score depends on what a cell and its neighbours show, the same way
+    on every map: what is learned is which cells end good episodes, from the agent's own
+    episodes (:class:`hdtsil.learn.goal.GoalLearner`). The hierarchy's long-term goal on a
+    structure it has no buffer entry for is the best-scored reachable cell
+    (:class:`hdtsil.collect.hierarchy.OwnGoal`); docs/hierarchy.md, "The own goal"."""
+
+    def __init__(self, height: int, width: int, channels: int = 16, seed: int = 0) -> None:
+        super().__init__()
+        self.height, self.width = int(height), int(width)
+        ch = int(channels)
+        self.body = nn.Sequential(
+            nn.Conv2d(3, ch, 3, padding=1), nn.ReLU(), nn.Conv2d(ch, ch, 3, padding=1), nn.ReLU()
+        )
+        self.head = nn.Conv2d(ch, 1, 1)
+        gen = torch.Generator().manual_seed(int(seed))
+        _init(self, gen)
+        nn.init.orthogonal_(self.head.weight, 0.1, generator=gen)
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def forward(self, obs: Tensor) -> Tensor:
+        """(B, H, W) scores of (B, H*s, W*s, 3) uint8 frames."""
+        x = map_cells(obs, self.height, self.width)
+        return self.head(self.body(x)).squeeze(1)

@@ -35,6 +35,7 @@ from maze_generator.io import loads
 from maze_generator.planner import optimal_return
 from maze_generator.scoring import score_episodes
 from tasks import default_config
+from tasks.apple_gold import PALETTE
 
 ROOT = Path(__file__).resolve().parents[2]
 WALL = dict(tasks.resolve("train12").map_colors)["wall"]
@@ -50,6 +51,21 @@ SMALL = loads(
 """,
     "<small>",
 )
+
+
+def frames(structure, cells, gold=None, scale: int = 1) -> np.ndarray:
+    """(N, H*s, W*s, 3) frames of ``structure`` with the agent at each of ``cells``, the
+    apples uneaten and the gold on ``gold`` (default: its first gold cell), painted as the
+    env paints them."""
+
+    codes = structure.grid.copy()  # wall, floor, rock, apple codes are the palette's first 4
+    codes[tuple(gold or structure.gold_cells[0])] = 4
+    out = []
+    for r, c in np.asarray(cells).reshape(-1, 2):
+        k = codes.copy()
+        k[r, c] = 5
+        out.append(np.repeat(np.repeat(PALETTE[k], scale, axis=0), scale, axis=1))
+    return np.stack(out)
 
 
 def tiny_config(task: str = "train12", **extra: str):
@@ -73,9 +89,9 @@ def tiny_config(task: str = "train12", **extra: str):
 
 
 def test_window_mask_is_fewest_steps_within_c():
-    g = SubgoalGeometry([SMALL], radius=2)
+    g = SubgoalGeometry.for_structures([SMALL], 2, WALL)
     assert g.num_actions == 25
-    mask = g.window_mask(np.array([0]), np.array([[1, 1]]))[0]
+    mask = g.window_mask(frames(SMALL, [[1, 1]]), np.array([[1, 1]]))[0]
     valid = {tuple(g.offsets[a]) for a in np.flatnonzero(mask)}
     # from (1, 1): (1, 2) 1 step, (2, 1) 1, (2, 2) 2, (3, 1) 2, (2, 3) the door is 3 steps
     assert valid == {(0, 1), (1, 0), (1, 1), (2, 0)}
@@ -85,14 +101,15 @@ def test_window_mask_is_fewest_steps_within_c():
     assert g.action_of(np.array([[1, 1]]), np.array([[1, 5]]))[0] == -1  # outside the window
     # (1, 2) -> (1, 4): two columns apart but 4 steps through the door
     for c, ok in ((3, False), (4, True)):
-        gc = SubgoalGeometry([SMALL], radius=c)
+        gc = SubgoalGeometry.for_structures([SMALL], c, WALL)
         here, there = np.array([[1, 2]]), np.array([[1, 4]])
-        assert gc.window_mask(np.array([0]), here)[0][gc.action_of(here, there)[0]] == ok
+        assert gc.window_mask(frames(SMALL, here), here)[0][gc.action_of(here, there)[0]] == ok
 
 
 def test_random_actions_are_uniform_over_valid():
-    g = SubgoalGeometry([SMALL], radius=2)
-    mask = g.window_mask(np.zeros(4000, dtype=np.int64), np.tile([[1, 1]], (4000, 1)))
+    g = SubgoalGeometry.for_structures([SMALL], 2, WALL)
+    here = np.tile([[1, 1]], (4000, 1))
+    mask = g.window_mask(frames(SMALL, here), here)
     a = g.random_actions(mask, np.random.default_rng(0))
     assert mask[np.arange(4000), a].all()
     counts = np.bincount(a, minlength=25)[mask[0]]
@@ -103,7 +120,7 @@ def test_random_actions_are_uniform_over_valid():
 
 
 def test_mechanics_rewards_and_endings():
-    g = SubgoalGeometry([SMALL], radius=2)
+    g = SubgoalGeometry.for_structures([SMALL], 2, WALL)
     m = SubgoalMechanics(g, 2, goal_bonus=1.0, reach_reward=1.0, env_reward_scale=0.1)
     m.set_goals(np.array([0, 1]), np.array([[2, 2], [1, 5]]), np.array([True, False]))
     assert m.due.all()
