@@ -359,7 +359,7 @@ def apple_gold_rollout(
         agent.iterate()
     finally:
         loop.ppo_update = update
-    return agent.policy, agent.optimizer, seen[0]
+    return agent.net, agent.optimizer, seen[0]
 
 
 def bench_attention(args: argparse.Namespace) -> None:

@@ -68,7 +68,7 @@ def main() -> None:
     load_before = os.getloadavg()
 
     agent = FlatDTSIL.load(args.run_dir)
-    pol = agent.policy
+    pol = agent.net
     m1 = agent.config.agent.imitation.part_len + 1
     gen = torch.Generator().manual_seed(0)
     demo = np.zeros((1, m1, 3), np.float32)

@@ -32,9 +32,16 @@ from hdtsil.agents.learner import (
 )
 from hdtsil.agents.members import MemberRecords
 from hdtsil.buffer import TrajectoryBuffer
-from hdtsil.collect.build import build_collector, build_policy, collector_options, make_follower
+from hdtsil.collect.build import (
+    build_collector,
+    build_flat_parts,
+    build_policy,
+    collector_options,
+    make_follower,
+)
 from hdtsil.collect.collector import Collector
 from hdtsil.collect.imitation import DemoFollower
+from hdtsil.collect.policy import LoopPolicy
 from hdtsil.collect.remote import RemoteCollector
 from hdtsil.collect.subgoals import cells_from_embedding
 from hdtsil.config import (
@@ -211,19 +218,19 @@ class FlatDTSIL(AgentBase):
         follower = (
             self._make_follower(a.num_envs) if self.algo.uses_demo and not cfg.collectors else None
         )
-        self.policy: TrajectoryPolicy | PolicyEnsemble | None = None
+        self.net: TrajectoryPolicy | PolicyEnsemble | None = None
         self.optimizer: torch.optim.Optimizer | None = None
         sil_buffer = None
         if self.algo.learns:
-            self.policy = build_policy(spec, env, a, self.algo, seeds.policy_init, self.device)
-            self.optimizer = make_optimizer(self.policy, a.ppo)
+            self.net = build_policy(spec, env, a, self.algo, seeds.policy_init, self.device)
+            self.optimizer = make_optimizer(self.net, a.ppo)
             if self.algo.sil:
                 sil_buffer = SILBuffer(
                     a.sil,
                     spec.dim,
-                    action_shape=self.policy.action_shape,
-                    obs_shape=self.policy.obs_shape,
-                    hidden_size=self.policy.hidden_size,
+                    action_shape=self.net.action_shape,
+                    obs_shape=self.net.obs_shape,
+                    hidden_size=self.net.hidden_size,
                     seed=seeds.sil,
                     obs_dtype=env.single_observation_space.dtype,
                 )
@@ -243,14 +250,14 @@ class FlatDTSIL(AgentBase):
             close = getattr(env, "close", None)
             if callable(close):
                 close()
-            self.collector = RemoteCollector(self.task, cfg, self.buffer, self.policy)
+            self.collector = RemoteCollector(self.task, cfg, self.buffer, self.net)
         else:
             self.collector = build_collector(
                 env,
                 spec,
                 self.algo,
                 self.buffer,
-                self.policy,
+                self.net,
                 follower,
                 env_seed=seeds.env,
                 action_seed=seeds.action,
@@ -258,11 +265,11 @@ class FlatDTSIL(AgentBase):
                 **opts,
             )
         levels = []
-        if self.policy is not None and self.optimizer is not None:
+        if self.net is not None and self.optimizer is not None:
             update = ppo_update
             if self.algo.update == "svpg":
                 update = partial(svpg_update, temperature=a.svpg.temperature)
-            levels.append(PPOLevel("policy", self.policy, self.optimizer, update=update))
+            levels.append(PPOLevel("policy", self.net, self.optimizer, update=update))
         self.learner = Learner(
             levels,
             a,
@@ -380,13 +387,13 @@ class FlatDTSIL(AgentBase):
         ``demo_mask`` (B, m+1) the demonstration parts (the empty demo when None), ``reset``
         (B,) zeroes the state first (episode start, demo-part switch).
         """
-        if self.policy is None:
+        if self.net is None:
             raise RuntimeError(f"algo {self.algo.name} has no policy to act with")
         emb = np.asarray(embedding, dtype=np.float32)
         if emb.ndim == 1:
             emb = emb[None]
         b = emb.shape[0]
-        h = self.policy.initial_state(b) if state is None else state
+        h = self.net.initial_state(b) if state is None else state
         if self.algo.policy_sees_demo and demo is None:
             m1 = self.config.agent.imitation.part_len + 1
             demo = np.zeros((b, m1, self.spec.dim), dtype=np.float32)
@@ -395,7 +402,7 @@ class FlatDTSIL(AgentBase):
             demo = demo_mask = None
         reset = np.zeros(b, dtype=bool) if reset is None else np.asarray(reset, dtype=bool)
         use_obs = None if self.config.agent.net.encoder == "none" else obs
-        out = self.policy.act(
+        out = self.net.act(
             use_obs,
             emb,
             demo,
@@ -406,6 +413,31 @@ class FlatDTSIL(AgentBase):
             deterministic=deterministic,
         )
         return out.action.cpu().numpy(), out.h
+
+    def policy(self, exploit: bool = True, greedy: bool = False, seed: int = 0) -> LoopPolicy:
+        """The agent acting in a user's own loop over one env of its task (made with the run's
+        task options, e.g. ``agent.task.make_env(**agent.task.env_options(agent.config.
+        task_options))``): ``pi.reset(obs, info)`` at an episode's start draws its
+        demonstration from a copy of the buffer (an exploitation one with ``exploit``, else
+        by the schedule at the current progress), ``pi.act(obs, info)`` before every step
+        follows it part by part and keeps the recurrent state, from the observation and
+        ``info["embedding"]`` alone. ``greedy``: the most probable action; ``seed``: its
+        samplers (actions ``seed + 1``, random ones ``seed + 2``)."""
+        if isinstance(self.net, PolicyEnsemble):
+            raise ValueError(
+                "policy(): SVPG's policies each act for N/K envs of a vector env; a one-env "
+                "loop is not offered"
+            )
+        follower = self._make_follower(1) if self.algo.uses_demo else None
+        controller, demos = build_flat_parts(
+            self.collector.action_space, self.algo, self.buffer.copy(), self.net, follower,
+            self.obs_input, int(seed) + 1, int(seed) + 2, bool(greedy),
+            self.random_after_demo, self.random_hold,
+        )  # fmt: skip
+        return LoopPolicy(
+            controller, demos, self.obs_input, emb_dim=self.spec.dim,
+            progress=1.0 if exploit else self.progress,
+        )  # fmt: skip
 
     def evaluate(
         self,
@@ -438,8 +470,8 @@ class FlatDTSIL(AgentBase):
                 f"the agent was built for {self.spec.dim} ({self.task.name!r})"
             )
         num_envs, per_env = eval_envs(num_episodes, a.num_envs)
-        if self.policy is not None:
-            self.policy.clear_demo_cache()
+        if self.net is not None:
+            self.net.clear_demo_cache()
         env = _GoldAtStart(self._make_env(task, num_envs))
         if env.single_action_space != self.collector.action_space:
             raise ValueError(
@@ -453,7 +485,7 @@ class FlatDTSIL(AgentBase):
             self.spec,
             self.algo,
             buffer,
-            self.policy,
+            self.net,
             follower,
             num_steps=a.rollout_steps,
             count_coef=0.0,
@@ -493,8 +525,8 @@ class FlatDTSIL(AgentBase):
                          start, gold, None if gold is None or end is None
                          else bool(tuple(gold) == end), fe.structure)
                     )  # fmt: skip
-        if self.policy is not None:
-            self.policy.clear_demo_cache()
+        if self.net is not None:
+            self.net.clear_demo_cache()
         rows = [r for p in per for r in p]
         cols = list(zip(*rows, strict=True))
         known = all(r[4] is not None and r[5] is not None for r in rows)
@@ -524,7 +556,7 @@ class FlatDTSIL(AgentBase):
         return Checkpoint(
             config=to_dict(self.config),
             counters={"env_steps": self.env_steps, "updates": self.updates},
-            policy=self.policy.state_dict() if self.policy is not None else {},
+            policy=self.net.state_dict() if self.net is not None else {},
             optimizer=self.optimizer.state_dict() if self.optimizer is not None else {},
             state=state,
             extra={"elapsed": self.elapsed},
@@ -532,8 +564,8 @@ class FlatDTSIL(AgentBase):
 
     def _restore(self, ckpt: Checkpoint) -> None:
         state = ckpt.state
-        if self.policy is not None:
-            self.policy.load_state_dict(ckpt.policy)
+        if self.net is not None:
+            self.net.load_state_dict(ckpt.policy)
         if self.optimizer is not None:
             self.optimizer.load_state_dict(ckpt.optimizer)
         self.buffer.load_state_dict(state["buffer"])  # the collector and learner hold it

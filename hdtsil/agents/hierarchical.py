@@ -184,9 +184,7 @@ class HierarchicalDTSIL(AgentBase):
         )
         self.high = _Level(HIGH, high, make_optimizer(high, a.ppo))
         self.low = _Level(LOW, low, make_optimizer(low, a.ppo))
-        self.goal_learner = build_goal_learner(
-            self.geometry, h, seeds.policy_init + 2, self.device
-        )
+        self.goal_learner = build_goal_learner(self.geometry, h, seeds.policy_init + 2, self.device)
         """The goal network and what it learns from: the own long-term goal (evaluation)."""
         self.goal_never_trained = False
         """Restored from a checkpoint written before the goal network existed."""
@@ -487,7 +485,10 @@ class HierarchicalDTSIL(AgentBase):
         h = self.config.agent.hier
         task = tasks.resolve(h.eval_task)
         res = self.evaluate(
-            h.eval_episodes, task=task, seed=1_000_003 + self.updates, greedy=h.eval_greedy,
+            h.eval_episodes,
+            task=task,
+            seed=1_000_003 + self.updates,
+            greedy=h.eval_greedy,
             goal=h.goal,
         )
         s = score_zero_shot(task.structures, res)

@@ -30,9 +30,9 @@ from hdtsil.collect.subgoals import SubgoalGeometry, SubgoalMechanics
 from hdtsil.config import AgentConfig, HierConfig
 from hdtsil.config.algos import AlgoSpec
 from hdtsil.embedding import EmbeddingSpec
+from hdtsil.learn.goal import GoalLearner
 from hdtsil.nets import TrajectoryPolicy
 from hdtsil.nets.ensemble import PolicyEnsemble
-from hdtsil.learn.goal import GoalLearner
 from hdtsil.nets.hier import GoalNet, Level, ReachNet, SubgoalNet
 
 
@@ -65,34 +65,12 @@ def build_collector(
     random_after_demo: bool = False,
     random_hold: int = 1,
 ) -> Collector:
-    """The collector of a flat method: its controller, demo source and learning reward.
-
-    The policy acts for every method that learns (conditioned on the demo part when the method
-    is demo-conditioned; with ``random_after_demo``, uniform random actions once the
-    demonstration is completed, each draw held for ``random_hold`` steps); DTRA replays the
-    demo's actions, then acts at random. Every method hands its finished episodes to the
-    buffer.
-    """
-    if algo.uses_demo and follower is None:
-        raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
-    if algo.actor == "policy":
-        if policy is None:
-            raise ValueError(f"algo {algo.name} acts with a policy: none given")
-        kw = {
-            "use_obs": obs_input,
-            "sees_condition": algo.policy_sees_demo,
-            "deterministic": deterministic,
-        }
-        if random_after_demo and algo.uses_demo:
-            controller: Any = RandomAfterDemoController(
-                policy, action_seed, action_space=env.single_action_space,
-                random_seed=random_seed, hold=random_hold, **kw,
-            )  # fmt: skip
-        else:
-            controller = PolicyController(policy, action_seed, **kw)
-    else:
-        controller = ReplayRandomController(env.single_action_space, random_seed)
-    demos = DemoSource(buffer, follower) if algo.uses_demo and follower is not None else None
+    """The collector of a flat method: its controller, demo source and learning reward
+    (:func:`build_flat_parts`). Every method hands its finished episodes to the buffer."""
+    controller, demos = build_flat_parts(
+        env.single_action_space, algo, buffer, policy, follower, obs_input, action_seed,
+        random_seed, deterministic, random_after_demo, random_hold,
+    )  # fmt: skip
     col = Collector(
         env,
         spec,
@@ -110,6 +88,50 @@ def build_collector(
     if algo.sil:
         col.record_hidden()
     return col
+
+
+def build_flat_parts(
+    action_space: Any,
+    algo: AlgoSpec,
+    buffer: TrajectoryBuffer,
+    policy: TrajectoryPolicy | None,
+    follower: DemoFollower | None,
+    obs_input: bool = False,
+    action_seed: int = 0,
+    random_seed: int = 0,
+    deterministic: bool = False,
+    random_after_demo: bool = False,
+    random_hold: int = 1,
+) -> tuple[Any, DemoSource | None]:
+    """The controller and demo source of a flat method (the collector's, and a user's
+    loop's: :class:`hdtsil.collect.policy.LoopPolicy`).
+
+    The policy acts for every method that learns (conditioned on the demo part when the method
+    is demo-conditioned; with ``random_after_demo``, uniform random actions once the
+    demonstration is completed, each draw held for ``random_hold`` steps); DTRA replays the
+    demo's actions, then acts at random.
+    """
+    if algo.uses_demo and follower is None:
+        raise ValueError(f"algo {algo.name} follows demonstrations: a DemoFollower is needed")
+    if algo.actor == "policy":
+        if policy is None:
+            raise ValueError(f"algo {algo.name} acts with a policy: none given")
+        kw = {
+            "use_obs": obs_input,
+            "sees_condition": algo.policy_sees_demo,
+            "deterministic": deterministic,
+        }
+        if random_after_demo and algo.uses_demo:
+            controller: Any = RandomAfterDemoController(
+                policy, action_seed, action_space=action_space,
+                random_seed=random_seed, hold=random_hold, **kw,
+            )  # fmt: skip
+        else:
+            controller = PolicyController(policy, action_seed, **kw)
+    else:
+        controller = ReplayRandomController(action_space, random_seed)
+    demos = DemoSource(buffer, follower) if algo.uses_demo and follower is not None else None
+    return controller, demos
 
 
 def collector_options(task: Any, agent: AgentConfig, algo: AlgoSpec) -> dict[str, Any]:

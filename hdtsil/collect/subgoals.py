@@ -57,7 +57,9 @@ class SubgoalGeometry:
             raise ValueError(f"SubgoalGeometry: a map of {height}x{width} cells")
         wall = tuple(int(v) for v in wall_rgb)
         if len(wall) != 3 or not all(0 <= v <= 255 for v in wall):
-            raise ValueError(f"SubgoalGeometry: wall_rgb must be three values in 0..255, got {wall_rgb!r}")
+            raise ValueError(
+                f"SubgoalGeometry: wall_rgb must be three values in 0..255, got {wall_rgb!r}"
+            )
         self.height, self.width = int(height), int(width)
         self.wall_rgb = wall
         self.radius = c = int(radius)
@@ -83,7 +85,9 @@ class SubgoalGeometry:
         """(N, H, W) bool: the cells of RGB frames ``obs`` (N, H*s, W*s, 3) that are not walls."""
         obs = np.asarray(obs)
         if obs.ndim != 4 or obs.shape[-1] != 3:
-            raise ValueError(f"SubgoalGeometry: frames of shape {obs.shape}, expected (N, H*s, W*s, 3)")
+            raise ValueError(
+                f"SubgoalGeometry: frames of shape {obs.shape}, expected (N, H*s, W*s, 3)"
+            )
         s = obs.shape[1] // self.height
         if s < 1 or obs.shape[1] != self.height * s or obs.shape[2] != self.width * s:
             raise ValueError(

@@ -9,6 +9,7 @@ docs/hierarchy.md, "The own goal".
 
 from __future__ import annotations
 
+import copy
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -40,7 +41,9 @@ def goal_targets(
     first = np.asarray(first)
     s = first.shape[1] // height
     if first.ndim != 4 or first.shape[1] != height * s or first.shape[2] != width * s:
-        raise ValueError(f"goal_targets: frames of shape {first.shape} are not {height}x{width} maps")
+        raise ValueError(
+            f"goal_targets: frames of shape {first.shape} are not {height}x{width} maps"
+        )
     frames = first[:, ::s, ::s, :] if s > 1 else first
     cells = np.asarray(last_cells, dtype=np.int64).reshape(-1, 2)
     if ((cells < 0) | (cells >= (height, width))).any():
@@ -119,11 +122,11 @@ class GoalLearner:
         return self.net(x).cpu().numpy().astype(np.float32)
 
     def state_dict(self) -> dict[str, Any]:
-        """Optimiser, memory, sampler and counters (the network's weights travel with the
-        agent's policy)."""
+        """Optimiser, memory, sampler and counters, as copies (the network's weights travel
+        with the agent's policy)."""
         n = self.size
         return stamp(
-            "GoalLearner", 1, optimizer=self.optimizer.state_dict(),
+            "GoalLearner", 1, optimizer=copy.deepcopy(self.optimizer.state_dict()),
             rng=self.rng.bit_generator.state, frames=self.frames[:n].copy(),
             ends=self.ends[:n].copy(), returns=self.returns[:n].copy(), size=int(n),
             pos=int(self.pos), num_updates=int(self.num_updates),
@@ -138,10 +141,9 @@ class GoalLearner:
                 "(hier.goal_memory differs?)"
             )
         frames = np.asarray(state["frames"], dtype=np.uint8)
-        if frames.shape != (n, self.height, self.width, 3):
-            raise StateError(
-                f"goal_learner.frames: shape {frames.shape}, expected {(n, self.height, self.width, 3)}"
-            )
+        want = (n, self.height, self.width, 3)
+        if frames.shape != want:
+            raise StateError(f"goal_learner.frames: shape {frames.shape}, expected {want}")
         self.optimizer.load_state_dict(state["optimizer"])
         restore_generator(self.rng, state["rng"], "goal_learner.rng")
         self.frames[:n] = frames

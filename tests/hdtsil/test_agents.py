@@ -400,9 +400,7 @@ def test_flat_agent_refuses_the_hierarchical_algo():
 @pytest.mark.parametrize("algo", FLAT_ALGOS)
 def test_smoke_run(algo):
     agent = FlatDTSIL("apple_gold", small_config(algo, "total_steps=2048"))
-    before = (
-        None if agent.policy is None else [p.detach().clone() for p in agent.policy.parameters()]
-    )
+    before = None if agent.net is None else [p.detach().clone() for p in agent.net.parameters()]
     rows = agent.train()
     assert agent.env_steps == 2048 and len(rows) == 32
     last = rows[-1]
@@ -410,11 +408,11 @@ def test_smoke_run(algo):
     assert math.isfinite(last.avg_reward) and last.buffer_bytes > 0
     spec = algo_spec(algo)
     if spec.learns:
-        after = list(agent.policy.parameters())
+        after = list(agent.net.parameters())
         assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
         assert all(math.isfinite(r.policy_loss) and math.isfinite(r.entropy) for r in rows)
     else:
-        assert agent.policy is None and math.isnan(last.policy_loss)
+        assert agent.net is None and math.isnan(last.policy_loss)
     assert any(r.sl_updates > 0 for r in rows) == spec.sl
     assert any(math.isfinite(r.sil_loss) for r in rows) == spec.sil
     if spec.uses_demo:
@@ -433,7 +431,7 @@ def save_load_continues_exactly(cfg, tmp_path, steps: int):
     b = FlatDTSIL.load(tmp_path / "a.pt")
     rest_b = b.train(steps)
     assert _same(_strip(rest_a), _strip(rest_b))
-    for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
+    for p, q in zip(a.net.parameters(), b.net.parameters(), strict=True):
         assert torch.equal(p, q)
     return a, b, rest_a
 
@@ -538,7 +536,7 @@ def test_act_and_evaluate():
     emb = np.array([[0.1, 0.6, 0.0], [0.2, 0.6, 1.0]], dtype=np.float32)
     a1, h1 = agent.act(None, emb, deterministic=True)
     a2, h2 = agent.act(None, emb, deterministic=True)
-    assert a1.shape == (2,) and h1.shape == (2, agent.policy.hidden_size)
+    assert a1.shape == (2,) and h1.shape == (2, agent.net.hidden_size)
     np.testing.assert_array_equal(a1, a2)
     assert torch.equal(h1, h2)
     state_before = copy.deepcopy(agent.collector.state_dict())

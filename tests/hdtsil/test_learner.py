@@ -196,7 +196,7 @@ def test_sil_replay_gets_each_finished_episode_with_the_hidden_states_it_ran_wit
         episodes += agent.collector.collect(0.0).episodes
     assert episodes and all(fe.hidden is not None for fe in episodes)
     for fe in episodes:
-        want = recomputed_hidden(agent.policy, fe)
+        want = recomputed_hidden(agent.net, fe)
         np.testing.assert_allclose(fe.hidden, want, atol=1e-5, rtol=1e-5)
         assert not fe.hidden[0].any()
     assert any(fe.hidden[1:].any() for fe in episodes)  # states that carry something

@@ -151,7 +151,7 @@ def test_overlap_collects_each_rollout_with_the_weights_from_before_the_last_upd
     log-probabilities are those of the weights learned up to update k - 1 (rollouts 1 and 2
     both of the initial weights), and not those of the weights that learn from it."""
     agent = FlatDTSIL("apple_gold", _cfg("dtsil", 2, "inline", "collector_overlap=true"))
-    policy = agent.policy
+    policy = agent.net
     snapshots, batches = [], []
     update = agent.learner.update
 
@@ -208,7 +208,7 @@ def test_ray_actors_give_the_inline_run(overlap):
     finally:
         ray.shutdown()
     assert _same(got, want)
-    for p, q in zip(inline.policy.parameters(), remote.policy.parameters(), strict=True):
+    for p, q in zip(inline.net.parameters(), remote.net.parameters(), strict=True):
         assert torch.equal(p, q)
 
 

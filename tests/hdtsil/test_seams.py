@@ -277,8 +277,8 @@ def test_the_network_sees_the_declared_dims_scaled():
 
 def test_suite_agents_do_not_feed_the_structure_id():
     agent = FlatDTSIL("train12", small("train12", "dtsil"))
-    assert agent.policy.input_dims == (0, 1, 2)
-    assert agent.policy.embed.in_features == 3
+    assert agent.net.input_dims == (0, 1, 2)
+    assert agent.net.embed.in_features == 3
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -322,7 +322,7 @@ def test_device_is_a_checked_config_field():
     with pytest.raises(ConfigError, match="device"):
         apply_overrides(default_config("apple_gold"), ["device=gpu0"])
     agent = FlatDTSIL("apple_gold", small("apple_gold", "ppo", "device=cpu"))
-    assert agent.policy.device == torch.device("cpu")
+    assert agent.net.device == torch.device("cpu")
 
 
 def test_public_surface():
@@ -346,7 +346,7 @@ def test_greedy_evaluation_takes_the_most_probable_action():
             agent.spec,
             agent.algo,
             TrajectoryBuffer(agent.spec, BufferConfig(), seed=0),
-            agent.policy,
+            agent.net,
             None,
             32,
             env_seed=3,

@@ -16,7 +16,7 @@ from tests.hdtsil.test_agents import save_load_continues_exactly, small_config
 
 def test_k_policies_act_and_are_recorded_apart():
     agent = FlatDTSIL("apple_gold", small_config("svpg", "total_steps=1024"))
-    assert isinstance(agent.policy, PolicyEnsemble) and agent.policy.size == 2
+    assert isinstance(agent.net, PolicyEnsemble) and agent.net.size == 2
     rows = agent.train()
     last = rows[-1]
     members = agent.members
@@ -36,7 +36,7 @@ def test_k_policies_act_and_are_recorded_apart():
     assert max(last.extra["p0_best_reward"], last.extra["p1_best_reward"]) == last.best_reward
     # the members started apart and stay distinct policies
     a, b = (np.concatenate([p.detach().numpy().ravel() for p in m.parameters()])
-            for m in agent.policy.members)  # fmt: skip
+            for m in agent.net.members)  # fmt: skip
     assert not np.array_equal(a, b)
     assert all(math.isfinite(r.policy_loss) for r in rows)
 

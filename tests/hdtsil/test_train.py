@@ -310,8 +310,8 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     assert main(["--out", str(split), "--resume", "--no-progress"]) == 0
     a, b = _strip_timing(full / "metrics.csv"), _strip_timing(split / "metrics.csv")
     assert len(a) == 16 and a == b
-    pa = FlatDTSIL.load(full).policy.state_dict()
-    pb = FlatDTSIL.load(split).policy.state_dict()
+    pa = FlatDTSIL.load(full).net.state_dict()
+    pb = FlatDTSIL.load(split).net.state_dict()
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
     cfg_saved = json.loads((full / "config.json").read_text())
     assert cfg_saved["seed"] == 5 and cfg_saved["agent"]["ppo"]["num_envs"] == 4

@@ -184,6 +184,6 @@ def test_tasks_defaults_and_a_smoke_run_through_the_cli(tmp_path):
     assert json.loads((out / "config.json").read_text())["agent"]["net"]["cnn_dtype"] == "float32"
     from hdtsil.agents.flat import FlatDTSIL
 
-    assert FlatDTSIL.resume(out).policy.encoder.compute_dtype == "float32"  # the checkpoint's
+    assert FlatDTSIL.resume(out).net.encoder.compute_dtype == "float32"  # the checkpoint's
     header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
     assert header[-2:] == ["rooms_visited", "cells_per_room"]
