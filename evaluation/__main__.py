@@ -92,6 +92,13 @@ def _parser() -> argparse.ArgumentParser:
         help="most probable actions instead of sampled ones: of both levels (the default when "
         "given alone), or of the low or the high level only",
     )
+    g.add_argument(
+        "--goal",
+        default=None,
+        choices=("own", "given"),
+        help="the hierarchy's long-term goal: own (its goal network's choice; the default of "
+        "runs since the own-goal agent) or given (the gold's cell: navigation with a given goal)",
+    )
     return p
 
 
@@ -124,6 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 mazes=args.mazes,
                 seed=args.seed,
                 greedy=args.greedy,
+                goal=args.goal,
                 command="python -m evaluation "
                 + " ".join(argv if argv is not None else sys.argv[1:]),
             )

@@ -76,6 +76,7 @@ def evaluate_run(
     seed: int = 1_000_003,
     greedy: bool | str = False,
     command: str = "",
+    goal: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate the agent of ``run_dir`` zero-shot; writes the JSON and CSV files and returns
     the JSON document."""
@@ -90,7 +91,8 @@ def evaluate_run(
     if algo == "hdtsil":
         agent: Any = HierarchicalDTSIL.load(run)
         before = agent.buffer.to_bytes()
-        res = agent.evaluate(episodes, task=spec, seed=seed, greedy=greedy)
+        goal = agent.config.agent.hier.goal if goal is None else goal
+        res = agent.evaluate(episodes, task=spec, seed=seed, greedy=greedy, goal=goal)
     else:  # a flat agent: its own evaluation (exploitation demos from its training buffer)
         agent = FlatDTSIL.load(run)
         before = agent.buffer.to_bytes()
@@ -115,6 +117,7 @@ def evaluate_run(
         "episodes": int(episodes),
         "seed": int(seed),
         "greedy": mode,
+        "goal": goal,
         "env_steps_trained": int(agent.env_steps),
         "command": command,
         **_commit(),
@@ -124,6 +127,8 @@ def evaluate_run(
     name = spec.name.replace(":", "_").replace("/", "_")
     if mode != "none":  # sampled actions keep the plain name; each greedy mode its own file
         name += "_greedy" if mode == "both" else f"_greedy_{mode}"
+    if goal == "given":  # navigation with a given goal: its own file
+        name += "_given_goal"
     atomic_write_text(run / f"generalization_{name}.json", json.dumps(doc, indent=2) + "\n")
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -150,7 +155,8 @@ def format_table(doc: dict[str, Any]) -> str:
     acting = {"none": "sampled actions", "both": "greedy", "low": "greedy low level",
               "high": "greedy high level"}[greedy_mode(doc.get("greedy", False))]  # fmt: skip
     lines = [
-        f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps, {acting})",
+        f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps, {acting}"
+        + (", goal given)" if doc.get("goal") == "given" else ")"),
         head,
     ]
     for row in [*doc["per_structure"], {"structure": "overall", **doc["overall"]}]:

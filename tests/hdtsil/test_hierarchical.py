@@ -600,6 +600,12 @@ def test_cli_train_and_generalization(tmp_path):
     assert "greedy low level" in p.stdout
     assert json.loads((run / "generalization_test6_greedy_low.json").read_text())["greedy"] == "low"
     assert json.loads((run / "generalization_test6.json").read_text())["greedy"] == "none"
+    assert json.loads((run / "generalization_test6.json").read_text())["goal"] == "own"
+    p = subprocess.run([*ev, "--goal", "given"], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "goal given" in p.stdout
+    given = json.loads((run / "generalization_test6_given_goal.json").read_text())
+    assert given["goal"] == "given" and given["overall"]["episodes"] == 6
     p = subprocess.run([*ev, "--greedy", "mid"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2 and "--greedy" in p.stderr
     bad = tmp_path / "mazes"
