@@ -4,6 +4,8 @@ path (a recolouring test), old configs, and the policies a user drives in their 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
@@ -419,3 +421,13 @@ def test_flat_policy_in_a_loop_is_the_collector():
     assert agent.buffer.to_bytes() == before
     with pytest.raises(ValueError, match="embedding"):
         user.act(obs, {"embedding": np.zeros(2, np.float32)})
+
+
+def test_the_documented_loop_runs(trained):
+    """The loop of docs/hierarchy.md, as written, with a trained agent."""
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "hierarchy.md").read_text()
+    blocks = [b.split("```", 1)[0] for b in doc.split("```python\n")[1:]]
+    (loop,) = [b for b in blocks if "gymnasium.make" in b]
+    scope = {"agent": trained}
+    exec(compile(loop, "docs/hierarchy.md", "exec"), scope)
+    assert scope["terminated"] or scope["truncated"]
