@@ -149,6 +149,13 @@ def _parser() -> argparse.ArgumentParser:
         help="JSON file to write (the CSV beside it, same name .csv); default "
         "generalization_<task>[_greedy...].json in the run directory, or beside the agent file",
     )  # fmt: skip
+    g.add_argument(
+        "--goal",
+        default=None,
+        choices=("own", "given"),
+        help="the hierarchy's long-term goal: own (its goal network's choice; the default of "
+        "runs since the own-goal agent) or given (the gold's cell: navigation with a given goal)",
+    )
     _bootstrap_args(g)
 
     tb = sub.add_parser(
@@ -215,6 +222,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 seeds=args.seeds,
                 greedy=args.greedy,
                 out=args.out,
+                goal=args.goal,
                 command="python -m evaluation "
                 + " ".join(argv if argv is not None else sys.argv[1:]),
                 bootstrap=Bootstrap(args.bootstrap_samples, args.bootstrap_seed),

@@ -93,7 +93,8 @@ def load_agent_source(source: str | os.PathLike[str]) -> AgentSource:
     """The agent of a run directory, a checkpoint file (``agent.save``) or an agent file
     (``agent.save_agent``: networks and config only).
 
-    An agent file holds no buffer: the hierarchical agent's goal-given protocol and the flat
+    An agent file holds no buffer: the hierarchical agent's protocols (its own goal, from the
+    goal network the file holds, and the given goal) and the flat
     methods that act from their networks alone (PPO, PPO+EXP, PPO+SIL, SVPG) run from it; a
     flat DTSIL or DTRA agent follows demonstrations from its buffer and is refused (ValueError
     saying so)."""
@@ -249,10 +250,13 @@ def _greedy_mode(greedy: bool | str, algo: str) -> str:
     return mode
 
 
-def _run_episodes(src: AgentSource, spec: Any, total: int, seed: int, mode: str) -> Any:
+def _run_episodes(
+    src: AgentSource, spec: Any, total: int, seed: int, mode: str, goal: str | None
+) -> Any:
     agent = src.agent
     if src.algo == "hdtsil":
-        return agent.evaluate(total, task=spec, seed=seed, greedy=mode if mode != "none" else False)
+        greedy = mode if mode != "none" else False
+        return agent.evaluate(total, task=spec, seed=seed, greedy=greedy, goal=goal)
     # a flat agent: its own evaluation (exploitation demos from its training buffer)
     res = agent.evaluate(total, exploit=True, seed=seed, task=spec, greedy=mode == "both")
     if res.gold_cells is None:
@@ -260,10 +264,12 @@ def _run_episodes(src: AgentSource, spec: Any, total: int, seed: int, mode: str)
     return res
 
 
-def _default_out(src: AgentSource, task: str, mode: str) -> Path:
+def _default_out(src: AgentSource, task: str, mode: str, goal: str | None) -> Path:
     name = task.replace(":", "_").replace("/", "_")
     if mode != "none":  # sampled actions keep the plain name; each greedy mode its own file
         name += "_greedy" if mode == "both" else f"_greedy_{mode}"
+    if goal == "given":  # navigation with a given goal: its own file
+        name += "_given_goal"
     if src.kind == "run directory":
         return src.path / f"generalization_{name}.json"
     return src.path.with_name(f"{src.path.stem}.generalization_{name}.json")
@@ -279,6 +285,7 @@ def evaluate_run(
     out: str | os.PathLike[str] | None = None,
     command: str = "",
     bootstrap: Bootstrap = DEFAULT_BOOTSTRAP,
+    goal: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate the agent of ``source`` zero-shot, ``episodes`` episodes on every structure
     per evaluation seed; writes the JSON (``out``, default in the run directory or beside the
@@ -291,6 +298,13 @@ def evaluate_run(
     agent = src.agent
     seeds = check_eval_seeds(seeds, src.config)
     mode = _greedy_mode(greedy, src.algo)
+    if src.algo == "hdtsil":  # the long-term goal: the run's own rule unless asked
+        goal = src.config.agent.hier.goal if goal is None else goal
+    elif goal is not None:
+        raise ValueError(
+            f"--goal {goal}: a {src.algo} agent has no long-term goal (it follows its buffer's "
+            "demonstrations)"
+        )
     planner_s = None
     if mazes is not None:
         t0 = time.perf_counter()
@@ -304,7 +318,7 @@ def evaluate_run(
     before = agent.buffer.to_bytes()
     results = []
     for s in seeds:
-        res = _run_episodes(src, spec, total, s, mode)
+        res = _run_episodes(src, spec, total, s, mode, goal)
         counts = np.bincount(res.local_structure, minlength=len(structs))
         if counts.tolist() != [episodes] * len(structs):  # the protocol
             raise RuntimeError(f"evaluation ran {counts.tolist()} episodes per structure")
@@ -344,8 +358,9 @@ def evaluate_run(
         "algo": src.algo,
         "task": spec.name,
         "structures": [st.name for st in structs],
-        "protocol": {"goal": "given", "greedy": mode},
+        "protocol": {"goal": goal or "", "greedy": mode},
         "greedy": mode,
+        "goal": goal,
         "episodes_per_structure": int(episodes),
         "episodes": int(total * len(seeds)),
         "seeds": seeds,
@@ -365,7 +380,7 @@ def evaluate_run(
     if mazes is not None:
         doc["mazes"] = str(mazes)
         doc["planner_seconds"] = planner_s
-    path = Path(out) if out is not None else _default_out(src, spec.name, mode)
+    path = Path(out) if out is not None else _default_out(src, spec.name, mode, goal)
     write_result(doc, path)
     doc["out"] = str(path)
     return doc
@@ -412,7 +427,8 @@ def format_table(doc: dict[str, Any]) -> str:
     lines = [
         f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps, {acting}; "
         f"{doc['episodes_per_structure']} episodes per structure x {len(doc['seeds'])} "
-        f"evaluation seed(s); [{pct} % bootstrap interval])",
+        f"evaluation seed(s); [{pct} % bootstrap interval])"
+        + (", goal given" if doc.get("goal") == "given" else ""),
         f"{'structure':<16}{'episodes':>9}  {'normalised':<25}{'gold':<20}{'trap':<20}return",
     ]
     for row in [*doc["per_structure"], {"structure": "overall", **doc["overall"]}]:

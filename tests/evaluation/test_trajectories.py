@@ -76,7 +76,11 @@ def test_the_grid_picks_the_nearest_snapshot_of_each_run(run_dir, tmp_path, caps
     assert snapshot_steps(run_dir) == [256, 512]
     assert snapshot_steps(tmp_path) == []
     assert [nearest_snapshot(run_dir, s) for s in (0, 300, 384, 400, 10_000)] == [
-        256, 256, 256, 512, 512,
+        256,
+        256,
+        256,
+        512,
+        512,
     ]  # fmt: skip  (384 is a tie: the earlier)
     panel = load_panel(run_dir, limit=5, snapshot=256)
     assert len(panel.demos) <= 5 and panel.groups is None and panel.grid_shape is not None

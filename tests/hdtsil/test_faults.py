@@ -42,8 +42,10 @@ def reference(tmp_path_factory):
     agent = FlatDTSIL("apple_gold", _cfg("inline"))
     rows = _strip(agent.train(run_dir=out))
     agent.collector.close()
-    return rows, [p.detach().clone() for p in agent.policy.parameters()], read_metrics(
-        out / "metrics.csv"
+    return (
+        rows,
+        [p.detach().clone() for p in agent.net.parameters()],
+        read_metrics(out / "metrics.csv"),
     )
 
 
@@ -58,7 +60,7 @@ def _check_same_run(agent, rows, out, reference):
     want_rows, want_params, want_metrics = reference
     assert agent.env_steps == STEPS
     assert _same(_strip(rows), want_rows)
-    for p, q in zip(agent.policy.parameters(), want_params, strict=True):
+    for p, q in zip(agent.net.parameters(), want_params, strict=True):
         assert torch.equal(p, q)
     assert _metrics_equal(read_metrics(out / "metrics.csv"), want_metrics)
 
@@ -100,9 +102,7 @@ def test_a_dead_worker_is_replaced_and_the_run_stays_exact(
     _check_same_run(agent, rows, tmp_path, reference)
 
 
-def test_without_restarts_the_run_stops_naming_the_worker_and_the_checkpoint(
-    tmp_path, monkeypatch
-):
+def test_without_restarts_the_run_stops_naming_the_worker_and_the_checkpoint(tmp_path, monkeypatch):
     _die_once(monkeypatch, 5, worker=0)
     agent = FlatDTSIL("apple_gold", _cfg("inline", "collector_restarts=0"))
     with pytest.raises(CollectorWorkerDied) as info:
@@ -167,9 +167,7 @@ def test_the_hierarchy_restarts_its_workers_exactly(tmp_path, monkeypatch, overl
     assert got.buffer.to_bytes() == want.buffer.to_bytes()
 
 
-@pytest.mark.parametrize(
-    "how", [pytest.param("ray.kill", marks=pytest.mark.slow), "SIGKILL"]
-)
+@pytest.mark.parametrize("how", [pytest.param("ray.kill", marks=pytest.mark.slow), "SIGKILL"])
 def test_a_ray_worker_killed_mid_run_is_replaced_and_the_run_stays_exact(
     tmp_path, capsys, reference, how
 ):
