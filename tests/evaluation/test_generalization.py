@@ -273,7 +273,7 @@ def test_cli_evaluates_n_per_structure_with_intervals_and_writes_where_asked(tmp
     assert [r["structure"] for r in doc["per_structure"]] == [f"maze-{3000 + i}" for i in range(6)]
     assert doc["seeds"] == [1000003, 1000103] and doc["train_seed"] == 0
     assert doc["bootstrap"]["samples"] == 200 and doc["bootstrap"]["seed"] == 4
-    assert doc["protocol"] == {"goal": "given", "greedy": "high"}
+    assert doc["protocol"] == {"goal": "own", "greedy": "high"} and doc["goal"] == "own"
     assert [r["episodes"] for r in doc["per_seed"]] == [18, 18]
     for row in [doc["overall"], *doc["per_structure"], *doc["per_seed"]]:
         for m in METRICS:

@@ -605,7 +605,7 @@ def test_cli_train_and_generalization(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "goal given" in p.stdout
     given = json.loads((run / "generalization_test6_given_goal.json").read_text())
-    assert given["goal"] == "given" and given["overall"]["episodes"] == 6
+    assert given["goal"] == "given" and given["overall"]["episodes"] == 36
     p = subprocess.run([*ev, "--greedy", "mid"], cwd=ROOT, capture_output=True, text=True)
     assert p.returncode == 2 and "--greedy" in p.stderr
     bad = tmp_path / "mazes"

@@ -265,8 +265,8 @@ class _Recoloured:
 def _run(monkeypatch, recolour: bool, exploit_goal: str = "buffer"):
     make = HierarchicalDTSIL._make_env
 
-    def env(self, task, n):
-        e = make(self, task, n)
+    def env(self, task, n, **extra):
+        e = make(self, task, n, **extra)
         return _Recoloured(e) if recolour else e
 
     monkeypatch.setattr(HierarchicalDTSIL, "_make_env", env)
