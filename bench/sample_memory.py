@@ -1,7 +1,7 @@
 """Resident memory of a training run over its whole length, beside the buffer's own bytes.
 
-Watches a running ``python -m hdtsil.train`` process (``--pid``, or the one training in
-``--run``) and every ``--every`` seconds records its resident set size (``VmRSS``), its peak
+Watches a running ``python -m hdtsil.train`` process (``--pid``, or the one holding
+``--run``'s lock) and every ``--every`` seconds records its resident set size (``VmRSS``), its peak
 (``VmHWM``) and the run's last metrics row (env steps, ``buffer_bytes``, cells), until the
 process ends; writes a CSV of the samples and a JSON summary (first and last samples, the
 growth of RSS against the growth of the buffer's bytes, their difference over the last half of
@@ -26,6 +26,7 @@ from pathlib import Path
 from _common import machine_info, write_json
 
 from hdtsil.state.files import atomic_write_text
+from hdtsil.state.rundir import run_dir_holder
 
 
 def _status(pid: int) -> dict[str, int] | None:
@@ -43,20 +44,11 @@ def _status(pid: int) -> dict[str, int] | None:
 
 
 def _training_pid(run: Path) -> int:
-    """The pid of the ``hdtsil.train`` process whose command line names ``run``."""
-    found = []
-    for p in Path("/proc").iterdir():
-        if not p.name.isdigit():
-            continue
-        try:
-            cmd = (p / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"hdtsil.train" in cmd and any(str(run).encode() == c.rstrip(b"/") for c in cmd):
-            found.append(int(p.name))
-    if len(found) != 1:
-        raise SystemExit(f"--run {run}: {len(found)} training processes found (want 1): {found}")
-    return found[0]
+    """The pid of the process holding ``run`` (its ``run.lock`` record)."""
+    holder = run_dir_holder(run)
+    if holder is None:
+        raise SystemExit(f"--run {run}: no process holds it (is it training?)")
+    return int(holder["pid"])
 
 
 def _last_row(metrics: Path) -> dict[str, str]:

@@ -38,6 +38,7 @@ __all__ = [
     "lock_run_dir",
     "provenance",
     "read_provenance",
+    "run_dir_holder",
 ]
 
 CONFIG_FILE = "config.json"
@@ -189,6 +190,26 @@ def lock_run_dir(run_dir: str | os.PathLike[str]) -> RunDirLock:
             raise
         _held[key] = _Held(fd, path, threading.get_ident(), holder)
         return RunDirLock(key)
+
+
+def run_dir_holder(run_dir: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The holder record (pid, host, started, command) of the process holding ``run_dir``
+    now, or None when none does (no ``run.lock``, or a stale one a dead process left). Probes
+    the lock without taking it for long: a free lock is released at once."""
+    path = Path(run_dir) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:  # held: its record is the holder's
+            return _read_holder(fd)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
 
 
 def read_provenance(config_path: str | os.PathLike[str]) -> dict[str, Any] | None:

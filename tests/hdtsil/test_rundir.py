@@ -23,7 +23,13 @@ from hdtsil.cli.train import main
 from hdtsil.config import load_json, save_json
 from hdtsil.state.checkpoint import load_checkpoint
 from hdtsil.state.provenance import code_provenance, git_changes, git_commit
-from hdtsil.state.rundir import LOCK_FILE, RunDirInUse, lock_run_dir, read_provenance
+from hdtsil.state.rundir import (
+    LOCK_FILE,
+    RunDirInUse,
+    lock_run_dir,
+    read_provenance,
+    run_dir_holder,
+)
 from tasks import default_config
 from tests.hdtsil.test_seams import CountingAgent, small
 from tests.hdtsil.test_train import SMALL
@@ -249,3 +255,16 @@ def test_a_sweep_summary_records_the_commit(tmp_path):
 def test_default_config_round_trips_with_provenance():
     cfg = default_config("apple_gold")
     assert load_json(save_json(cfg, {"commit": None, "clean": None})) == cfg
+
+
+def test_the_holder_of_a_run_dir_is_whoever_holds_its_lock_now(tmp_path):
+    assert run_dir_holder(tmp_path) is None and run_dir_holder(tmp_path / "nowhere") is None
+    with lock_run_dir(tmp_path):
+        holder = run_dir_holder(tmp_path)
+        assert holder is not None and holder["pid"] == os.getpid()
+    assert run_dir_holder(tmp_path) is None  # released: the file is gone
+    stale = {"pid": 1, "host": "x", "started": "then", "command": "gone"}
+    (tmp_path / "run.lock").write_text(json.dumps(stale))  # left by a killed run: not held
+    assert run_dir_holder(tmp_path) is None
+    with lock_run_dir(tmp_path):  # the stale file does not block, and the probe took nothing
+        assert run_dir_holder(tmp_path)["pid"] == os.getpid()

@@ -10,6 +10,7 @@ import pytest
 from hdtsil.cli import train
 from hdtsil.cli.sweep import SweepError, SweepSpec, main, parse_seeds, plan_runs, run_state
 from hdtsil.state.metrics import read_metrics
+from hdtsil.state.rundir import run_dir_holder
 
 TINY = {
     "ppo.num_envs": "4", "ppo.num_steps": "16", "ppo.minibatches": "2", "sl.min_demos": "1",
@@ -103,18 +104,9 @@ def test_run_state(tmp_path):
 
 
 def _train_processes(run_dir: Path) -> list[int]:
-    """Pids of the ``hdtsil.train`` processes training in ``run_dir``."""
-    found = []
-    for p in Path("/proc").iterdir():
-        if not p.name.isdigit():
-            continue
-        try:
-            cmd = (p / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"hdtsil.train" in cmd and str(run_dir).encode() in cmd:
-            found.append(int(p.name))
-    return found
+    """The pid of the process training in ``run_dir`` (its lock's holder), if any."""
+    holder = run_dir_holder(run_dir)
+    return [] if holder is None else [int(holder["pid"])]
 
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds processes through /proc")
