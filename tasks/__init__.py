@@ -31,6 +31,7 @@ FAMILIES: tuple[str, ...] = (
     "tasks.deep_sea",  # deepsea10, deepsea30
     "tasks.point_maze",  # pointmaze1, pointmaze2 (their envs need the mujoco extra)
     "tasks.atari",  # montezuma, pitfall, venture and their -sticky variants (the atari extra)
+    "tasks.navigation",  # navigation (its envs need the navigation extra: MiniWorld, EGL)
 )
 """The task family modules, imported here: each registers its tasks, presets included (a new
 family adds its line; docs/tasks.md)."""
