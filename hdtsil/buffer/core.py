@@ -115,6 +115,7 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
             exploit=exploit,
             total_reward=self._reward(int(e["ret"][i])),
             visits=int(e["count"][i]),
+            concatenated=bool(e["graft"][i]),
         )
 
     def _reward(self, units: Any) -> Any:
@@ -191,12 +192,14 @@ class TrajectoryBuffer(_UpdateMixin, _StoreMixin, _SamplingMixin, _FileMixin):
 
     def entry_arrays(self) -> dict[str, np.ndarray]:
         """Per entry, in creation order (copies): ``length`` (steps of its trajectory),
-        ``visits`` (n), ``holds_obs`` (its observations are kept) and ``total_reward``."""
+        ``visits`` (n), ``holds_obs`` (its observations are kept), ``concatenated`` (its
+        trajectory is an Alg. 5 concatenation) and ``total_reward``."""
         e = self._entries
         return {
             "length": e["step"].astype(np.int64),
             "visits": e["count"].astype(np.int64),
             "holds_obs": e["obs"].astype(bool),
+            "concatenated": e["graft"].astype(bool),
             "total_reward": np.asarray(self._reward(e["ret"].astype(np.float64))),
         }
 

@@ -296,6 +296,8 @@ def _restore(  # type: ignore[no-untyped-def]
     tables = buf._storage()
     entries, start_keys, episodes, rows_table, obs_table = tables
     has = {"actions": has_act, "obs": has_obs}
+    if "entry_key" in a:  # columns added after a file was written: their defaults
+        entries.fill_optional(a, len(a["entry_key"]))
     for t in tables:  # names and dtypes, then the arrays whose dtype the data fixes
         t.check_dtypes(a, fail)
     for t in tables:
@@ -327,6 +329,8 @@ def _restore(  # type: ignore[no-untyped-def]
         raise fail("an entry holding observations points past its episode's observations")
     if n and ((a["entry_start"] < 0).any() or (a["entry_start"] >= max(n_starts, 1)).any()):
         raise fail("an entry has an unknown start")
+    if n and not buf.config.random_initial and a["entry_graft"].any():
+        raise fail("an entry holds a concatenation outside random-initial mode")
     if buf.config.random_initial and n:
         if not np.array_equal(a["entry_key"][:, :d], a["start_keys"][a["entry_start"]]):
             raise fail("entry keys disagree with their start cells")

@@ -81,6 +81,10 @@ class Column:
     """Value of the field in rows added without it (:meth:`Table.append`)."""
     placeholder: Any = np.int64
     """dtype of the empty array written in place of a not yet fixed column."""
+    optional: bool = False
+    """Left out of a file while every row holds ``default``, and read as ``default`` from a
+    file without it (a column added after files were written: those files stay valid and are
+    written back to the same bytes). Only for columns with a declared dtype."""
 
 
 class Table:
@@ -170,10 +174,20 @@ class Table:
     # -- file form -----------------------------------------------------------------------------
 
     def arrays(self) -> Iterator[tuple[str, np.ndarray]]:
-        """(file name, used part) per column, in layout order; placeholder if not fixed."""
+        """(file name, used part) per column, in layout order; placeholder if not fixed; an
+        optional column only where some row differs from its default."""
         for c in self.columns:
             g = self.grows[c.name]
+            if c.optional and g is not None and bool((g.v == c.default).all()):
+                continue
             yield c.file, (np.zeros((0,), c.placeholder) if g is None else g.v)
+
+    def fill_optional(self, a: dict[str, np.ndarray], n: int) -> None:
+        """Give ``a`` every optional column it lacks: ``n`` rows of the column's default."""
+        for c in self.columns:
+            if c.optional and c.file not in a:
+                assert c.dtype is not None
+                a[c.file] = np.full((n, *c.tail), c.default, dtype=c.dtype)
 
     def check_dtypes(self, a: dict[str, np.ndarray], fail: Callable[[str], Exception]) -> None:
         """Every column with a declared dtype is present with exactly that dtype."""
@@ -240,6 +254,8 @@ def entry_table(width: int) -> Table:
             Column("count", "entry_count", np.dtype(np.int64)),  # visit count n
             Column("ret", "entry_return", np.dtype(np.int64), default=_INT_MIN),  # total, units
             Column("obs", "entry_obs", np.dtype(np.bool_), default=False),  # holds observations
+            # its trajectory is a concatenation (Alg. 5); files without it hold none
+            Column("graft", "entry_graft", np.dtype(np.bool_), default=False, optional=True),
         ),
         row="entry",
     )

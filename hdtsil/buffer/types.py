@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -79,6 +79,9 @@ class Demo:
     """Total environment reward of the trajectory (in units of reward_resolution, exact)."""
     visits: int = 0
     """Visit count n of the entry it came from (0 for the all-zero demo)."""
+    concatenated: bool = False
+    """The trajectory is a concatenation of Alg. 5 (a stored trajectory from its start, then
+    part of a rewarding episode from another start), not one episode's prefix."""
 
     @property
     def length(self) -> int:
@@ -121,6 +124,16 @@ class BufferStats:
     """Episodes (or their kept prefixes) in the store."""
 
 
+GRAFT_ENDS = ("final", "every")
+"""The values of :attr:`BufferConfig.graft_ends`."""
+
+
+def _legacy_graft_ends(random_initial: bool) -> str:
+    """``graft_ends`` of a file written before the field: grafts ended at every state then
+    (random-initial mode); elsewhere the field means nothing and reads as the default."""
+    return "every" if random_initial else "final"
+
+
 @dataclass(frozen=True)
 class BufferConfig:
     """Settings of a TrajectoryBuffer (Table 1, Appendix B.2-B.3 of the paper)."""
@@ -136,6 +149,11 @@ class BufferConfig:
     """Exploitation probability p(progress); LinearSchedule(0.875) is the official release's."""
     random_initial: bool = False
     """Key entries by (start cell, end cell) and graft rewarding episodes (Alg. 4, 5)."""
+    graft_ends: Literal["final", "every"] = "final"
+    """Random-initial mode: where a concatenation (Alg. 5) ends. ``"final"``: at the
+    episode's last state e_T only, as Alg. 5 states it; ``"every"``: at every state from the
+    junction on (each suffix end offered to its cell), what this buffer did before the field
+    existed (files without the field read as ``"every"`` in random-initial mode)."""
     include_start: bool = True
     """Offer the prefix of length 0 (e_0 alone) too; the official release starts at t = 1."""
     store_obs: bool = True
@@ -167,6 +185,11 @@ class BufferConfig:
         object.__setattr__(self, "group_dims", tuple(sorted({int(d) for d in dims})))
         if self.group_dims and self.random_initial:
             raise ValueError("BufferConfig.group_dims cannot be combined with random_initial")
+        if self.graft_ends not in GRAFT_ENDS:
+            raise ValueError(
+                f"BufferConfig.graft_ends must be one of {list(GRAFT_ENDS)}, "
+                f"got {self.graft_ends!r}"
+            )
         if isinstance(self.top_k, bool) or not isinstance(self.top_k, int) or self.top_k < 1:
             raise ValueError(f"BufferConfig.top_k must be an int >= 1, got {self.top_k!r}")
         if not callable(self.schedule):
@@ -209,6 +232,8 @@ class BufferConfig:
             del out["seed_dataset"]
         if self.exploit_gap is None:  # files stay as they were before it
             del out["exploit_gap"]
+        if self.graft_ends == _legacy_graft_ends(self.random_initial):
+            del out["graft_ends"]  # files written before the field read it back the same
         if not self.group_dims:  # files of ungrouped buffers stay as they were before it
             del out["group_dims"]
         else:
@@ -223,6 +248,7 @@ class BufferConfig:
         if unknown:
             raise ValueError(f"BufferConfig has no fields {sorted(unknown)}")
         kw = dict(data)
+        kw.setdefault("graft_ends", _legacy_graft_ends(bool(kw.get("random_initial", False))))
         if "schedule" in kw:
             kw["schedule"] = schedule_from_dict(kw["schedule"])
         return cls(**kw)

@@ -3,9 +3,10 @@
 Update, :meth:`add_episodes`: cell keys for the whole batch, prefix totals by cumsum, one
 stable sort groups the states by cell (best first), one hash-table pass, array updates; the
 result equals offering the prefixes one at a time in stream order. Grafts, :meth:`_graft`:
-for each other start a row of junction ranks over t, a running minimum along t gives the best
-junction for every t', one sort picks the best graft per target, and the grafted trajectories
-are assembled with gathers into one store append.
+junction ranks per other start; the best one per start gives the graft ending at e_T (Alg. 5;
+with ``graft_ends="every"`` a running minimum along t gives the best junction for every t'),
+one sort picks the best graft per target, and the grafted trajectories are assembled with
+gathers into one store append.
 """
 
 from __future__ import annotations
@@ -331,6 +332,7 @@ class _UpdateMixin:
             self._entries["step"][ids] = length
             self._entries["ret"][ids] = ret
             self._entries["obs"][ids] = wants_obs
+            self._entries["graft"][ids] = False
             return
         ep_local = b.ep_of[rows]
         keep = np.zeros(b.num, dtype=np.int64)
@@ -353,11 +355,14 @@ class _UpdateMixin:
         self._entries["step"][ids] = length
         self._entries["ret"][ids] = ret
         self._entries["obs"][ids] = wants_obs
+        self._entries["graft"][ids] = False
 
     # -- Alg. 5: grafting a rewarding episode onto trajectories from other starts -------------
 
     def _graft(self, b: _Batch) -> None:
-        """Offer stored-trajectory + episode-suffix concatenations to other starts' entries."""
+        """Offer stored-trajectory + episode-suffix concatenations to other starts' entries:
+        per other start the best one ending at e_T (``graft_ends="final"``, Alg. 5), or the
+        best one ending at each state from its junction on (``"every"``)."""
         keys, ret, t1 = b.keys, b.ret, len(b.keys)
         s = int(self._start_ids(keys[:1], insert=False)[0])
         order, bounds, _ = _group_sorted(keys)
@@ -392,11 +397,18 @@ class _UpdateMixin:
         rank = np.empty(m, dtype=np.int64)
         rank[rank_order] = np.arange(m)
         starts, row = np.unique(self._entries["start"][je], return_inverse=True)
-        grid = np.full((len(starts), t1), m, dtype=np.int64)
-        grid[row, jt] = rank
-        np.minimum.accumulate(grid, axis=1, out=grid)  # best junction at or before t'
-        rr, tt = np.nonzero(grid < m)
-        pick = rank_order[grid[rr, tt]]
+        if self.config.graft_ends == "final":  # Alg. 5: one graft per start, ending at e_T
+            best = np.full(len(starts), m, dtype=np.int64)
+            np.minimum.at(best, row, rank)  # every start has a junction
+            rr = np.arange(len(starts))
+            tt = np.full(len(starts), t1 - 1, dtype=np.int64)
+            pick = rank_order[best]
+        else:  # a graft ending at every t' from the junction on
+            grid = np.full((len(starts), t1), m, dtype=np.int64)
+            grid[row, jt] = rank
+            np.minimum.accumulate(grid, axis=1, out=grid)  # best junction at or before t'
+            rr, tt = np.nonzero(grid < m)
+            pick = rank_order[grid[rr, tt]]
         g_ret = a[pick] + ret[tt]
         g_len = c[pick] + tt
         target = rr * n_cells + cell_of[tt]
@@ -492,3 +504,4 @@ class _UpdateMixin:
         self._entries["step"][ids] = w_len
         self._entries["ret"][ids] = w_ret
         self._entries["obs"][ids] = wants
+        self._entries["graft"][ids] = True

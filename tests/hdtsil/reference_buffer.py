@@ -2,7 +2,8 @@
 
 A list of entries found by linear scan; every stored trajectory is a copied prefix; prefixes
 are offered one at a time in stream order (Alg. 3), and grafts (Alg. 5) are found by trying
-every (junction entry, junction step, end step) triple. It implements the rules written in
+every (junction entry, junction step, end step) triple (the end step T alone with
+``graft_ends="final"``, Alg. 5 as the paper states it). It implements the rules written in
 docs/buffer.md and nothing else.
 """
 
@@ -26,6 +27,7 @@ class RefEntry:
     total: int  # in reward_resolution units
     count: int
     holds_obs: bool = False
+    concatenated: bool = False  # the trajectory came from a graft (Alg. 5)
 
     @property
     def length(self) -> int:
@@ -41,8 +43,10 @@ class ReferenceBuffer:
         store_obs: bool = True,
         obs_max_visits: int | None = None,
         resolution: float = 1e-6,
+        graft_ends: str = "final",
     ) -> None:
         self.spec = spec
+        self.graft_ends = graft_ends
         self.random_initial = random_initial
         self.include_start = include_start
         self.store_obs = store_obs
@@ -73,6 +77,7 @@ class ReferenceBuffer:
             if total > e.total or (total == e.total and len(emb) - 1 < e.length):
                 e.embeddings, e.actions, e.rewards = copy
                 e.obs, e.total, e.holds_obs = obs_copy, total, obs is not None
+                e.concatenated = False
         if e.holds_obs and not self._below(e.count):
             e.holds_obs = False
 
@@ -116,7 +121,9 @@ class ReferenceBuffer:
             for t in range(n):
                 if keys[t] != j_end:
                     continue
-                for t2 in range(t, n):
+                # Alg. 5: the concatenation ends at e_T; "every": at each state from t on
+                ends = range(n - 1, n) if self.graft_ends == "final" else range(t, n)
+                for t2 in ends:
                     total = j_total + prefix[t2] - prefix[t]
                     length = len(j_emb) - 1 + t2 - t
                     target = (j_start, keys[t2])
@@ -150,8 +157,10 @@ class ReferenceBuffer:
                     total,
                 )
                 e.holds_obs = g_obs is not None and self._below(e.count)
+                e.concatenated = True
         for _, _, target, g_emb, g_act, g_rew, g_obs, total in sorted(created, key=lambda c: c[:2]):
             e = RefEntry(target[0], target[1], g_emb, g_act, g_rew, g_obs, total, 1)
+            e.concatenated = True
             e.holds_obs = g_obs is not None and self._below(1)
             self.entries.append(e)
 

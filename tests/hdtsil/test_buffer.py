@@ -76,6 +76,7 @@ def assert_same_as_reference(buf: TrajectoryBuffer, ref: ReferenceBuffer) -> Non
     d = buf.spec.dim
     for g, r in zip(got, ref.entries, strict=True):
         assert g.visits == r.count, (g.key, g.visits, r.count)
+        assert g.demo.concatenated == r.concatenated, g.key
         np.testing.assert_array_equal(
             g.demo.embeddings, np.asarray(r.embeddings, np.float32).reshape(-1, d)
         )
@@ -138,6 +139,7 @@ def run_both(eps, splits, cfg: BufferConfig, compact_between: bool = False):
         include_start=cfg.include_start,
         store_obs=cfg.store_obs,
         obs_max_visits=cfg.obs_max_visits,
+        graft_ends=cfg.graft_ends,
     )
     lo = 0
     for hi in splits:
@@ -156,6 +158,7 @@ configs = st.builds(
     include_start=st.booleans(),
     store_obs=st.booleans(),
     obs_max_visits=st.sampled_from([None, 1, 2, 3]),
+    graft_ends=st.sampled_from(["final", "every"]),
 )
 
 
@@ -182,14 +185,17 @@ def test_update_matches_reference(stream, cfg, compact_between):
     include_start=st.booleans(),
     obs_max_visits=st.sampled_from([None, 2, 4]),
     compact_between=st.booleans(),
+    graft_ends=st.sampled_from(["final", "every"]),
 )
-def test_grafts_match_reference(stream, include_start, obs_max_visits, compact_between):
+def test_grafts_match_reference(stream, include_start, obs_max_visits, compact_between, graft_ends):
     """Alg. 5 on streams where episodes from different starts share cells: same entries,
-    trajectories, counts and observations as the brute-force search over all grafts."""
+    trajectories, counts, observations and concatenation flags as the brute-force search over
+    all grafts, with the concatenations ending at e_T (Alg. 5) or at every state."""
     eps, splits = stream
     cfg = BufferConfig(
-        random_initial=True, include_start=include_start, obs_max_visits=obs_max_visits
-    )
+        random_initial=True, include_start=include_start, obs_max_visits=obs_max_visits,
+        graft_ends=graft_ends,
+    )  # fmt: skip
     buf, ref = run_both(eps, splits, cfg, compact_between)
     assert_same_as_reference(buf, ref)
 
@@ -561,12 +567,23 @@ def test_graft_creates_new_entries_for_other_starts():
     assert g.demo.actions.tolist() == [1, 2, 6, 7]
     assert g.demo.rewards.tolist() == [0, 0.5, 0, 1]
     assert g.demo.total_reward == pytest.approx(1.5) and g.visits == 1
-    assert m[(A, (3, 0))].demo.length == 3 and m[(A, (3, 0))].visits == 1
+    assert g.demo.concatenated
+    # Alg. 5: the concatenation ends at the episode's final state only
+    assert (A, (3, 0)) not in m
     # the junction entry itself is unchanged, and B's own entries are ordinary
     assert m[(A, (2, 0))].demo.length == 2 and m[(A, (2, 0))].visits == 1
     assert cells_of(m[(B, (4, 0))].demo) == [B, (2, 0), (3, 0), (4, 0)]
+    assert not m[(A, (2, 0))].demo.concatenated and not m[(B, (4, 0))].demo.concatenated
     # no graft onto B from A's earlier episode (it had no junction with a later A episode)
     assert (B, (1, 0)) not in m
+    # graft_ends="every": a concatenation ends at each state from the junction on
+    every = ri_buffer(graft_ends="every")
+    every.add_episode(ep2([A, (1, 0), (2, 0)], [0, 0.5], actions=[1, 2]))
+    every.add_episode(ep2([B, (2, 0), (3, 0), (4, 0)], [0, 0, 1], actions=[5, 6, 7]))
+    m = entry_map(every)
+    assert m[(A, (3, 0))].demo.length == 3 and m[(A, (3, 0))].visits == 1
+    assert m[(A, (3, 0))].demo.concatenated
+    assert cells_of(m[(A, (4, 0))].demo) == [A, (1, 0), (2, 0), (3, 0), (4, 0)]
 
 
 def test_graft_replaces_a_worse_entry_and_keeps_its_count():
@@ -639,8 +656,9 @@ def test_graft_picks_the_best_junction():
 
 
 def test_graft_ties_between_end_steps_go_to_the_earlier_one():
-    """Two grafts to (A, (4, 0)), equal total and length, ending at t' = 3 and t' = 6."""
-    buf = ri_buffer()
+    """Two grafts to (A, (4, 0)), equal total and length, ending at t' = 3 and t' = 6
+    (graft_ends="every": Alg. 5 itself ends every graft at e_T)."""
+    buf = ri_buffer(graft_ends="every")
     buf.add_episode(ep2([A, (2, 0)]))  # junction (A, (2, 0)), length 1
     buf.add_episode(ep2([A, (9, 0), (6, 0)]))  # junction (A, (6, 0)), length 2
     cells = [B, (2, 0), (3, 0), (4, 0), (5, 0), (6, 0), (4, 0), (7, 0)]
@@ -655,8 +673,81 @@ def test_graft_uses_the_last_visit_of_a_looping_junction():
     buf.add_episode(ep2([B, (2, 0), (6, 6), (2, 0), (4, 0)], [0, 0, 0, 1]))
     e = entry_map(buf)[(A, (4, 0))]
     assert cells_of(e.demo) == [A, (2, 0), (4, 0)]  # junction at t=3 skips the loop
-    # the loop itself is grafted too, from the first visit
-    assert cells_of(entry_map(buf)[(A, (6, 6))].demo) == [A, (2, 0), (6, 6)]
+    assert (A, (6, 6)) not in entry_map(buf)  # Alg. 5: nothing ends inside the loop
+    # graft_ends="every": the loop itself is grafted too, from the first visit
+    every = ri_buffer(graft_ends="every")
+    every.add_episode(ep2([A, (2, 0)]))
+    every.add_episode(ep2([B, (2, 0), (6, 6), (2, 0), (4, 0)], [0, 0, 0, 1]))
+    assert cells_of(entry_map(every)[(A, (6, 6))].demo) == [A, (2, 0), (6, 6)]
+    assert cells_of(entry_map(every)[(A, (4, 0))].demo) == [A, (2, 0), (4, 0)]
+
+
+def test_alg5_concatenates_at_the_final_state_only():
+    """Alg. 5 on hand-made trajectories from three starts: a rewarding episode from B offers
+    each other start one concatenation, stored prefix + the episode from the junction to e_T,
+    to the entry (that start, cell of e_T); nothing to the cells it passes on the way."""
+    C = (0, 9)
+    buf = ri_buffer()
+    buf.add_episode(ep2([A, (1, 0), (2, 0)], actions=[1, 2]))  # A reaches the junction (2, 0)
+    buf.add_episode(ep2([C, (0, 8), (3, 0)], actions=[3, 4]))  # C reaches the junction (3, 0)
+    before = set(entry_map(buf))
+    # from B: (2, 0) at t=1, (3, 0) at t=2, the reward on the step to (4, 0), e_T = (5, 0)
+    buf.add_episode(ep2([B, (2, 0), (3, 0), (4, 0), (5, 0)], [0, 0, 1, 0], actions=[5, 6, 7, 8]))
+    m = entry_map(buf)
+    added = set(m) - before
+    assert added == {(B, B), (B, (2, 0)), (B, (3, 0)), (B, (4, 0)), (B, (5, 0)), (A, (5, 0)),
+                     (C, (5, 0))}  # fmt: skip
+    a, c = m[(A, (5, 0))].demo, m[(C, (5, 0))].demo
+    assert cells_of(a) == [A, (1, 0), (2, 0), (3, 0), (4, 0), (5, 0)]
+    assert a.actions.tolist() == [1, 2, 6, 7, 8] and a.rewards.tolist() == [0, 0, 0, 1, 0]
+    assert cells_of(c) == [C, (0, 8), (3, 0), (4, 0), (5, 0)]
+    assert c.actions.tolist() == [3, 4, 7, 8] and c.total_reward == 1.0
+    assert a.concatenated and c.concatenated and m[(A, (5, 0))].visits == 1
+    assert not any(m[k].demo.concatenated for k in m if k[0] == B)
+    # Alg. 4 then hands A's start the concatenation (its only rewarding trajectory)
+    top = buf.top(1, np.array([*A], np.float32))
+    assert len(top) == 1 and top[0].concatenated and cells_of(top[0]) == cells_of(a)
+    # an ordinary episode from A that does better replaces it: no longer a concatenation
+    buf.add_episode(ep2([A, (4, 4), (5, 0)], [1, 0]))
+    e = entry_map(buf)[(A, (5, 0))]
+    assert cells_of(e.demo) == [A, (4, 4), (5, 0)] and not e.demo.concatenated
+    assert e.visits == 2
+    flags = buf.entry_arrays()["concatenated"]
+    assert flags.tolist() == [entry.demo.concatenated for entry in buf.entries()]
+    assert flags.sum() == 1  # (C, (5, 0))
+
+
+def test_concatenation_flags_survive_files_and_stay_out_of_files_without_them():
+    buf = ri_buffer()
+    buf.add_episode(ep2([A, (2, 0)]))
+    plain = buf.to_bytes()
+    assert b"entry_graft" not in plain  # no concatenation: the column is left out
+    buf.add_episode(ep2([B, (2, 0), (4, 0)], [0, 1]))
+    data = buf.to_bytes()
+    assert b"entry_graft" in data
+    back = TrajectoryBuffer.from_bytes(data)
+    assert [e.demo.concatenated for e in back.entries()] == [
+        e.demo.concatenated for e in buf.entries()
+    ]
+    assert entry_map(back)[(A, (4, 0))].demo.concatenated
+    assert back.to_bytes() == data
+    assert not any(e.demo.concatenated for e in TrajectoryBuffer.from_bytes(plain).entries())
+
+
+def test_graft_ends_setting():
+    with pytest.raises(ValueError, match="graft_ends"):
+        BufferConfig(random_initial=True, graft_ends="all")
+    final = BufferConfig(random_initial=True)
+    assert final.graft_ends == "final" and final.to_dict()["graft_ends"] == "final"
+    assert BufferConfig.from_dict(final.to_dict()) == final
+    # a file written before the field: its random-initial buffer grafted at every state
+    legacy = final.to_dict()
+    del legacy["graft_ends"]
+    assert BufferConfig.from_dict(legacy).graft_ends == "every"
+    every = BufferConfig(random_initial=True, graft_ends="every")
+    assert "graft_ends" not in every.to_dict()
+    assert BufferConfig.from_dict(every.to_dict()) == every
+    assert "graft_ends" not in BufferConfig().to_dict()  # outside random-initial mode
 
 
 def test_graft_carries_observations_when_the_junction_holds_them():

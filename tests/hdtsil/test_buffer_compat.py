@@ -43,7 +43,9 @@ def _config(name: str) -> BufferConfig:
     if name == "plain":
         return BufferConfig(top_k=2, obs_max_visits=3, schedule=LinearSchedule(0.875))
     if name == "random_initial":
-        return BufferConfig(top_k=3, random_initial=True, obs_max_visits=4)
+        # the fixture was written when every concatenation ended at every state (files
+        # without the field read as "every"; Alg. 5's e_T alone is now the default)
+        return BufferConfig(top_k=3, random_initial=True, obs_max_visits=4, graft_ends="every")
     return BufferConfig(include_start=False, store_obs=False, schedule=ConstantSchedule(0.5))
 
 
@@ -172,7 +174,17 @@ def test_same_stream_gives_the_same_file_and_samples(name, expected):
     path = DATA / f"buffer_v{VERSION}_{name}.bin"
     buf = build(name)
     assert _canon(record_entries(buf)) == expected[name]["entries"]
-    assert buf.to_bytes() == path.read_bytes()
+    if name == "random_initial":
+        # the code that wrote the fixture did not record which entries hold concatenations
+        # (the optional entry_graft column): the same bytes once the flags are cleared
+        flags = buf._entries["graft"]
+        assert flags.any()
+        saved = flags.copy()
+        flags[:] = False
+        assert buf.to_bytes() == path.read_bytes()
+        buf._entries["graft"][:] = saved  # compaction keeps the entries and their order
+    else:
+        assert buf.to_bytes() == path.read_bytes()
     assert _canon(run_script(name, buf)) == expected[name]["script"]
 
 
