@@ -24,11 +24,13 @@ from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs, evaluation_env_options
 from hdtsil.agents.learner import (
+    CONCAT_COLUMNS,
     EpisodeWindow,
     Learner,
     LearnStats,
     PPOLevel,
     SegmentImitation,
+    concat_metrics,
 )
 from hdtsil.agents.members import MemberRecords
 from hdtsil.buffer import TrajectoryBuffer
@@ -167,7 +169,9 @@ class FlatDTSIL(AgentBase):
 
     extra_columns: tuple[str, ...] = ()
     """Metric columns beyond the core ones: ``rooms_visited`` and ``cells_per_room`` on tasks
-    with a room dimension (Atari), else none (the core columns are DTSIL's)."""
+    with a room dimension (Atari), ``concat_share`` and ``concat_success`` where the buffer
+    concatenates trajectories (random-initial mode, Alg. 5), else none (the core columns are
+    DTSIL's)."""
 
     def __init__(
         self,
@@ -199,6 +203,10 @@ class FlatDTSIL(AgentBase):
         self.room_dim: int | None = getattr(self.task, "room_dim", None)
         if self.room_dim is not None:
             self.extra_columns = ("rooms_visited", "cells_per_room")
+        self.concat_metrics: bool = a.buffer.random_initial and self.algo.uses_demo
+        """The buffer concatenates (Alg. 5): ``concat_share`` and ``concat_success`` columns."""
+        if self.concat_metrics:
+            self.extra_columns = (*self.extra_columns, *CONCAT_COLUMNS)
         self.members: MemberRecords | None = None
         """Per-policy records of an ensemble method (SVPG), else None."""
         if self.algo.update == "svpg":
@@ -354,6 +362,7 @@ class FlatDTSIL(AgentBase):
             buffer_bytes=int(self.buffer.nbytes),
             extra={
                 **self._room_metrics(),
+                **(concat_metrics(w) if self.concat_metrics else {}),
                 **(self.members.metrics() if self.members is not None else {}),
             },
         )

@@ -517,6 +517,17 @@ def _sl_step(
     return float(loss.detach()), acc
 
 
+CONCAT_COLUMNS = ("concat_share", "concat_success")
+"""Metric columns of an agent whose buffer concatenates trajectories (Alg. 5)."""
+
+
+def concat_metrics(window: EpisodeWindow) -> dict[str, float]:
+    """``concat_share`` (demonstrations that were Alg. 5 concatenations, last ``window`` demo
+    episodes) and ``concat_success`` (the mean success ratio of the last ``window`` episodes
+    that followed one)."""
+    return {"concat_share": window.concat_share, "concat_success": window.avg_concat_success}
+
+
 class EpisodeWindow:
     """Returns and success ratios of the last ``size`` episodes (Sec. 5's learning curves)."""
 
@@ -525,6 +536,10 @@ class EpisodeWindow:
         self.returns: deque[float] = deque(maxlen=self.size)
         self.exploit_returns: deque[float] = deque(maxlen=self.size)
         self.success: deque[float] = deque(maxlen=self.size)
+        self.concatenated: deque[float] = deque(maxlen=self.size)
+        """1.0 / 0.0 per demo-following episode: its demonstration was a concatenation."""
+        self.concat_success: deque[float] = deque(maxlen=self.size)
+        """Success ratios of the last episodes that followed a concatenation."""
         self.best = -math.inf
         self.episodes = 0
 
@@ -536,22 +551,29 @@ class EpisodeWindow:
                 self.exploit_returns.append(fe.env_return)
             if fe.demo_len > 0:
                 self.success.append(fe.success_ratio)
+                self.concatenated.append(1.0 if fe.concatenated else 0.0)
+                if fe.concatenated:
+                    self.concat_success.append(fe.success_ratio)
             self.best = max(self.best, fe.env_return)
             self.episodes += 1
+
+    _WINDOWS = ("returns", "exploit_returns", "success", "concatenated", "concat_success")
 
     def state_dict(self) -> dict[str, Any]:
         """The windows, best return and episode count, as plain data."""
         return stamp(
-            "EpisodeWindow", 1, size=self.size, returns=list(self.returns),
-            exploit_returns=list(self.exploit_returns), success=list(self.success),
+            "EpisodeWindow", 1, size=self.size,
+            **{k: list(getattr(self, k)) for k in self._WINDOWS},
             best=float(self.best), episodes=int(self.episodes),
         )  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` (the window keeps this object's size)."""
+        """Restore :meth:`state_dict` (the window keeps this object's size; a state written
+        before the concatenation windows leaves them empty)."""
         state = check_stamp(state, "EpisodeWindow", 1, "window")
-        for k in ("returns", "exploit_returns", "success"):
-            setattr(self, k, deque((float(v) for v in state[k]), maxlen=self.size))
+        for k in self._WINDOWS:
+            values = state.get(k, []) if k in ("concatenated", "concat_success") else state[k]
+            setattr(self, k, deque((float(v) for v in values), maxlen=self.size))
         self.best = float(state["best"])
         self.episodes = int(state["episodes"])
 
@@ -573,6 +595,17 @@ class EpisodeWindow:
     def avg_success(self) -> float:
         """Mean success ratio of the last ``size`` demo-following episodes."""
         return self._mean(self.success)
+
+    @property
+    def concat_share(self) -> float:
+        """Share of the last ``size`` demo-following episodes whose demonstration was an
+        Alg. 5 concatenation."""
+        return self._mean(self.concatenated)
+
+    @property
+    def avg_concat_success(self) -> float:
+        """Mean success ratio of the last ``size`` episodes that followed a concatenation."""
+        return self._mean(self.concat_success)
 
     @property
     def best_return(self) -> float:

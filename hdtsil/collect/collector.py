@@ -112,6 +112,8 @@ class FinishedEpisode(NamedTuple):
     """``info["maze_id"]`` of the episode (index of its structure in the env), -1 if none."""
     goal: np.ndarray | None = None
     """(2,) int64 long-term goal cell the episode started with (a goal source), else None."""
+    concatenated: bool = False
+    """The demonstration it followed was an Alg. 5 concatenation (``Demo.concatenated``)."""
 
 
 @dataclass
@@ -564,9 +566,11 @@ class Collector:
 
     def _finish(self, ids: np.ndarray) -> Sequence[FinishedEpisode]:
         """Close the episodes of envs ``ids``: to the sinks, and out as FinishedEpisode."""
-        goals = None
+        goals = concat = None
         if self.demos is not None:
-            lengths, ratios, exploit, goals = self.demos.finished(ids)
+            followed = self.demos.finished(ids)
+            lengths, ratios, exploit = followed.length, followed.success, followed.exploit
+            goals, concat = followed.goal, followed.concatenated
         else:
             lengths = np.zeros(ids.size, dtype=np.int64)
             ratios = np.zeros(ids.size)
@@ -586,6 +590,7 @@ class Collector:
                     env_id=int(i),
                     structure=int(self.structure[i]),
                     goal=None if goals is None else goals[k].copy(),
+                    concatenated=bool(concat[k]) if concat is not None else False,
                 )
             )
         # One vectorised update per sink for all episodes that ended on this step.

@@ -61,6 +61,8 @@ class Followed(NamedTuple):
     """(k,) bool the demonstration (or goal) was an exploitation draw."""
     goal: np.ndarray | None = None
     """(k, 2) int64 long-term goal cell each episode started with (a goal source), else None."""
+    concatenated: np.ndarray | None = None
+    """(k,) bool the demonstration was an Alg. 5 concatenation (a demo source), else None."""
 
 
 class ControlStep(NamedTuple):
@@ -430,6 +432,8 @@ class DemoSource:
         self.buffer = buffer
         self.follower = follower
         self.exploit = np.zeros(follower.num_envs, dtype=bool)
+        self.concatenated = np.zeros(follower.num_envs, dtype=bool)
+        """Each env's demonstration is an Alg. 5 concatenation (``Demo.concatenated``)."""
 
     @property
     def part_len(self) -> int:
@@ -440,6 +444,7 @@ class DemoSource:
         demos = self.buffer.sample(int(ids.size), progress, start_embeddings=starts.emb)
         self.follower.set_demo(ids, demos)
         self.exploit[ids] = [bool(d.exploit) for d in demos]
+        self.concatenated[ids] = [bool(getattr(d, "concatenated", False)) for d in demos]
         return demos
 
     def condition(self) -> Condition:
@@ -450,22 +455,32 @@ class DemoSource:
         return self.follower.step(final_emb, env_reward)._replace(exploit=self.exploit.copy())
 
     def finished(self, ids: np.ndarray) -> Followed:
-        """Demo lengths, success ratios and exploit flags of the episodes ending in ``ids``."""
+        """Demo lengths, success ratios, exploit and concatenation flags of the episodes
+        ending in ``ids``."""
         return Followed(
             self.follower.length[ids].copy(),
             self.follower.success_ratio[ids].copy(),
             self.exploit[ids].copy(),
+            concatenated=self.concatenated[ids].copy(),
         )
 
     def state_dict(self) -> dict[str, Any]:
-        return {"follower": self.follower.state_dict(), "exploit": self.exploit.copy()}
+        return {
+            "follower": self.follower.state_dict(), "exploit": self.exploit.copy(),
+            "concatenated": self.concatenated.copy(),
+        }  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.follower.load_state_dict(state["follower"])
-        exploit = np.asarray(state["exploit"], dtype=bool)
-        if exploit.shape != self.exploit.shape:
-            raise StateError(f"demos.exploit: shape {exploit.shape}, expected {self.exploit.shape}")
-        self.exploit = exploit.copy()
+        flags = {}
+        for name in ("exploit", "concatenated"):
+            # checkpoints written before the concatenation flags: none was a concatenation
+            value = state[name] if name == "exploit" else state.get(name, self.concatenated)
+            arr = np.asarray(value, dtype=bool)
+            if arr.shape != self.exploit.shape:
+                raise StateError(f"demos.{name}: shape {arr.shape}, expected {self.exploit.shape}")
+            flags[name] = arr.copy()
+        self.exploit, self.concatenated = flags["exploit"], flags["concatenated"]
 
 
 # ----------------------------------------------------------------------------- rewards

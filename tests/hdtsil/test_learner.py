@@ -253,6 +253,73 @@ def test_episode_window_by_hand():
     assert w.avg_exploit_return == 0.0 and w.avg_return == 0.0 and w.avg_success == 0.75
 
 
+def test_concatenation_metrics_by_hand():
+    """concat_share: the share of the last demo-following episodes whose demonstration was
+    an Alg. 5 concatenation; concat_success: the mean success ratio of the last episodes that
+    followed one. Episodes without a demonstration count in neither."""
+    w = EpisodeWindow(3)
+    assert math.isnan(loop.concat_metrics(w)["concat_share"])
+    w.add([finished(0.0, demo_len=4, ratio=0.5)._replace(concatenated=True), finished(1.0)])
+    assert loop.concat_metrics(w) == {"concat_share": 1.0, "concat_success": 0.5}
+    w.add([finished(0.0, demo_len=2, ratio=1.0), finished(0.0, demo_len=5, ratio=0.2)])
+    assert w.concat_share == pytest.approx(1 / 3) and w.avg_concat_success == 0.5
+    w.add([finished(0.0, demo_len=3, ratio=1.0)._replace(concatenated=True)])
+    # last 3 demo episodes: plain, plain, concatenated; concatenated ratios 0.5, 1.0
+    assert w.concat_share == pytest.approx(1 / 3) and w.avg_concat_success == 0.75
+    state = w.state_dict()
+    back = EpisodeWindow(3)
+    back.load_state_dict(state)
+    assert list(back.concatenated) == list(w.concatenated)
+    assert list(back.concat_success) == list(w.concat_success)
+    old = {k: v for k, v in state.items() if k not in ("concatenated", "concat_success")}
+    back.load_state_dict(old)  # a checkpoint from before the concatenation windows
+    assert math.isnan(back.concat_share) and back.avg_success == w.avg_success
+
+
+def test_random_initial_runs_report_their_concatenations():
+    """A flat DTSIL run whose buffer is in random-initial mode has the two columns, and each
+    row's values are those of the episodes it saw, whose flags are those of the demos the
+    buffer handed out (here every other demo is marked a concatenation, so that the flags
+    travel whether or not the run has grafted yet)."""
+    agent = agent_for("dtsil", "buffer.random_initial=true", "window=8")
+    assert agent.extra_columns[-2:] == ("concat_share", "concat_success")
+    assert "concat_share" not in agent_for("dtsil").extra_columns
+    assert "concat_share" not in agent_for("ppo", "buffer.random_initial=true").extra_columns
+    seen: list[FinishedEpisode] = []
+    handed: list[bool] = []
+    collect, sample = agent.collector.collect, agent.buffer.sample
+
+    def recording(progress):
+        result = collect(progress)
+        seen.extend(result.episodes)
+        return result
+
+    def sampling(*args, **kwargs):
+        demos = [
+            d if d.is_zero or len(handed) % 2 else replace(d, concatenated=True)
+            for d in sample(*args, **kwargs)
+        ]
+        handed.extend(d.concatenated for d in demos if not d.is_zero)
+        return demos
+
+    agent.collector.collect, agent.buffer.sample = recording, sampling
+    for _ in range(12):
+        row = agent.iterate()
+        demo_eps = [fe for fe in seen if fe.demo_len > 0]
+        if not demo_eps:
+            continue
+        flags = [fe.concatenated for fe in demo_eps][-8:]
+        assert row.extra["concat_share"] == pytest.approx(np.mean(flags))
+        ratios = [fe.success_ratio for fe in demo_eps if fe.concatenated][-8:]
+        if ratios:
+            assert row.extra["concat_success"] == pytest.approx(np.mean(ratios))
+        else:
+            assert math.isnan(row.extra["concat_success"])
+    assert any(handed) and not all(handed)
+    assert any(fe.concatenated for fe in seen) and not all(fe.concatenated for fe in seen)
+    assert sum(fe.concatenated for fe in seen) <= sum(handed)
+
+
 def test_metrics_rows_report_the_window_of_the_last_episodes():
     """avg_reward, avg_exploit_reward, success_ratio, best_reward and episodes of each metrics
     row are those of the last `window` finished episodes (best and count: all of them)."""
