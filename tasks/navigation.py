@@ -527,7 +527,9 @@ def presets(algo: str) -> AgentConfig:
     ``sl``), K = 10 (``buffer.top_k``), the identity reward transform, λ = 10 (Table 1's
     pick from {5, 10, 20, 50}; this project has not searched it on this house yet), DTSIL's
     buffer keyed by (start cell, end cell) and concatenating rewarding episodes onto other
-    starts' trajectories (``buffer.random_initial``, Alg. 4-5). This project's choices: the
+    starts' trajectories (``buffer.random_initial``, Alg. 4-5, for the methods that follow
+    demonstrations; the baselines' buffers only count the states reached, by end cell, as
+    Figure 7's "number of states"). This project's choices: the
     CNN encoder over the RGB frame (C.4's three convolutional layers: the Nature CNN, in
     bfloat16 as on Atari), observations kept while an entry's visit count is below 100
     (``buffer.obs_max_visits``, as on Atari: B.3's "rarely visited"), exploitation only among a
@@ -544,7 +546,7 @@ def presets(algo: str) -> AgentConfig:
         net=replace(base.net, encoder="cnn", use_demo=demo, cnn_dtype="bfloat16"),
         imitation=replace(base.imitation, part_len=10, lookahead=10, reward_fn="identity"),
         buffer=replace(
-            base.buffer, top_k=10, random_initial=True, exploit_gap=0.0, obs_max_visits=100
+            base.buffer, top_k=10, random_initial=demo, exploit_gap=0.0, obs_max_visits=100
         ),
         exploration=replace(base.exploration, coef=10.0),
     )
@@ -571,7 +573,6 @@ register(
         # the frame holds no clock: the limit ends the task, as Apple-Gold's release treats it
         time_limit_terminal=True,
         default_algo="dtsil",
-        default_steps=3_000_000,
         presets=presets,
     )
 )

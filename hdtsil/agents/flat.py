@@ -169,8 +169,8 @@ class FlatDTSIL(AgentBase):
 
     extra_columns: tuple[str, ...] = ()
     """Metric columns beyond the core ones: ``rooms_visited`` and ``cells_per_room`` on tasks
-    with a room dimension (Atari), ``concat_share`` and ``concat_success`` where the buffer
-    concatenates trajectories (random-initial mode, Alg. 5), else none (the core columns are
+    with a room dimension (Atari), ``concat_share``, ``concat_success`` and ``end_cells``
+    where the buffer is in random-initial mode (Alg. 4-5), else none (the core columns are
     DTSIL's)."""
 
     def __init__(
@@ -204,9 +204,10 @@ class FlatDTSIL(AgentBase):
         if self.room_dim is not None:
             self.extra_columns = ("rooms_visited", "cells_per_room")
         self.concat_metrics: bool = a.buffer.random_initial and self.algo.uses_demo
-        """The buffer concatenates (Alg. 5): ``concat_share`` and ``concat_success`` columns."""
+        """The buffer is keyed by (start, end) cells and concatenates (Alg. 4-5): the columns
+        ``concat_share``, ``concat_success`` and ``end_cells``."""
         if self.concat_metrics:
-            self.extra_columns = (*self.extra_columns, *CONCAT_COLUMNS)
+            self.extra_columns = (*self.extra_columns, *CONCAT_COLUMNS, "end_cells")
         self.members: MemberRecords | None = None
         """Per-policy records of an ensemble method (SVPG), else None."""
         if self.algo.update == "svpg":
@@ -362,10 +363,18 @@ class FlatDTSIL(AgentBase):
             buffer_bytes=int(self.buffer.nbytes),
             extra={
                 **self._room_metrics(),
-                **(concat_metrics(w) if self.concat_metrics else {}),
+                **(self._random_initial_metrics() if self.concat_metrics else {}),
                 **(self.members.metrics() if self.members is not None else {}),
             },
         )
+
+    def _random_initial_metrics(self) -> dict[str, float]:
+        """The window's concatenation metrics, and ``end_cells``: the distinct end cells of
+        the buffer's entries (its ``num_cells`` counts (start, end) pairs), comparable with
+        ``num_cells`` of a method whose buffer is keyed by end cell alone."""
+        keys = self.buffer.end_keys()
+        ends = len(np.unique(keys, axis=0)) if len(keys) else 0
+        return {**concat_metrics(self.window), "end_cells": float(ends)}
 
     def _room_metrics(self) -> dict[str, float]:
         """Rooms among the buffer's cells and cells per room (tasks with a room dimension)."""

@@ -282,7 +282,7 @@ def test_random_initial_runs_report_their_concatenations():
     buffer handed out (here every other demo is marked a concatenation, so that the flags
     travel whether or not the run has grafted yet)."""
     agent = agent_for("dtsil", "buffer.random_initial=true", "window=8")
-    assert agent.extra_columns[-2:] == ("concat_share", "concat_success")
+    assert agent.extra_columns[-3:] == ("concat_share", "concat_success", "end_cells")
     assert "concat_share" not in agent_for("dtsil").extra_columns
     assert "concat_share" not in agent_for("ppo", "buffer.random_initial=true").extra_columns
     seen: list[FinishedEpisode] = []
@@ -305,6 +305,8 @@ def test_random_initial_runs_report_their_concatenations():
     agent.collector.collect, agent.buffer.sample = recording, sampling
     for _ in range(12):
         row = agent.iterate()
+        ends = {e.key for e in agent.buffer.entries()}
+        assert row.extra["end_cells"] == len(ends) <= row.num_cells
         demo_eps = [fe for fe in seen if fe.demo_len > 0]
         if not demo_eps:
             continue

@@ -35,6 +35,7 @@ BUILTIN = {
     "pointmaze2": "point_maze2",
     **{g: "atari" for g in ("montezuma", "pitfall", "venture")},
     **{f"{g}-sticky": "atari_sticky" for g in ("montezuma", "pitfall", "venture")},
+    "navigation": "navigation",
 }
 """Every task the family modules register, and its family."""
 
@@ -79,11 +80,16 @@ CHANGES: dict[str, dict[str, Any]] = {
         "imitation.lookahead": 20, "imitation.reward_fn": "atari", "exploration.coef": 1.0,
     },
 }  # fmt: skip
+CHANGES["navigation"] = {
+    "net.encoder": "cnn", "net.cnn_dtype": "bfloat16", "buffer.top_k": 10,
+    "buffer.exploit_gap": 0.0, "buffer.obs_max_visits": 100,
+}  # fmt: skip
 CHANGES["point_maze2"] = CHANGES["point_maze"]
 CHANGES["atari_sticky"] = {**CHANGES["atari"], "buffer.schedule": StepSchedule(0.875)}
 """Each family's changes from Apple-Gold's config of the same method."""
 
 DEMO_CHANGES: dict[str, dict[str, Any]] = {
+    "navigation": {"buffer.random_initial": True},  # Alg. 4-5 (C.4)
     "point_maze": {"net.demo_offset_scale": 10.0},
     "point_maze2": {
         "net.demo_offset_scale": 10.0, "ppo.norm_adv": False, "imitation.random_hold": 10,
@@ -197,12 +203,13 @@ def _python(code: str) -> str:
 
 def test_config_is_below_tasks_and_the_optional_families_register_lazily():
     """hdtsil.config imports no task; importing tasks registers every family with its presets
-    and imports neither mujoco nor ale_py (their envs import them when built)."""
+    and imports none of mujoco, ale_py, miniworld and pyglet (their envs import them when
+    built)."""
     out = _python(
         "import sys, hdtsil.config\n"
         "print('tasks' in sys.modules)\n"
         "import tasks\n"
-        "print(sorted({'mujoco', 'ale_py'} & set(sys.modules)))\n"
+        "print(sorted({'mujoco', 'ale_py', 'miniworld', 'pyglet'} & set(sys.modules)))\n"
         "print(tasks.default_config('pitfall').agent.net.encoder,"
         " tasks.default_config('pointmaze1').agent.ppo.lr)\n"
     )
