@@ -190,14 +190,10 @@ def _world_class() -> Any:
                 ra, rb = _room(a), _room(b)
                 if ra[2] == rb[2]:  # side by side: a doorway in z
                     mid = (ra[2] + ra[3]) / 2
-                    self.connect_rooms(
-                        rooms[a], rooms[b], min_z=mid - 1, max_z=mid + 1, max_y=2.2
-                    )
+                    self.connect_rooms(rooms[a], rooms[b], min_z=mid - 1, max_z=mid + 1, max_y=2.2)
                 else:  # one above the other: a doorway in x
                     mid = (ra[0] + ra[1]) / 2
-                    self.connect_rooms(
-                        rooms[a], rooms[b], min_x=mid - 1, max_x=mid + 1, max_y=2.2
-                    )
+                    self.connect_rooms(rooms[a], rooms[b], min_x=mid - 1, max_x=mid + 1, max_y=2.2)
             self.box = self.place_entity(
                 Box(color="red", size=TARGET_SIZE), pos=np.array([TARGET[0], 0.0, TARGET[1]]),
                 dir=0.0,

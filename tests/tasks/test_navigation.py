@@ -33,9 +33,10 @@ from tasks import navigation as nav  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="module", autouse=True)
 def env():
-    """One single env (building a MiniWorld house needs EGL: skipped without it)."""
+    """One single env; every test here is skipped where it cannot be built (a MiniWorld house
+    needs headless EGL rendering)."""
     try:
         e = nav.NavigationEnv(time_limit=250)
     except Exception as exc:  # no EGL device or library: every test here needs one
