@@ -165,9 +165,6 @@ def _miniworld() -> Any:
 
 
 _WORLD_CLASS: list[Any] = []
-_COMPILED: list[Any] = [None]
-"""The world whose static geometry is in GL display list 1 (MiniWorld compiles every world's
-into that one list, shared by the contexts of a process)."""
 
 
 def _world_class() -> Any:
@@ -207,7 +204,12 @@ def _world_class() -> Any:
 
 class _Sim:
     """One MiniWorld house: MiniWorld's own movement and collision for any agent state, and the
-    first-person frame from it."""
+    first-person frame from it.
+
+    MiniWorld compiles a world's static geometry into GL display list 1, which the GL contexts
+    of a process share: every house here compiles the same geometry, so any number of them
+    render alike in one process, but another MiniWorld env built in the same process
+    replaces it (a limitation of MiniWorld between its own envs)."""
 
     def __init__(self, obs_height: int, obs_width: int) -> None:
         house = _world_class()
@@ -241,10 +243,6 @@ class _Sim:
     def render(self, pos: np.ndarray, heading: float, out: np.ndarray | None = None) -> np.ndarray:
         """The (H, W, 3) uint8 first-person frame of an agent at (pos, heading)."""
         w = self.world
-        if _COMPILED[0] is not w:  # another house compiled display list 1 since
-            w.shadow_window.switch_to()
-            w._render_static()
-            _COMPILED[0] = w
         w.agent.pos = np.array(pos, dtype=np.float64)
         w.agent.dir = float(heading)
         frame = w.render_obs()
@@ -254,8 +252,6 @@ class _Sim:
         return out
 
     def close(self) -> None:
-        if _COMPILED[0] is self.world:
-            _COMPILED[0] = None
         self.world.close()
         self.world.shadow_window.close()
 
