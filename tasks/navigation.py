@@ -146,7 +146,8 @@ def embedding_of(pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
 
 def reached_target(pos: np.ndarray, reach: float) -> np.ndarray:
     """(...,) bool: the agent at ``pos`` (..., 3) is within ``reach`` of the target's centre
-    (MiniWorld's ``near``: the box's and the agent's radii plus 1.1 forward steps)."""
+    (MiniWorld's ``near``: the box's and the agent's radii plus 1.1 x its largest forward
+    step)."""
     pos = np.asarray(pos, dtype=np.float64)
     d = np.hypot(pos[..., 0] - TARGET[0], pos[..., 2] - TARGET[1])
     return d < reach
@@ -291,9 +292,9 @@ class NavigationEnv(gymnasium.Env[np.ndarray, np.int64]):
 
     Reward and episode
         +10 when the step ends within MiniWorld's ``near`` distance of the box (the two radii
-        plus 1.1 forward steps, about 1.13 units from its centre), and the episode terminates;
-        no other reward. Truncated after ``time_limit`` steps (250), a task end for the learner
-        (the frame holds no clock: ``time_limit_terminal``).
+        plus 1.1 x 0.17, its largest forward step: 1.15 units from the box's centre), and the
+        episode terminates; no other reward. Truncated after ``time_limit`` steps (250), a
+        task end for the learner (the frame holds no clock: ``time_limit_terminal``).
 
     Start
         Uniform over the floor of A0 and A1 (by area, 0.5 units from their walls), heading
