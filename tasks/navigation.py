@@ -524,7 +524,8 @@ def presets(algo: str) -> AgentConfig:
     demonstrations; the baselines' buffers only count the states reached, by end cell, as
     Figure 7's "number of states"). This project's choices: the
     CNN encoder over the RGB frame (C.4's three convolutional layers: the Nature CNN, in
-    bfloat16 as on Atari), observations kept while an entry's visit count is below 100
+    float32: on this AMD machine, without AVX512-BF16, Atari's bfloat16 autocast made its
+    forward + backward 13 times slower, bench/results/cnn_encoder_amd.json), observations kept while an entry's visit count is below 100
     (``buffer.obs_max_visits``, as on Atari: B.3's "rarely visited"), exploitation only among a
     start's trajectories with its best total (``buffer.exploit_gap = 0``, Alg. 4's "reaching
     the near-optimal score": each start holds many 0-reward entries and few or no rewarding
@@ -536,7 +537,7 @@ def presets(algo: str) -> AgentConfig:
     return replace(
         base,
         ppo=replace(base.ppo, lr=2.5e-4),
-        net=replace(base.net, encoder="cnn", use_demo=demo, cnn_dtype="bfloat16"),
+        net=replace(base.net, encoder="cnn", use_demo=demo),
         imitation=replace(base.imitation, part_len=10, lookahead=10, reward_fn="identity"),
         buffer=replace(
             base.buffer, top_k=10, random_initial=demo, exploit_gap=0.0, obs_max_visits=100

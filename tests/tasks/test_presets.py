@@ -81,8 +81,8 @@ CHANGES: dict[str, dict[str, Any]] = {
     },
 }  # fmt: skip
 CHANGES["navigation"] = {
-    "net.encoder": "cnn", "net.cnn_dtype": "bfloat16", "buffer.top_k": 10,
-    "buffer.exploit_gap": 0.0, "buffer.obs_max_visits": 100,
+    "net.encoder": "cnn", "buffer.top_k": 10, "buffer.exploit_gap": 0.0,
+    "buffer.obs_max_visits": 100,
 }  # fmt: skip
 CHANGES["point_maze2"] = CHANGES["point_maze"]
 CHANGES["atari_sticky"] = {**CHANGES["atari"], "buffer.schedule": StepSchedule(0.875)}
