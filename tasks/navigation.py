@@ -522,15 +522,15 @@ def presets(algo: str) -> AgentConfig:
     buffer keyed by (start cell, end cell) and concatenating rewarding episodes onto other
     starts' trajectories (``buffer.random_initial``, Alg. 4-5, for the methods that follow
     demonstrations; the baselines' buffers only count the states reached, by end cell, as
-    Figure 7's "number of states"). This project's choices: the
-    CNN encoder over the RGB frame (C.4's three convolutional layers: the Nature CNN, in
-    float32: on this AMD machine, without AVX512-BF16, Atari's bfloat16 autocast made its
-    forward + backward 13 times slower, bench/results/cnn_encoder_amd.json), observations kept while an entry's visit count is below 100
-    (``buffer.obs_max_visits``, as on Atari: B.3's "rarely visited"), exploitation only among a
-    start's trajectories with its best total (``buffer.exploit_gap = 0``, Alg. 4's "reaching
-    the near-optimal score": each start holds many 0-reward entries and few or no rewarding
-    ones), the other numbers (32 envs x 128 steps, the release's exploitation schedule, SL's
-    batches) Apple-Gold's.
+    Figure 7's "number of states"). This project's choices: the CNN encoder over the RGB
+    frame (C.4's three convolutional layers: the Nature CNN, in float32: on this AMD machine,
+    without AVX512-BF16, Atari's bfloat16 autocast made its forward + backward 13 times
+    slower, bench/results/cnn_encoder_amd.json), observations kept while an entry's visit
+    count is below 100 (``buffer.obs_max_visits``, as on Atari: B.3's "rarely visited"),
+    exploitation only among a start's trajectories with its best total
+    (``buffer.exploit_gap = 0``, Alg. 4's "reaching the near-optimal score": each start holds
+    many 0-reward entries and few or no rewarding ones), the other numbers (32 envs x 128
+    steps, the release's exploitation schedule, SL's batches) Apple-Gold's.
     """
     demo = uses_demo(algo)
     base = apple_gold.presets(algo)
