@@ -24,11 +24,13 @@ from hdtsil import runtime
 from hdtsil.agents import driver
 from hdtsil.agents.base import AgentBase, eval_envs, evaluation_env_options
 from hdtsil.agents.learner import (
+    CONCAT_COLUMNS,
     EpisodeWindow,
     Learner,
     LearnStats,
     PPOLevel,
     SegmentImitation,
+    concat_metrics,
 )
 from hdtsil.agents.members import MemberRecords
 from hdtsil.buffer import TrajectoryBuffer
@@ -167,7 +169,9 @@ class FlatDTSIL(AgentBase):
 
     extra_columns: tuple[str, ...] = ()
     """Metric columns beyond the core ones: ``rooms_visited`` and ``cells_per_room`` on tasks
-    with a room dimension (Atari), else none (the core columns are DTSIL's)."""
+    with a room dimension (Atari), ``concat_share``, ``concat_success`` and ``end_cells``
+    where the buffer is in random-initial mode (Alg. 4-5), else none (the core columns are
+    DTSIL's)."""
 
     def __init__(
         self,
@@ -199,6 +203,11 @@ class FlatDTSIL(AgentBase):
         self.room_dim: int | None = getattr(self.task, "room_dim", None)
         if self.room_dim is not None:
             self.extra_columns = ("rooms_visited", "cells_per_room")
+        self.concat_metrics: bool = a.buffer.random_initial and self.algo.uses_demo
+        """The buffer is keyed by (start, end) cells and concatenates (Alg. 4-5): the columns
+        ``concat_share``, ``concat_success`` and ``end_cells``."""
+        if self.concat_metrics:
+            self.extra_columns = (*self.extra_columns, *CONCAT_COLUMNS, "end_cells")
         self.members: MemberRecords | None = None
         """Per-policy records of an ensemble method (SVPG), else None."""
         if self.algo.update == "svpg":
@@ -354,9 +363,18 @@ class FlatDTSIL(AgentBase):
             buffer_bytes=int(self.buffer.nbytes),
             extra={
                 **self._room_metrics(),
+                **(self._random_initial_metrics() if self.concat_metrics else {}),
                 **(self.members.metrics() if self.members is not None else {}),
             },
         )
+
+    def _random_initial_metrics(self) -> dict[str, float]:
+        """The window's concatenation metrics, and ``end_cells``: the distinct end cells of
+        the buffer's entries (its ``num_cells`` counts (start, end) pairs), comparable with
+        ``num_cells`` of a method whose buffer is keyed by end cell alone."""
+        keys = self.buffer.end_keys()
+        ends = len(np.unique(keys, axis=0)) if len(keys) else 0
+        return {**concat_metrics(self.window), "end_cells": float(ends)}
 
     def _room_metrics(self) -> dict[str, float]:
         """Rooms among the buffer's cells and cells per room (tasks with a room dimension)."""
