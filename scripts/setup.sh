@@ -18,7 +18,8 @@ if command -v dpkg-query >/dev/null 2>&1; then
     if [ -n "$missing" ]; then
         if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
             export DEBIAN_FRONTEND=noninteractive
-            if ! { apt-get update -qq && apt-get install -y -qq --no-install-recommends $missing; }; then
+            if ! { timeout 300 apt-get update -qq &&
+                timeout 600 apt-get install -y -qq --no-install-recommends $missing; }; then
                 echo "setup: could not install$missing (EGL for the navigation task);" \
                     "its tests will skip" >&2
             fi
