@@ -46,6 +46,24 @@ def tune_allocator() -> bool:
     return all(mallopt(param, value) == 1 for param, value in settings)
 
 
+@functools.cache
+def native_bfloat16() -> bool:
+    """Whether this processor has bfloat16 instructions (the ``avx512_bf16`` or ``amx_bf16``
+    flag of ``/proc/cpuinfo``): where it has none, torch emulates bfloat16 and a CNN computes
+    far slower in it than in float32 (measured on an AMD EPYC without them, a forward and
+    backward of the Atari CNN on 128 frames: 1.38 s against 0.105 s,
+    ``bench/results/cnn_encoder_amd.json``). False where the flags cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool({"avx512_bf16", "amx_bf16"} & flags)
+    except OSError:
+        pass
+    return False
+
+
 def configure(torch_threads: int, allocator: bool) -> None:
     """Set torch's intra-op threads and, when ``allocator``, :func:`tune_allocator`."""
     torch.set_num_threads(torch_threads)

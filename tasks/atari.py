@@ -387,8 +387,10 @@ def presets(algo: str, sticky: bool = False) -> AgentConfig:
     kept only for rarely visited cells) are kept while an entry's visit count n is below 100,
     where its exploration weight 1 / sqrt(n) has fallen to a tenth of a new cell's
     (``bench/bench_atari_memory.py`` measures the memory this takes). The CNN computes in
-    bfloat16 (``net.cnn_dtype``; parameters and features float32): 1.6x the training
-    throughput on the 2-core machine (docs/tasks.md, departures).
+    bfloat16 where the CPU has bfloat16 instructions (``net.cnn_dtype = "auto"``; parameters
+    and features float32): 1.6x the training throughput on the Intel 2-core machine; float32
+    elsewhere, where bfloat16 is emulated and over ten times slower (docs/tasks.md,
+    departures).
     """
     demo = uses_demo(algo)
     base = apple_gold.presets(algo)
@@ -396,7 +398,7 @@ def presets(algo: str, sticky: bool = False) -> AgentConfig:
     return replace(
         base,
         ppo=replace(base.ppo, lr=2.5e-4, bootstrap_truncated=True),
-        net=replace(base.net, encoder="cnn", use_demo=demo, cnn_dtype="bfloat16"),
+        net=replace(base.net, encoder="cnn", use_demo=demo, cnn_dtype="auto"),
         imitation=replace(base.imitation, part_len=20, lookahead=20, reward_fn="atari"),
         buffer=replace(base.buffer, top_k=10, schedule=schedule, obs_max_visits=100),
         exploration=replace(base.exploration, coef=1.0),

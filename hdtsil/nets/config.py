@@ -9,7 +9,7 @@ ENCODERS = ("none", "mlp", "cnn")
 DEMO_ENCODERS = ("gru", "fc")
 GRU_BACKENDS = ("packed", "torch")
 CNN_TORSOS = ("auto", "nature", "small")
-CNN_DTYPES = ("float32", "bfloat16")
+CNN_DTYPES = ("float32", "bfloat16", "auto")
 
 
 @dataclass(frozen=True)
@@ -39,11 +39,13 @@ class NetConfig:
     """Output units of the CNN encoder's fully-connected layer after the three convolutions."""
     cnn_torso: Literal["auto", "nature", "small"] = "auto"
     """CNN convolutions: nature (frames >= 36x36), small (>= 7x7), auto: nature if it fits."""
-    cnn_dtype: Literal["float32", "bfloat16"] = "float32"
+    cnn_dtype: Literal["float32", "bfloat16", "auto"] = "float32"
     """Arithmetic of the CNN encoder's layers: float32, or bfloat16 (CPU or CUDA autocast:
     parameters, their gradients and the features handed on stay float32). bfloat16 is for
     processors with native bfloat16 instructions (AVX512-BF16 / AMX, recent GPUs), where it
-    runs the Atari CNN about twice as fast; elsewhere it is emulated and slower."""
+    runs the Atari CNN about twice as fast; elsewhere it is emulated and over ten times slower.
+    ``auto``: bfloat16 where this process's CPU has those instructions
+    (:func:`hdtsil.runtime.native_bfloat16`), else float32 (on a GPU, name bfloat16)."""
     init_log_std: float = 0.0
     """Initial log standard deviation of the Gaussian action head."""
     gru_backend: Literal["packed", "torch"] = "packed"

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from hdtsil.nets.config import CNN_DTYPES, NetConfig
+from hdtsil.runtime import native_bfloat16
 
 
 class ObsEncoder(nn.Module):
@@ -106,7 +107,7 @@ class CNNEncoder(ObsEncoder):
     smallest, e.g. 84x84x4 or Apple-Gold's 13x17x3); uint8 frames are scaled by 1/255.
     ``torso``: "nature", "small" or "auto" (the Nature torso when the frame fits it, 36x36
     and up, else the small one, 7x7 and up); the chosen one is ``self.torso``. ``dtype``:
-    "float32" or "bfloat16" (the layers' arithmetic; :meth:`set_dtype` changes it).
+    "float32", "bfloat16" or "auto" (the layers' arithmetic; :meth:`set_dtype` changes it).
     """
 
     def __init__(
@@ -139,10 +140,14 @@ class CNNEncoder(ObsEncoder):
         self.out_dim = units
 
     def set_dtype(self, dtype: str) -> None:
-        """The layers' arithmetic from now on: "float32" or "bfloat16" (not part of the
-        parameters, so a checkpoint loads into either)."""
+        """The layers' arithmetic from now on: "float32", "bfloat16" or "auto" (bfloat16 where
+        the CPU has bfloat16 instructions, :func:`hdtsil.runtime.native_bfloat16`, else
+        float32; ``compute_dtype`` says which). Not part of the parameters, so a checkpoint
+        loads into either."""
         if dtype not in CNN_DTYPES:
             raise ValueError(f"cnn encoder dtype {dtype!r} is not one of {CNN_DTYPES}")
+        if dtype == "auto":
+            dtype = "bfloat16" if native_bfloat16() else "float32"
         self.compute_dtype = dtype
 
     def forward(self, obs: Tensor) -> Tensor:

@@ -142,3 +142,37 @@ def test_cnn_bfloat16_features_and_gradients_stay_float32_and_near_float32s():
     assert make_encoder("cnn", (84, 84, 4), NetConfig(cnn_dtype="bfloat16")).compute_dtype == (
         "bfloat16"
     )
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_dtype_is_bfloat16_only_with_bfloat16_instructions(monkeypatch, native):
+    import hdtsil.nets.encoders as encoders
+
+    monkeypatch.setattr(encoders, "native_bfloat16", lambda: native)
+    enc = make_encoder("cnn", (84, 84, 4), NetConfig(cnn_dtype="auto"))
+    assert enc.compute_dtype == ("bfloat16" if native else "float32")
+
+
+def test_native_bfloat16_reads_the_cpu_flags(monkeypatch, tmp_path):
+    import builtins
+
+    from hdtsil import runtime
+
+    real_open = builtins.open
+
+    def fake(flags: str):
+        path = tmp_path / "cpuinfo"
+        path.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
+
+        def opener(name, *a, **k):
+            return real_open(path if name == "/proc/cpuinfo" else name, *a, **k)
+
+        return opener
+
+    for flags, want in (("fpu sse avx2", False), ("avx2 avx512f avx512_bf16", True),
+                        ("amx_tile amx_bf16", True)):  # fmt: skip
+        runtime.native_bfloat16.cache_clear()
+        monkeypatch.setattr(builtins, "open", fake(flags))
+        assert runtime.native_bfloat16() is want
+        monkeypatch.setattr(builtins, "open", real_open)
+    runtime.native_bfloat16.cache_clear()

@@ -176,8 +176,8 @@ def test_tasks_defaults_and_a_smoke_run_through_the_cli(tmp_path):
             "--set", "net.hidden_size=32", "--set", "net.attention_units=32",
             "--set", "net.cnn_units=32"]  # fmt: skip
     assert main(args) == 0
-    assert a.net.cnn_dtype == "bfloat16"
-    assert json.loads((out / "config.json").read_text())["agent"]["net"]["cnn_dtype"] == "bfloat16"
+    assert a.net.cnn_dtype == "auto"
+    assert json.loads((out / "config.json").read_text())["agent"]["net"]["cnn_dtype"] == "auto"
     # A resume may change the CNN's arithmetic; the run's config.json records it.
     resume = ["--out", str(out), "--resume", "--steps", "96", "--no-progress"]
     assert main([*resume, "--set", "net.cnn_dtype=float32"]) == 0

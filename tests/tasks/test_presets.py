@@ -75,7 +75,7 @@ CHANGES: dict[str, dict[str, Any]] = {
         "imitation.after_demo": "random", "exploration.coef": 1.0,
     },
     "atari": {
-        "ppo.bootstrap_truncated": True, "net.encoder": "cnn", "net.cnn_dtype": "bfloat16",
+        "ppo.bootstrap_truncated": True, "net.encoder": "cnn", "net.cnn_dtype": "auto",
         "buffer.top_k": 10, "buffer.obs_max_visits": 100, "imitation.part_len": 20,
         "imitation.lookahead": 20, "imitation.reward_fn": "atari", "exploration.coef": 1.0,
     },
