@@ -120,7 +120,12 @@ def _parser() -> argparse.ArgumentParser:
         help="run directory (config.json + checkpoint.pt), checkpoint file (agent.save) or "
         "agent file (networks only: agent.save_agent, python -m hdtsil.cli.export agent)",
     )
-    g.add_argument("--tasks", default="test6", help="task to evaluate on (default test6)")
+    g.add_argument(
+        "--tasks",
+        default="val6",
+        help="task to evaluate on (default val6, the validation suite: name test6 for the "
+        "one final evaluation of a run)",
+    )
     g.add_argument(
         "--episodes", type=int, default=100,
         help="episodes on every structure, per evaluation seed (default 100)",

@@ -277,7 +277,7 @@ def _default_out(src: AgentSource, task: str, mode: str, goal: str | None) -> Pa
 
 def evaluate_run(
     source: str | os.PathLike[str],
-    task: str | None = "test6",
+    task: str | None = "val6",
     episodes: int = 100,
     mazes: str | os.PathLike[str] | None = None,
     seeds: Sequence[int] = (DEFAULT_SEED,),
