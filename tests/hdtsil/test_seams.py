@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
+import os
 import pkgutil
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -56,20 +57,70 @@ def _modules() -> list[str]:
     return names
 
 
+_FORK_IMPORTER = r"""
+import importlib, json, os, sys
+import numpy, torch, gymnasium  # third-party only: no project module is imported here
+names = json.loads(sys.stdin.read())
+bad = []
+for name in names:
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # a child with no project module loaded: the module must import on its own
+        os.close(r)
+        try:
+            importlib.import_module(name)
+            msg = ""
+        except BaseException as exc:
+            msg = f"{type(exc).__name__}: {exc}"
+        os.write(w, msg.encode()[:4000])
+        os._exit(0)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        msg = f.read().decode()
+    _, status = os.waitpid(pid, 0)
+    if msg or status:
+        bad.append([name, msg or f"child exit status {status}"])
+print(json.dumps(bad))
+"""
+
+
 def test_every_module_imports_on_its_own_in_a_fresh_interpreter():
-    """No import cycles: each module, first in a fresh interpreter, imports cleanly."""
+    """No import cycles or hidden import-order dependencies: each project module, imported
+    first (no other project module loaded), imports cleanly. Two interpreters with only the
+    third-party libraries loaded fork one child per module (so the heavy libraries are
+    imported twice, not once per module)."""
     modules = _modules()
     assert "hdtsil.collect.collector" in modules and "hdtsil.collect.control" in modules
-
-    def try_import(name: str) -> tuple[str, str] | None:
-        r = subprocess.run(
-            [sys.executable, "-c", f"import {name}"], capture_output=True, text=True, cwd=ROOT
-        )
-        return None if r.returncode == 0 else (name, r.stderr.strip().splitlines()[-1])
-
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        bad = [b for b in pool.map(try_import, modules) if b is not None]
+    halves = [modules[0::2], modules[1::2]]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _FORK_IMPORTER],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+        )  # fmt: skip
+        for _ in halves
+    ]
+    bad = []
+    for proc, names in zip(procs, halves, strict=True):
+        out, err = proc.communicate(json.dumps(names), timeout=600)
+        assert proc.returncode == 0, err
+        bad += json.loads(out)
     assert not bad, bad
+
+
+def test_the_import_check_sees_a_module_that_fails_on_its_own(tmp_path):
+    """The forking importer reports a module that raises on import (the check can fail)."""
+    (tmp_path / "broken_mod.py").write_text("import hdtsil\nraise ImportError('on its own')\n")
+    proc = subprocess.run(
+        [sys.executable, "-c", _FORK_IMPORTER], input=json.dumps(["broken_mod", "json"]),
+        capture_output=True, text=True, cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}"},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout) == [["broken_mod", "ImportError: on its own"]]
 
 
 # ----------------------------------------------------------------------------- run driver
