@@ -19,9 +19,11 @@ import argparse
 import csv
 import io
 import json
+import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from _common import machine_info, write_json
 
@@ -64,30 +66,9 @@ def _last_row(metrics: Path) -> dict[str, str]:
     return dict(zip(header, row, strict=False)) if len(row) == len(header) else {}
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--run", required=True, type=Path, help="the run directory being trained")
-    p.add_argument("--pid", type=int, default=None, help="the training process (default: found)")
-    p.add_argument("--every", type=float, default=10.0, help="seconds between samples")
-    p.add_argument("--out", required=True, type=Path, help="output stem (.csv and .json)")
-    args = p.parse_args(argv)
-    run = args.run.resolve()
-    pid = args.pid if args.pid is not None else _training_pid(run)
-    started = time.time()
-    samples: list[dict[str, float]] = []
-    while (st := _status(pid)) is not None:
-        row = _last_row(run / "metrics.csv")
-        samples.append({
-            "t_s": round(time.time() - started, 1),
-            "rss_bytes": st["VmRSS"],
-            "peak_rss_bytes": st["VmHWM"],
-            "env_steps": int(float(row.get("env_steps", "0") or 0)),
-            "buffer_bytes": int(float(row.get("buffer_bytes", "0") or 0)),
-            "num_cells": int(float(row.get("num_cells", "0") or 0)),
-        })  # fmt: skip
-        time.sleep(args.every)
-    if not samples:
-        raise SystemExit(f"process {pid} had ended before the first sample")
+def _write(args: argparse.Namespace, run: Path, samples: list[dict[str, float]], pid: int,
+           finished: bool) -> None:  # fmt: skip
+    """The samples so far as CSV and the summary as JSON (both atomically)."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(samples[0]))
     w.writeheader()
@@ -117,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
             "algo": config.get("agent", {}).get("algo"),
             "seed": config.get("seed"),
             "run_provenance": config.get("provenance"),
+            "pid": pid,
+            "finished": finished,
             "samples": len(samples),
             "every_s": args.every,
             "first": first,
@@ -133,6 +116,43 @@ def main(argv: list[str] | None = None) -> int:
             },
         },
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", required=True, type=Path, help="the run directory being trained")
+    p.add_argument("--pid", type=int, default=None, help="the training process (default: found)")
+    p.add_argument("--every", type=float, default=10.0, help="seconds between samples")
+    p.add_argument("--out", required=True, type=Path, help="output stem (.csv and .json)")
+    p.add_argument("--write-every", type=int, default=20, help="write the files every N samples")
+    args = p.parse_args(argv)
+    run = args.run.resolve()
+    pid = args.pid if args.pid is not None else _training_pid(run)
+    started = time.time()
+    samples: list[dict[str, float]] = []
+    stop = {"now": False}
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop["now"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    while not stop["now"] and (st := _status(pid)) is not None:
+        row = _last_row(run / "metrics.csv")
+        samples.append({
+            "t_s": round(time.time() - started, 1),
+            "rss_bytes": st["VmRSS"],
+            "peak_rss_bytes": st["VmHWM"],
+            "env_steps": int(float(row.get("env_steps", "0") or 0)),
+            "buffer_bytes": int(float(row.get("buffer_bytes", "0") or 0)),
+            "num_cells": int(float(row.get("num_cells", "0") or 0)),
+        })  # fmt: skip
+        if len(samples) % args.write_every == 0:  # a stop (or a killed session) keeps these
+            _write(args, run, samples, pid, finished=False)
+        time.sleep(args.every)
+    if not samples:
+        raise SystemExit(f"process {pid} had ended before the first sample")
+    _write(args, run, samples, pid, finished=not stop["now"])
     print(f"wrote {args.out.with_suffix('.csv')} and .json ({len(samples)} samples)")
     return 0
 
