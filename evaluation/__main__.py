@@ -161,6 +161,18 @@ def _parser() -> argparse.ArgumentParser:
         help="the hierarchy's long-term goal: own (its goal network's choice; the default of "
         "runs since the own-goal agent) or given (the gold's cell: navigation with a given goal)",
     )
+    g.add_argument(
+        "--memory", type=int, default=None, metavar="N",
+        help="the hierarchy with a test-time memory: networks frozen, a fresh buffer per "
+        "structure, N episodes of exploration and exploitation on it; --episodes exploitation "
+        "episodes per structure are measured at each point of --points",
+    )  # fmt: skip
+    g.add_argument(
+        "--points", type=lambda t: [int(x) for x in t.split(",")], default=None,
+        metavar="P,P,...",
+        help="with --memory: memory episodes before each measurement (default 0,10,30,100 up "
+        "to N, and N)",
+    )  # fmt: skip
     _bootstrap_args(g)
 
     tb = sub.add_parser(
@@ -228,6 +240,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 greedy=args.greedy,
                 out=args.out,
                 goal=args.goal,
+                memory=args.memory,
+                points=args.points,
                 command="python -m evaluation "
                 + " ".join(argv if argv is not None else sys.argv[1:]),
                 bootstrap=Bootstrap(args.bootstrap_samples, args.bootstrap_seed),

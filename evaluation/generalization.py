@@ -122,27 +122,29 @@ def load_agent_source(source: str | os.PathLike[str]) -> AgentSource:
     return AgentSource(agent_class(algo).load_agent(path), algo, path, "agent file")
 
 
-def check_eval_seeds(seeds: Sequence[int], config: RunConfig) -> list[int]:
+def check_eval_seeds(seeds: Sequence[int], config: RunConfig, span: int | None = None) -> list[int]:
     """The evaluation seeds, checked apart from the training seeds (ValueError naming them).
 
-    An evaluation with seed s seeds its env i with s + i (i below ``ppo.num_envs``); training
-    seeded env i with ``component_seeds(seed).env + i``. Refused: a seed equal to the run's
-    training seed, a seed whose envs share a seed with the training envs, two evaluation seeds
-    whose envs share one (their episodes would repeat)."""
+    An evaluation with seed s seeds its env i with s + i (i below ``span``, default
+    ``ppo.num_envs``; a test-time memory's envs follow them); training seeded env i with
+    ``component_seeds(seed).env + i``. Refused: a seed equal to the run's training seed, a
+    seed whose envs share a seed with the training envs, two evaluation seeds whose envs share
+    one (their episodes would repeat)."""
     out = [int(s) for s in seeds]
     if not out:
         raise ValueError("--seeds: give at least one evaluation seed")
-    n = config.agent.num_envs
+    n = config.agent.num_envs if span is None else int(span)
     train_env = component_seeds(config.seed).env
     for s in out:
         if s < 0:
             raise ValueError(f"--seeds: {s} is negative")
         if s == config.seed:
             raise ValueError(f"--seeds: {s} is the run's training seed; evaluate with another")
-        if s < train_env + n and train_env < s + n:
+        if s < train_env + config.agent.num_envs and train_env < s + n:
             raise ValueError(
                 f"--seeds: {s} seeds envs {s}..{s + n - 1}, which overlap the training envs' "
-                f"seeds {train_env}..{train_env + n - 1} (component_seeds({config.seed}).env + i)"
+                f"seeds {train_env}..{train_env + config.agent.num_envs - 1} "
+                f"(component_seeds({config.seed}).env + i)"
             )
     for i, a in enumerate(out):
         for b in out[i + 1 :]:
@@ -264,15 +266,62 @@ def _run_episodes(
     return res
 
 
-def _default_out(src: AgentSource, task: str, mode: str, goal: str | None) -> Path:
+def _default_out(
+    src: AgentSource, task: str, mode: str, goal: str | None, memory: int | None = None
+) -> Path:
     name = task.replace(":", "_").replace("/", "_")
     if mode != "none":  # sampled actions keep the plain name; each greedy mode its own file
         name += "_greedy" if mode == "both" else f"_greedy_{mode}"
     if goal == "given":  # navigation with a given goal: its own file
         name += "_given_goal"
+    if memory is not None:  # with a test-time memory: its own file
+        name += f"_memory{memory}"
     if src.kind == "run directory":
         return src.path / f"generalization_{name}.json"
     return src.path.with_name(f"{src.path.stem}.generalization_{name}.json")
+
+
+def _values(res: Any, sc: Any) -> dict[str, np.ndarray]:
+    """The per-episode quantities of :data:`METRICS` of one evaluation's episodes."""
+    return {
+        "normalized_return": np.asarray(sc.normalized, dtype=np.float64),
+        "gold_rate": np.asarray(res.gold, dtype=np.float64),
+        "trap_rate": np.asarray(sc.trapped, dtype=np.float64),
+        "mean_return": np.asarray(res.returns, dtype=np.float64),
+    }
+
+
+def _tables(
+    structs: Sequence[Structure],
+    results: Sequence[tuple[int, Any, Any]],
+    files: bool,
+    bootstrap: Bootstrap,
+) -> dict[str, Any]:
+    """``overall``, ``per_structure`` and ``per_seed`` rows of (seed, result, score) triples,
+    the episodes of all seeds pooled (intervals resampled within each structure)."""
+    pooled = {m: np.concatenate([_values(r, sc)[m] for _, r, sc in results]) for m in METRICS}
+    local = np.concatenate([r.local_structure for _, r, _ in results])
+    ids = np.concatenate([r.structure for _, r, _ in results])
+    per = []
+    for k, st in enumerate(structs):
+        sel = local == k
+        row: dict[str, Any] = {"structure": st.name, "id": int(ids[sel][0])}
+        if files:
+            row["file"] = f"{st.name}.txt"
+        row.update(_summary({m: v[sel] for m, v in pooled.items()}, local[sel], bootstrap))
+        per.append(row)
+    per_seed = [
+        {"seed": s, **_summary(_values(r, sc), r.local_structure, bootstrap)}
+        for s, r, sc in results
+    ]
+    return {"overall": _summary(pooled, local, bootstrap), "per_structure": per,
+            "per_seed": per_seed}  # fmt: skip
+
+
+def _check_counts(res: Any, n: int, episodes: int) -> None:
+    counts = np.bincount(res.local_structure, minlength=n)
+    if counts.tolist() != [episodes] * n:  # the protocol
+        raise RuntimeError(f"evaluation ran {counts.tolist()} episodes per structure")
 
 
 def evaluate_run(
@@ -286,17 +335,28 @@ def evaluate_run(
     command: str = "",
     bootstrap: Bootstrap = DEFAULT_BOOTSTRAP,
     goal: str | None = None,
+    memory: int | None = None,
+    points: Sequence[int] | None = None,
 ) -> dict[str, Any]:
     """Evaluate the agent of ``source`` zero-shot, ``episodes`` episodes on every structure
     per evaluation seed; writes the JSON (``out``, default in the run directory or beside the
-    agent file) and the CSV beside it, and returns the JSON document."""
+    agent file) and the CSV beside it, and returns the JSON document.
+
+    ``memory``: the hierarchy's test-time memory (:meth:`HierarchicalDTSIL.evaluate_memory`):
+    a fresh buffer per structure filled by ``memory`` episodes, ``episodes`` exploitation
+    episodes measured per structure at each of ``points`` (memory episodes before them; default
+    0, 10, 30, 100 up to ``memory``, and ``memory``). The document's ``points`` hold every
+    point's rows; its ``overall``, ``per_structure`` and ``per_seed`` are the last point's."""
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1 (episodes per structure), got {episodes}")
     if out is not None and Path(out).suffix == ".csv":
         raise ValueError(f"--out {out}: names the JSON file (the CSV goes beside it)")
+    if memory is not None and memory < 0:
+        raise ValueError(f"--memory must be >= 0 (episodes per structure), got {memory}")
+    if points is not None and memory is None:
+        raise ValueError("--points: measurement points of a test-time memory; give --memory")
     src = load_agent_source(source)
     agent = src.agent
-    seeds = check_eval_seeds(seeds, src.config)
     mode = _greedy_mode(greedy, src.algo)
     if src.algo == "hdtsil":  # the long-term goal: the run's own rule unless asked
         goal = src.config.agent.hier.goal if goal is None else goal
@@ -305,6 +365,10 @@ def evaluate_run(
             f"--goal {goal}: a {src.algo} agent has no long-term goal (it follows its buffer's "
             "demonstrations)"
         )
+    if memory is not None and src.algo != "hdtsil":
+        raise ValueError(f"--memory: a test-time memory is the hierarchy's; {src.algo} has none")
+    if memory is not None and goal != "own":
+        raise ValueError("--memory: the memory's goals are the agent's own (--goal own)")
     planner_s = None
     if mazes is not None:
         t0 = time.perf_counter()
@@ -314,41 +378,48 @@ def evaluate_run(
     else:
         spec = tasks.resolve(task)
     structs = tuple(spec.structures)
+    n = src.config.agent.num_envs
+    seeds = check_eval_seeds(seeds, src.config, None if memory is None else n + len(structs))
     total = episodes * len(structs)
     before = agent.buffer.to_bytes()
-    results = []
-    for s in seeds:
-        res = _run_episodes(src, spec, total, s, mode, goal)
-        counts = np.bincount(res.local_structure, minlength=len(structs))
-        if counts.tolist() != [episodes] * len(structs):  # the protocol
-            raise RuntimeError(f"evaluation ran {counts.tolist()} episodes per structure")
-        results.append((s, res, score_zero_shot(structs, res)))
+    greedy_arg = mode if mode != "none" else False
+    by_point: list[list[tuple[int, Any, Any]]] = []
+    memory_rows: list[dict[str, Any]] = []
+    if memory is None:
+        results = []
+        for s in seeds:
+            res = _run_episodes(src, spec, total, s, mode, goal)
+            _check_counts(res, len(structs), episodes)
+            results.append((s, res, score_zero_shot(structs, res)))
+        by_point.append(results)
+    else:
+        runs = []
+        for s in seeds:
+            mres = agent.evaluate_memory(memory, episodes, points, task=spec, seed=s,
+                                         greedy=greedy_arg)  # fmt: skip
+            runs.append((s, mres))
+            memory_rows.append({
+                "seed": s,
+                "memory_gold_rate": dict(zip([st.name for st in structs],
+                                             mres.memory_gold.tolist(), strict=True)),
+                "cells": {str(p): dict(zip([st.name for st in structs], row.tolist(),
+                                           strict=True))
+                          for p, row in zip(mres.points, mres.cells, strict=True)},
+            })  # fmt: skip
+        pts = list(runs[0][1].points)
+        for j in range(len(pts)):
+            results = []
+            for s, mres in runs:
+                res = mres.reports[j]
+                _check_counts(res, len(structs), episodes)
+                results.append((s, res, score_zero_shot(structs, res)))
+            by_point.append(results)
     if agent.buffer.to_bytes() != before:  # the protocol
         raise RuntimeError("zero-shot evaluation changed the buffer")
-
-    def values(res: Any, sc: Any, sel: Any = slice(None)) -> dict[str, np.ndarray]:
-        return {
-            "normalized_return": np.asarray(sc.normalized[sel], dtype=np.float64),
-            "gold_rate": np.asarray(res.gold[sel], dtype=np.float64),
-            "trap_rate": np.asarray(sc.trapped[sel], dtype=np.float64),
-            "mean_return": np.asarray(res.returns[sel], dtype=np.float64),
-        }
-
-    pooled = {m: np.concatenate([values(r, sc)[m] for _, r, sc in results]) for m in METRICS}
-    local = np.concatenate([r.local_structure for _, r, _ in results])
-    ids = np.concatenate([r.structure for _, r, _ in results])
-    per = []
-    for k, st in enumerate(structs):
-        sel = local == k
-        row: dict[str, Any] = {"structure": st.name, "id": int(ids[sel][0])}
-        if mazes is not None:
-            row["file"] = f"{st.name}.txt"
-        row.update(_summary({m: v[sel] for m, v in pooled.items()}, local[sel], bootstrap))
-        per.append(row)
-    per_seed = [
-        {"seed": s, **_summary(values(r, sc), r.local_structure, bootstrap)} for s, r, sc in results
-    ]
     cfg = src.config
+    protocol: dict[str, Any] = {"goal": goal or "", "greedy": mode}
+    if memory is not None:
+        protocol["memory"] = int(memory)
     doc: dict[str, Any] = {
         "format": FORMAT,
         "version": VERSION,
@@ -358,7 +429,7 @@ def evaluate_run(
         "algo": src.algo,
         "task": spec.name,
         "structures": [st.name for st in structs],
-        "protocol": {"goal": goal or "", "greedy": mode},
+        "protocol": protocol,
         "greedy": mode,
         "goal": goal,
         "episodes_per_structure": int(episodes),
@@ -373,14 +444,25 @@ def evaluate_run(
         "env_steps_trained": int(agent.env_steps),
         "command": command,
         **_commit(),
-        "overall": _summary(pooled, local, bootstrap),
-        "per_structure": per,
-        "per_seed": per_seed,
+        **_tables(structs, by_point[-1], mazes is not None, bootstrap),
     }
+    if memory is not None:
+        doc["memory"] = {
+            "episodes": int(memory),
+            "rule": "networks frozen; a fresh buffer per structure and evaluation seed; memory "
+            "episodes one after another, goals by Alg. 2 at progress i / memory (the own goal "
+            "while the buffer is empty), both levels sampling; at each point the exploitation "
+            "episodes (Alg. 2 with p = 1), which the buffer does not keep",
+            "per_seed": memory_rows,
+        }
+        doc["points"] = [
+            {"memory_episodes": p, **_tables(structs, res, mazes is not None, bootstrap)}
+            for p, res in zip(pts, by_point, strict=True)
+        ]
     if mazes is not None:
         doc["mazes"] = str(mazes)
         doc["planner_seconds"] = planner_s
-    path = Path(out) if out is not None else _default_out(src, spec.name, mode, goal)
+    path = Path(out) if out is not None else _default_out(src, spec.name, mode, goal, memory)
     write_result(doc, path)
     doc["out"] = str(path)
     return doc
@@ -391,24 +473,28 @@ def _ci_cells(ci: list[float] | None) -> list[Any]:
 
 
 def write_result(doc: dict[str, Any], path: Path) -> tuple[Path, Path]:
-    """The JSON document at ``path`` and its CSV beside it (same name, ``.csv``), atomically."""
+    """The JSON document at ``path`` and its CSV beside it (same name, ``.csv``), atomically.
+    With a test-time memory the CSV's first column is the point (memory episodes before it)
+    and it holds every point's rows."""
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
     buf = io.StringIO()
     w = csv.writer(buf)
+    points = doc.get("points")
     head = ["structure", "id", "seed", "episodes"]
     for m in METRICS:
         head += [m, f"{m}_lo", f"{m}_hi"]
-    w.writerow(head)
-    rows = [(r, r["id"], "all") for r in doc["per_structure"]]
-    rows.append((doc["overall"], -1, "all"))
-    rows += [(r, -1, r["seed"]) for r in doc["per_seed"]]
-    for i, (row, sid, seed) in enumerate(rows):
-        name = row["structure"] if i < len(doc["per_structure"]) else "overall"
-        cells = [name, sid, seed, row["episodes"]]
-        for m in METRICS:
-            cells += [row[m], *_ci_cells(row[f"{m}_ci"])]
-        w.writerow(cells)
+    w.writerow(head if points is None else ["memory_episodes", *head])
+    for part in [doc] if points is None else points:
+        rows = [(r, r["id"], "all") for r in part["per_structure"]]
+        rows.append((part["overall"], -1, "all"))
+        rows += [(r, -1, r["seed"]) for r in part["per_seed"]]
+        for i, (row, sid, seed) in enumerate(rows):
+            name = row["structure"] if i < len(part["per_structure"]) else "overall"
+            cells = [name, sid, seed, row["episodes"]]
+            for m in METRICS:
+                cells += [row[m], *_ci_cells(row[f"{m}_ci"])]
+            w.writerow(cells if points is None else [part["memory_episodes"], *cells])
     csv_path = path.with_suffix(".csv")
     atomic_write_text(csv_path, buf.getvalue())
     return path, csv_path
@@ -420,25 +506,38 @@ def _fmt(value: float, ci: list[float] | None, digits: int) -> str:
     return f"{value:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
+def _row_line(row: dict[str, Any], label: str) -> str:
+    return (
+        f"{label:<16}{row['episodes']:>9}  "
+        f"{_fmt(row['normalized_return'], row['normalized_return_ci'], 3):<25}"
+        f"{_fmt(row['gold_rate'], row['gold_rate_ci'], 2):<20}"
+        f"{_fmt(row['trap_rate'], row['trap_rate_ci'], 2):<20}"
+        f"{_fmt(row['mean_return'], row['mean_return_ci'], 2)}"
+    )
+
+
 def format_table(doc: dict[str, Any]) -> str:
-    """The per-structure table of :func:`evaluate_run`'s document (intervals in brackets)."""
+    """The per-structure table of :func:`evaluate_run`'s document (intervals in brackets);
+    with a test-time memory, first the overall row of every point."""
     acting = _ACTING[greedy_mode(doc.get("greedy", False))]
     pct = round(100 * doc["bootstrap"]["confidence"])
+    memory = doc.get("memory")
     lines = [
         f"zero-shot on {doc['task']} ({doc['env_steps_trained']} training steps, {acting}; "
         f"{doc['episodes_per_structure']} episodes per structure x {len(doc['seeds'])} "
         f"evaluation seed(s); [{pct} % bootstrap interval])"
-        + (", goal given" if doc.get("goal") == "given" else ""),
-        f"{'structure':<16}{'episodes':>9}  {'normalised':<25}{'gold':<20}{'trap':<20}return",
+        + (", goal given" if doc.get("goal") == "given" else "")
+        + (f", test-time memory of {memory['episodes']} episodes" if memory else ""),
     ]
+    head = f"{'episodes':>9}  {'normalised':<25}{'gold':<20}{'trap':<20}return"
+    if memory:
+        lines.append(f"{'memory':<16}{head}")
+        for part in doc["points"]:
+            lines.append(_row_line(part["overall"], f"{part['memory_episodes']} episodes"))
+        lines.append(f"after {doc['points'][-1]['memory_episodes']} memory episodes:")
+    lines.append(f"{'structure':<16}{head}")
     for row in [*doc["per_structure"], {"structure": "overall", **doc["overall"]}]:
-        lines.append(
-            f"{row['structure']:<16}{row['episodes']:>9}  "
-            f"{_fmt(row['normalized_return'], row['normalized_return_ci'], 3):<25}"
-            f"{_fmt(row['gold_rate'], row['gold_rate_ci'], 2):<20}"
-            f"{_fmt(row['trap_rate'], row['trap_rate_ci'], 2):<20}"
-            f"{_fmt(row['mean_return'], row['mean_return_ci'], 2)}"
-        )
+        lines.append(_row_line(row, row["structure"]))
     return "\n".join(lines)
 
 

@@ -48,6 +48,7 @@ from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
 from maze_generator.scoring import score_zero_shot
+from tasks.apple_gold import maze_suite
 
 NAN = float("nan")
 
@@ -81,6 +82,34 @@ class ZeroShotResult(NamedTuple):
     def per_structure(self) -> dict[int, np.ndarray]:
         """Returns grouped by structure id."""
         return {int(s): self.returns[self.structure == s] for s in np.unique(self.structure)}
+
+
+MEMORY_POINTS = (0, 10, 30, 100)
+"""Memory episodes before which :meth:`HierarchicalDTSIL.evaluate_memory` measures, by default
+(those up to its ``memory``, and ``memory``)."""
+
+
+def memory_points(memory: int) -> list[int]:
+    """The default points of a memory of ``memory`` episodes: :data:`MEMORY_POINTS` up to it,
+    and ``memory`` itself."""
+    return sorted({p for p in MEMORY_POINTS if p <= memory} | {int(memory)})
+
+
+class MemoryResult(NamedTuple):
+    """:meth:`HierarchicalDTSIL.evaluate_memory`'s measurements."""
+
+    points: tuple[int, ...]
+    """Memory episodes on each structure before each measurement."""
+    reports: tuple[ZeroShotResult, ...]
+    """Per point, its exploitation episodes on every structure (``local_structure``: the
+    structure's index in the task)."""
+    cells: np.ndarray
+    """(points, structures) cells in each structure's buffer at each point."""
+    memory_gold: np.ndarray
+    """(structures,) fraction of the memory episodes on each structure that ended on the gold
+    (as the env reports it, read for the record, never by the agent); NaN without any."""
+    buffers: tuple[Any, ...]
+    """Each structure's buffer after its memory episodes (never shared between structures)."""
 
 
 class _ShapeChecked:
@@ -432,6 +461,14 @@ class HierarchicalDTSIL(AgentBase):
         col = self._make_collector(env, None, seed, learn=False, deterministic=greedy,
                                    goal=goal)  # fmt: skip
         ids = tuple(getattr(task, "structure_ids", ()) or range(len(structs)))
+        return self._run_episodes(env, col, per_env, ids)
+
+    def _run_episodes(
+        self, env: _GoldAtStart, col: Collector, per_env: int, ids: Sequence[int]
+    ) -> ZeroShotResult:
+        """``per_env`` episodes of every env of ``env`` by the collector ``col`` (the first
+        ones each env finishes); ``ids``: the global ids of the task's structures."""
+        num_envs = env.num_envs
         per: list[list[tuple[Any, ...]]] = [[] for _ in range(num_envs)]
         done_per_env = [0] * num_envs
         while any(len(p) < per_env for p in per):
@@ -462,6 +499,104 @@ class HierarchicalDTSIL(AgentBase):
             goal_cells=np.asarray(c[7], dtype=np.int64).reshape(-1, 2),
             goal_reached=np.asarray(c[8], dtype=bool),
         )
+
+    def evaluate_memory(
+        self,
+        memory: int = 100,
+        episodes: int = 10,
+        points: Sequence[int] | None = None,
+        task: Any = None,
+        seed: int = 1_000_003,
+        greedy: bool | str = False,
+    ) -> MemoryResult:
+        """Zero-shot with a test-time memory (DTSIL's way to meet a new maze; beyond the
+        paper): the networks frozen, a fresh buffer for every structure of ``task``, and
+        ``memory`` episodes on it, one after another, each with a long-term goal drawn from
+        that buffer by Alg. 2 (the exploitation schedule at progress i / ``memory`` for the
+        i-th episode; while the buffer holds nothing, the own goal) and stored in it by Alg. 3.
+
+        Before episode ``p`` of every point ``p`` of ``points`` (default 0, 10, 30, 100 up to
+        ``memory``, and ``memory``) it runs ``episodes`` exploitation episodes per structure
+        (the goal the end cell of the buffer's best entry, Alg. 2 with p = 1; at point 0 the
+        own goal), which the buffer does not keep, acting by ``greedy`` as :meth:`evaluate`'s.
+        The memory episodes sample both levels. No structure's buffer sees another's episodes,
+        and the training buffer is neither read nor written.
+
+        Seeds: the exploitation envs of every point are seeded ``seed + i`` (the same starts
+        and golds at each point); structure k's memory env ``seed + num_envs + k``.
+        """
+        if memory < 0 or episodes < 1:
+            raise ValueError(
+                f"evaluate_memory: memory must be >= 0 and episodes >= 1, got {memory}, {episodes}"
+            )
+        self._goal_mode("own")  # the goal while the memory is empty: the goal network's
+        pts = memory_points(memory) if points is None else sorted({int(p) for p in points})
+        if not pts or pts[0] < 0 or pts[-1] > memory:
+            raise ValueError(f"evaluate_memory: points must lie in 0..{memory}, got {points}")
+        task = tasks.resolve(self.config.agent.hier.eval_task if task is None else task)
+        structs = tuple(task.structures)
+        if not structs or structs[0].shape != (self.height, self.width):
+            raise ValueError(
+                f"evaluate_memory: task {task.name!r} is not a suite of {self.height}x"
+                f"{self.width} mazes"
+            )
+        a = self.config.agent
+        ids = tuple(getattr(task, "structure_ids", ()) or range(len(structs)))
+        num_envs, per_env = eval_envs(episodes, a.num_envs)
+        buf_cfg = replace(a.buffer, store_obs=False)  # goals need end cells and returns only
+        reports: list[list[ZeroShotResult]] = [[] for _ in pts]
+        cells = np.zeros((len(pts), len(structs)), dtype=np.int64)
+        gold = np.zeros(len(structs))
+        buffers = []
+        for k, (st, sid) in enumerate(zip(structs, ids, strict=True)):
+            sub = maze_suite(f"{task.name}:{st.name}", (st,), first_id=int(sid))
+            buffer = TrajectoryBuffer(self.spec, buf_cfg, seed=seed + num_envs + k)
+            mem_env = _GoldAtStart(self._make_env(sub, 1))
+            mem = self._memory_collector(buffer, seed + a.num_envs + k, True, False, None, mem_env)
+            done = found = 0
+            for j, p in enumerate(pts):
+                while done < p:
+                    res = mem.collect(done / memory)  # one step: episodes end one at a time
+                    for fe in res.episodes:
+                        end = cells_from_embedding(
+                            fe.episode.embeddings[-1], self.height, self.width
+                        )
+                        found += int((end == mem_env.golds[0][done]).all())
+                        done += 1
+                cells[j, k] = len(buffer)
+                rng = buffer.rng_state()
+                env = _GoldAtStart(self._make_env(sub, num_envs))
+                col = self._memory_collector(buffer, seed, False, greedy, 1.0, env)
+                part = self._run_episodes(env, col, per_env, (int(sid),))
+                buffer.reseed(rng)  # the exploitation episodes leave the memory as it was
+                reports[j].append(part._replace(local_structure=np.full(episodes, k)))
+            gold[k] = found / memory if memory else float("nan")
+            buffers.append(buffer)
+        fields = ZeroShotResult._fields
+        joined = tuple(
+            ZeroShotResult(*(np.concatenate([getattr(r, f) for r in rs]) for f in fields))
+            for rs in reports
+        )
+        return MemoryResult(tuple(pts), joined, cells, gold, tuple(buffers))
+
+    def _memory_collector(
+        self,
+        buffer: TrajectoryBuffer,
+        seed: int,
+        keep: bool,
+        greedy: bool | str,
+        exploit_prob: float | None,
+        env: Any,
+    ) -> Collector:
+        """A collector of ``evaluate_memory``: goals from ``buffer`` (mode ``memory``), its
+        episodes kept in it (``keep``, one step per collect) or not (the exploitation)."""
+        a = self.config.agent
+        return build_hierarchy_collector(
+            env, self.spec, self.geometry, self.high.net, self.low.net, buffer, a.hier,
+            num_steps=1 if keep else a.rollout_steps, record_obs=False, learn=False, seed=seed,
+            colors=dict(self.task.map_colors), deterministic=greedy, goal="memory",
+            picker=self.own_goal(), exploit_prob=exploit_prob, keep_episodes=keep,
+        )  # fmt: skip
 
     def policy(
         self, goal: str | None = None, greedy: bool | str = "high", seed: int = 0

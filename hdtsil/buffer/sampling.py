@@ -82,7 +82,11 @@ class _SamplingMixin:
         return self._tables
 
     def sample(
-        self, n: int, progress: float, start_embeddings: np.ndarray | None = None
+        self,
+        n: int,
+        progress: float,
+        start_embeddings: np.ndarray | None = None,
+        exploit_prob: float | None = None,
     ) -> list[Demo]:
         """n demonstrations for new episodes (Alg. 2; Alg. 4 in random-initial mode).
 
@@ -91,12 +95,18 @@ class _SamplingMixin:
         entry with probability proportional to 1 / sqrt(n_visits). In random-initial mode
         ``start_embeddings`` (n, D) are the new episodes' first embeddings and each demo is
         drawn among the entries with the same start cell; elsewhere they are ignored. With no
-        entry to draw from, the demo is the all-zero one (``is_zero``). Random numbers: two
+        entry to draw from, the demo is the all-zero one (``is_zero``). ``exploit_prob``, when
+        given, is p in place of the schedule's (1.0: exploitation only). Random numbers: two
         uniform draws per demo (exploit decision, then the pick), from the buffer's generator.
         """
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
             raise ValueError(f"sample: n must be a non-negative int, got {n!r}")
-        p = float(self.config.schedule(progress))
+        if exploit_prob is None:
+            p = float(self.config.schedule(progress))
+        elif 0.0 <= exploit_prob <= 1.0:
+            p = float(exploit_prob)
+        else:
+            raise ValueError(f"sample: exploit_prob must lie in [0, 1], got {exploit_prob!r}")
         sid = self._start_groups(start_embeddings, n, "sample")
         u = self._rng.random(n)
         v = self._rng.random(n)

@@ -272,20 +272,25 @@ def build_hierarchy_parts(
     random_seed: int | None = None,
     goal: str = "own",
     picker: Any = None,
+    exploit_prob: float | None = None,
 ) -> tuple[TwoLevelController, GoalSource]:
     """The hierarchical agent's controller and goal source for ``num_envs`` worlds (the
     collector's, and a user's loop's: :class:`hdtsil.collect.policy.LoopPolicy`).
 
-    With a ``buffer`` (training) the goals come from it (``hier.exploit_goal``: ``buffer``,
-    Alg. 2, or the former ``gold`` relabel); without one, by ``goal``: ``own`` (``picker``,
-    the goal network's :class:`~hdtsil.collect.hierarchy.OwnGoal`) or ``given`` (the gold the
+    With a ``buffer`` the goals come from it: in training by ``hier.exploit_goal`` (``buffer``,
+    Alg. 2, or the former ``gold`` relabel); with ``goal="memory"`` (a test-time memory) by
+    Alg. 2 (``exploit_prob`` in place of the schedule when given) and ``picker``'s own goal
+    where the buffer holds nothing yet. Without one, by ``goal``: ``own`` (``picker``, the goal
+    network's :class:`~hdtsil.collect.hierarchy.OwnGoal`) or ``given`` (the gold the
     observation shows). ``colors``: the task's ``map_colors``; the gold's is read only by the
     ``gold`` relabel and the ``given`` goal. The levels sample with ``torch_seed`` (default
     ``seed + 1``), the uniform sub-goals use ``random_seed`` (default ``seed + 2``)."""
     mech = SubgoalMechanics(
         geometry, num_envs, hier.goal_bonus, hier.reach_reward, hier.env_reward_scale
     )
-    if buffer is not None:
+    if buffer is not None and goal == "memory":
+        mode = "memory"
+    elif buffer is not None:
         mode = "buffer_gold" if hier.exploit_goal == "gold" else "buffer"
     elif goal in ("own", "given"):
         mode = goal
@@ -295,8 +300,9 @@ def build_hierarchy_parts(
     if mode in ("buffer_gold", "given") and gold is None:
         raise ValueError(f"goals {mode!r} read the gold's colour: the task declares none")
     goals = GoalSource(
-        buffer, mech, mode, gold_color=gold, gold_reward=hier.gold_reward, picker=picker
-    )
+        buffer, mech, mode, gold_color=gold, gold_reward=hier.gold_reward, picker=picker,
+        exploit_prob=exploit_prob,
+    )  # fmt: skip
     controller = TwoLevelController(
         high, low, geometry, mech, obs_space,
         seed + 1 if torch_seed is None else torch_seed,
@@ -324,13 +330,16 @@ def build_hierarchy_collector(
     random_seed: int | None = None,
     goal: str = "own",
     picker: Any = None,
+    exploit_prob: float | None = None,
+    keep_episodes: bool = True,
 ) -> Collector:
     """The collector of the hierarchical agent: the two-level controller, the long-term goal
     source and the sub-goal reward (:func:`build_hierarchy_parts`). Env i is reset with
-    ``seed + i``. Finished episodes go to the buffer (none without one)."""
+    ``seed + i``. Finished episodes go to the buffer (none without one, or with
+    ``keep_episodes`` false: the buffer is only read)."""
     controller, goals = build_hierarchy_parts(
         env.num_envs, env.single_observation_space, geometry, high, low, buffer, hier, learn,
-        seed, colors, deterministic, torch_seed, random_seed, goal, picker,
+        seed, colors, deterministic, torch_seed, random_seed, goal, picker, exploit_prob,
     )  # fmt: skip
     return Collector(
         env,
@@ -338,7 +347,7 @@ def build_hierarchy_collector(
         controller,
         SubgoalReward(),
         goals,
-        sinks=[buffer] if buffer is not None else [],
+        sinks=[buffer] if buffer is not None and keep_episodes else [],
         num_steps=num_steps,
         obs_input=True,
         bootstrap_truncated=False,

@@ -63,7 +63,7 @@ def goal_condition(cells: np.ndarray, targets: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- goal source
 
 
-GOAL_MODES = ("buffer", "buffer_gold", "own", "given")
+GOAL_MODES = ("buffer", "buffer_gold", "own", "given", "memory")
 """Where a :class:`GoalSource` takes the long-term goals from."""
 
 
@@ -112,6 +112,10 @@ class GoalSource:
       the buffer is never read.
     - ``given`` (evaluation, navigation with a given goal): the gold's cell as the observation
       shows it (``gold_color``); the buffer is never read.
+    - ``memory`` (evaluation with a test-time memory, :meth:`HierarchicalDTSIL.
+      evaluate_memory`): as ``buffer`` (Alg. 2 at ``progress``, or with exploitation
+      probability ``exploit_prob`` when given), and where the buffer holds no entry for the
+      structure yet, the goal is ``picker``'s (the own goal).
 
     Each env step is accounted by the :class:`SubgoalMechanics` (its ``SubgoalStep`` is the
     step's ``StepOutcome.scored``); the two-level controller proposes the sub-goals into the
@@ -127,15 +131,18 @@ class GoalSource:
         gold_color: Sequence[int] | None = None,
         gold_reward: float = 10.0,
         picker: Any = None,
+        exploit_prob: float | None = None,
     ) -> None:
         if mode not in GOAL_MODES:
             raise ValueError(f"GoalSource: mode must be one of {GOAL_MODES}, got {mode!r}")
-        if mode in ("buffer", "buffer_gold") and buffer is None:
+        if mode in ("buffer", "buffer_gold", "memory") and buffer is None:
             raise ValueError(f"GoalSource: mode {mode!r} draws goals from a buffer; none given")
         if mode in ("buffer_gold", "given") and gold_color is None:
             raise ValueError(f"GoalSource: mode {mode!r} reads the gold's colour; none given")
-        if mode == "own" and picker is None:
-            raise ValueError("GoalSource: mode 'own' needs the goal picker (OwnGoal)")
+        if mode in ("own", "memory") and picker is None:
+            raise ValueError(f"GoalSource: mode {mode!r} needs the goal picker (OwnGoal)")
+        if exploit_prob is not None and mode != "memory":
+            raise ValueError(f"GoalSource: exploit_prob is for mode 'memory', not {mode!r}")
         self.buffer = buffer
         self.mech = mechanics
         self.mode = mode
@@ -143,6 +150,7 @@ class GoalSource:
         self.gold_color = None if gold_color is None else tuple(int(c) for c in gold_color)
         self.gold_reward = float(gold_reward)
         self.picker = picker
+        self.exploit_prob = exploit_prob
         n = mechanics.num_envs
         self.exploit = np.zeros(n, dtype=bool)
         self.had_goal = np.zeros(n, dtype=bool)
@@ -169,10 +177,17 @@ class GoalSource:
             return gold, (gold >= 0).all(axis=1), np.ones(k, dtype=bool)
         relabel = self.mode == "buffer_gold"
         gold = visible_cells(obs, self.gold_color, self.height, self.width) if relabel else None
-        demos = self.buffer.sample(k, progress, start_embeddings=start_emb)
+        demos = self.buffer.sample(
+            k, progress, start_embeddings=start_emb, exploit_prob=self.exploit_prob
+        )
         goals = np.zeros((k, 2), dtype=np.int64)
         has = np.zeros(k, dtype=bool)
         exploit = np.zeros(k, dtype=bool)
+        empty = np.array([d.is_zero for d in demos], dtype=bool)
+        if self.mode == "memory" and empty.any():  # nothing stored yet: the own goal
+            cells = cells_from_embedding(start_emb[empty], self.height, self.width)
+            goals[empty], has[empty] = self.picker(obs[empty], cells)
+            exploit[empty] = True
         for i, d in enumerate(demos):
             if d.is_zero:
                 continue

@@ -315,6 +315,36 @@ def test_cli_refuses_bad_evaluations(tmp_path, hier_run, capsys):
     assert "tiny.txt: 5x7" in capsys.readouterr().err
 
 
+def test_cli_memory_reports_every_point(tmp_path, hier_run, capsys):
+    out = tmp_path / "mem.json"
+    opts = ["--tasks", "val6", "--episodes", "2", "--memory", "4", "--points", "0,4",
+            "--bootstrap-samples", "100"]  # fmt: skip
+    assert main(["generalization", str(hier_run), *opts, "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["protocol"] == {"goal": "own", "greedy": "none", "memory": 4}
+    assert [p["memory_episodes"] for p in doc["points"]] == [0, 4]
+    assert doc["overall"] == doc["points"][-1]["overall"]
+    for part in doc["points"]:
+        assert [r["episodes"] for r in part["per_structure"]] == [2] * 6
+    (seed_row,) = doc["memory"]["per_seed"]
+    assert list(seed_row["cells"]) == ["0", "4"]
+    assert set(seed_row["cells"]["0"].values()) == {0} and min(seed_row["cells"]["4"].values()) > 0
+    rows = read_csv(out.with_suffix(".csv"))
+    assert [r["memory_episodes"] for r in rows] == ["0"] * 8 + ["4"] * 8  # 6 + overall + seed
+    assert "test-time memory of 4 episodes" in capsys.readouterr().out
+    base = ["generalization", str(hier_run), "--tasks", "val6", "--episodes", "1"]
+    assert main([*base, "--points", "0,2"]) == 2
+    assert "give --memory" in capsys.readouterr().err
+    assert main([*base, "--memory", "2", "--goal", "given"]) == 2
+    assert "--goal own" in capsys.readouterr().err
+    assert main([*base, "--memory", "2", "--points", "0,3"]) == 2
+    # the memory's envs follow the exploitation envs' seeds: a seed whose memory envs would
+    # meet the training envs is refused
+    train_env = component_seeds(0).env
+    assert main([*base, "--memory", "2", "--seeds", str(train_env - 6)]) == 2
+    assert "overlap the training envs" in capsys.readouterr().err
+
+
 def test_cli_on_a_maze_dir_reports_each_file(tmp_path, hier_run):
     mazes = tmp_path / "mine"
     mazes.mkdir()
