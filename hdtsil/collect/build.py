@@ -34,7 +34,7 @@ from hdtsil.embedding import EmbeddingSpec
 from hdtsil.learn.goal import GoalLearner
 from hdtsil.nets import TrajectoryPolicy
 from hdtsil.nets.ensemble import PolicyEnsemble
-from hdtsil.nets.hier import GoalNet, Level, ReachNet, SubgoalNet
+from hdtsil.nets.hier import CnnSubgoalNet, GoalNet, Level, ReachNet, SubgoalNet
 
 
 def learning_reward(
@@ -223,15 +223,20 @@ def build_levels(
     seed: int,
     colors: Mapping[str, Sequence[int]],
     device: torch.device | str = "cpu",
-) -> tuple[SubgoalNet, ReachNet]:
-    """The hierarchical agent's high and low level for ``env``'s spaces (seeds ``seed`` and
-    ``seed + 1``; ``colors``: the task's ``map_colors``, of which the wall's is read)."""
+) -> tuple[SubgoalNet | CnnSubgoalNet, ReachNet]:
+    """The hierarchical agent's high level (``hier.high_net``) and low level for ``env``'s
+    spaces (seeds ``seed`` and ``seed + 1``; ``colors``: the task's ``map_colors``, of which
+    the wall's is read)."""
     obs_shape = tuple(env.single_observation_space.shape)
     h, w = geometry.height, geometry.width
-    high = SubgoalNet(
-        h, w, hier.horizon, hier.iterations, hier.channels, obs_shape, seed=seed,
-        reward_floor=hier.reward_floor,
-    ).to(device)  # fmt: skip
+    high: SubgoalNet | CnnSubgoalNet
+    if hier.high_net == "cnn":  # the paper's CNN (Fig. 13a), the propagation's ablation
+        high = CnnSubgoalNet(h, w, hier.horizon, obs_shape, seed=seed).to(device)
+    else:
+        high = SubgoalNet(
+            h, w, hier.horizon, hier.iterations, hier.channels, obs_shape, seed=seed,
+            reward_floor=hier.reward_floor,
+        ).to(device)  # fmt: skip
     low = ReachNet(
         h, w, hier.horizon, int(env.single_action_space.n), hier.low_units, obs_shape,
         seed=seed + 1, border_rgb=colors["wall"],

@@ -143,6 +143,10 @@ class HierConfig:
     (maze-1007: 30+ rock steps at a learned 0.4 nats each); bench/results/hierarchy/README.md."""
     low_units: int = 128
     """Units of the low-level network's two fully-connected layers."""
+    high_net: str = "propagation"
+    """The high level's network: ``propagation`` (:class:`hdtsil.nets.hier.SubgoalNet`, value
+    propagation over the map) or ``cnn`` (:class:`hdtsil.nets.hier.CnnSubgoalNet`, the paper's
+    CNN of Fig. 13a, as the ablation of the propagation)."""
     goal_bonus: float = 1.0
     """High-level reward on the step the agent reaches its long-term goal."""
     reach_reward: float = 1.0
@@ -207,6 +211,13 @@ class HierConfig:
             self.exploit_goal,
         )  # fmt: skip
         _require(self.goal in ("own", "given"), c, "goal", "must be own or given", self.goal)
+        _require(
+            self.high_net in ("propagation", "cnn"),
+            c,
+            "high_net",
+            "must be propagation or cnn",
+            self.high_net,
+        )
         _require(self.goal_lr > 0, c, "goal_lr", "must be > 0", self.goal_lr)
         _require(
             self.goal_batch <= self.goal_memory, c, "goal_batch", "must be <= goal_memory",

@@ -600,6 +600,59 @@ class SubgoalNet(_Level):
         return logits, self.v_head(feats).squeeze(-1)
 
 
+class CnnSubgoalNet(_Level):
+    """High level as the paper draws it (Fig. 13a): a CNN over the map, the agent's cell and
+    the long-term goal as images, fully-connected heads to the window's logits and V.
+
+    The input is five planes of the map read as one pixel per cell: its RGB, a one-hot image
+    of the agent's cell and the gray image of the goal's cell (zero without a goal). Three
+    3x3 convolutions (32, 64, 64 channels, the last with stride 2), a 256-unit layer, then the
+    ``(2c+1)^2`` window logits (invalid cells masked) and V. It has no planning step: what
+    :class:`SubgoalNet`'s value propagation adds is measured by training this one in its place
+    (``hier.high_net = "cnn"``; docs/hierarchy.md, "Networks")."""
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        radius: int,
+        obs_shape: tuple[int, ...] | None = None,
+        seed: int = 0,
+        units: int = 256,
+    ) -> None:
+        super().__init__()
+        self.height, self.width, self.radius = int(height), int(width), int(radius)
+        self.side = 2 * self.radius + 1
+        self.obs_shape = tuple(obs_shape) if obs_shape is not None else (height, width, 3)
+        self.body = nn.Sequential(
+            nn.Conv2d(5, 32, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Flatten(),
+        )  # fmt: skip
+        flat = 64 * ((self.height + 1) // 2) * ((self.width + 1) // 2)
+        self.fc = nn.Sequential(nn.Linear(flat, int(units)), nn.ReLU())
+        self.pi = nn.Linear(int(units), self.side * self.side)
+        self.v = nn.Linear(int(units), 1)
+        gen = torch.Generator().manual_seed(int(seed))
+        _init(self, gen)
+        nn.init.orthogonal_(self.pi.weight, 0.01, generator=gen)
+        nn.init.orthogonal_(self.v.weight, 1.0, generator=gen)
+
+    def logits_value(self, obs: Tensor, cond: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        h, w = self.height, self.width
+        x = map_cells(obs, h, w)
+        b = x.shape[0]
+        ones = torch.ones(b, dtype=torch.bool, device=x.device)
+        agent = _plane(cond[:, 0].long(), cond[:, 1].long(), ones, h, w)
+        goal = _plane(cond[:, 2].long(), cond[:, 3].long(), cond[:, 4] > 0.5, h, w)
+        z = self.fc(self.body(torch.cat([x, agent, goal], dim=1)))
+        logits = self.pi(z)
+        if mask is not None:
+            logits = logits.masked_fill(~mask.bool(), _MASKED)
+        return logits, self.v(z).squeeze(-1)
+
+
 class ReachNet(_Level):
     """Low level: the map and the sub-goal in the window around the agent, two FC layers.
 

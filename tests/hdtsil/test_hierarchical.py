@@ -22,6 +22,7 @@ from hdtsil.config import ConfigError, apply_overrides
 from hdtsil.embedding import EmbeddingSpec
 from hdtsil.learn.ppo import decision_gae
 from hdtsil.nets.hier import (
+    CnnSubgoalNet,
     Level,
     ReachNet,
     SubgoalNet,
@@ -318,6 +319,48 @@ def test_level_networks_shapes_and_masking():
     lo = ReachNet(13, 17, 5, 5, border_rgb=WALL)
     d, v = lo.dist_value(obs, cond, None)
     assert d.logits.shape == (2, 3, 5) and v.shape == (2, 3)
+
+
+def test_cnn_high_level_shapes_masking_and_inputs():
+    """The paper's CNN high level (the propagation's ablation): window logits masked, V, and
+    its output depends on the agent's and the goal's cells (their planes)."""
+    hi = CnnSubgoalNet(13, 17, 3, seed=2)
+    assert isinstance(hi, Level) and hi.hidden_size == 0
+    obs = torch.randint(0, 256, (2, 3, 13, 17, 3), dtype=torch.uint8)
+    cond = torch.tensor([[4.0, 4.0, 9.0, 9.0, 1.0]]).expand(2, 3, 5)
+    mask = torch.zeros(2, 3, 49, dtype=torch.bool)
+    mask[..., [3, 30]] = True
+    d, v = hi.dist_value(obs, cond, mask)
+    assert d.logits.shape == (2, 3, 49) and v.shape == (2, 3)
+    assert set(d.mode().unique().tolist()) <= {3, 30}
+    p = d.logits.softmax(-1)
+    torch.testing.assert_close(p[..., [3, 30]].sum(-1), torch.ones(2, 3))
+    one = obs[0, :1]
+    base, _ = hi.logits_value(one, cond[0, :1], None)
+    for i in (0, 2, 4):  # the agent's cell, the goal's cell, the goal flag
+        c = cond[0, :1].clone()
+        c[0, i] = 6.0 if i < 4 else 0.0
+        assert not torch.allclose(hi.logits_value(one, c, None)[0], base)
+
+
+def test_cnn_high_level_trains_and_resumes_exactly(tmp_path):
+    cfg = tiny_config(seed="3", **{"hier.high_net": "cnn"})
+    a = HierarchicalDTSIL("train12", cfg)
+    assert isinstance(a.high.net, CnnSubgoalNet)
+    before = [t.clone() for t in a.high.net.parameters()]
+    for _ in range(3):  # the high level decides once the buffer gives goals (iteration 3)
+        a.iterate()
+    assert any(not torch.equal(x, y) for x, y in zip(before, a.high.net.parameters(), strict=True))
+    a.save(tmp_path / "ckpt.pt")
+    b = HierarchicalDTSIL.load(tmp_path / "ckpt.pt")
+    assert isinstance(b.high.net, CnnSubgoalNet)
+    ma, mb = a.iterate(), b.iterate()
+    for name in ("avg_reward", "high_policy_loss", "high_sl_loss"):
+        assert np.isclose(ma.get(name), mb.get(name), equal_nan=True), name
+    for x, y in zip(a.high.net.parameters(), b.high.net.parameters(), strict=True):
+        torch.testing.assert_close(x, y)
+    with pytest.raises(ConfigError, match="high_net"):
+        tiny_config(**{"hier.high_net": "mlp"})
 
 
 def test_reach_net_crop_pads_with_walls():
