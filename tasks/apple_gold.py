@@ -987,6 +987,94 @@ class AppleGoldVectorEnv(NativeVectorState, VectorEnv):
         self._image[self._env_col, px] = PALETTE[_C_AGENT]
 
 
+def _goal_plane_option(kw: dict[str, Any]) -> bool:
+    """Pop ``goal_plane`` from env keywords; refused without ``obs_type="rgb"``."""
+    plane = bool(kw.pop("goal_plane", False))
+    if plane and kw.get("obs_type", "vector") != "rgb":
+        raise ValueError("goal_plane marks the gold on the map image: it needs obs_type='rgb'")
+    return plane
+
+
+def _plane_space(space: spaces.Box) -> spaces.Box:
+    h, w, _ = space.shape
+    return spaces.Box(0, 255, shape=(h, w, 4), dtype=np.uint8)
+
+
+def _with_plane(frames: np.ndarray, gold: np.ndarray, scale: int) -> np.ndarray:
+    """(N, H*s, W*s, 4) frames: the RGB ones and a channel of 255 on the cell ``gold`` (N, 2)."""
+    n, hp, wp, _ = frames.shape
+    out = np.zeros((n, hp, wp, 4), dtype=np.uint8)
+    out[..., :3] = frames
+    for i, (r, c) in enumerate(np.asarray(gold, dtype=np.int64).reshape(n, 2).tolist()):
+        out[i, r * scale : (r + 1) * scale, c * scale : (c + 1) * scale, 3] = 255
+    return out
+
+
+class GoalPlane(gymnasium.Wrapper):
+    """An :class:`AppleGoldEnv` with ``obs_type="rgb"`` whose frames carry a fourth channel,
+    255 on the pixels of the episode's gold cell (0 elsewhere): the goal given to a
+    goal-conditioned policy (task option ``goal_plane``; the given-goal protocol of
+    docs/hierarchy.md, what a flat goal-conditioned baseline sees). The gold shows in the RGB
+    channels as well; the plane states it as the goal."""
+
+    def __init__(self, env: AppleGoldEnv) -> None:
+        super().__init__(env)
+        self.observation_space = _plane_space(env.observation_space)
+
+    def _obs(self, obs: np.ndarray) -> np.ndarray:
+        gold = np.asarray(self.env.unwrapped.gold_cell)[None]
+        return _with_plane(obs[None], gold, self.env.unwrapped.rgb_scale)[0]
+
+    def reset(self, **kw: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kw)
+        return self._obs(obs), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._obs(obs), reward, terminated, truncated, info
+
+
+class GoalPlaneVector:
+    """:class:`GoalPlane` for an :class:`AppleGoldVectorEnv`: ``obs`` carries the plane of each
+    sub-env's current episode, ``info["final_obs"]`` that of the episode that just ended.
+    Everything else (spaces but the observation's, state, seeding) is the wrapped env's."""
+
+    def __init__(self, env: AppleGoldVectorEnv) -> None:
+        if env.obs_type != "rgb":
+            raise ValueError("goal_plane needs obs_type='rgb'")
+        self.env = env
+        self.single_observation_space = _plane_space(env.single_observation_space)
+        n = env.num_envs
+        self.observation_space = spaces.Box(
+            0, 255, shape=(n, *self.single_observation_space.shape), dtype=np.uint8
+        )
+        self._gold = np.zeros((n, 2), dtype=np.int64)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def reset(self, **kw: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kw)
+        self._gold = np.asarray(info["gold_cell"], dtype=np.int64).copy()
+        return _with_plane(obs, self._gold, self.env.rgb_scale), info
+
+    def step(self, actions: Any) -> tuple[np.ndarray, Any, Any, Any, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        k = self.env.rgb_scale
+        if "final_obs" in info:
+            info = dict(info)
+            info["final_obs"] = _with_plane(np.asarray(info["final_obs"]), self._gold, k)
+        self._gold = np.asarray(info["gold_cell"], dtype=np.int64).copy()
+        return _with_plane(obs, self._gold, k), reward, terminated, truncated, info
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.env.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.env.load_state_dict(state)
+        self._gold = np.asarray(self.env.gold_cells, dtype=np.int64).copy()
+
+
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(
         id=ENV_ID,
@@ -1025,6 +1113,12 @@ def apple_gold_embedding_spec(height: int, width: int, maze_id: bool = False) ->
 
 APPLE_GOLD_OPTIONS = (
     TaskOption("obs_type", str, "vector", "observation: vector or rgb image", ("vector", "rgb")),
+    TaskOption(
+        "goal_plane",
+        bool,
+        False,
+        "rgb only: a fourth channel, 255 on the episode's gold cell (a given goal)",
+    ),  # fmt: skip
     TaskOption("rgb_scale", int, 1, "pixels per cell side of the rgb observation", low=1),
     TaskOption(
         "sticky_prob", float, 0.0, "repeat the previous action with this probability", (), 0, 1
@@ -1171,11 +1265,15 @@ def apple_gold_task(
                 raise ValueError(f"task {name!r}: {key} is fixed to {value} by the task")
         return kw
 
-    def make_env(**kw: Any) -> AppleGoldEnv:
-        return AppleGoldEnv(structures(), **env_kwargs(kw))
+    def make_env(**kw: Any) -> Any:
+        plane = _goal_plane_option(kw)
+        env = AppleGoldEnv(structures(), **env_kwargs(kw))
+        return GoalPlane(env) if plane else env
 
-    def make_vector_env(num_envs: int, **kw: Any) -> AppleGoldVectorEnv:
-        return AppleGoldVectorEnv(num_envs, structures(), **env_kwargs(kw))
+    def make_vector_env(num_envs: int, **kw: Any) -> Any:
+        plane = _goal_plane_option(kw)
+        env = AppleGoldVectorEnv(num_envs, structures(), **env_kwargs(kw))
+        return GoalPlaneVector(env) if plane else env
 
     return TaskSpec(
         name=name,
