@@ -128,9 +128,10 @@ class HierConfig:
     """The hierarchical agent (``algo = "hdtsil"``, Appendix C.9; hdtsil.agents.hierarchical)."""
 
     horizon: int = 3
-    """c: steps a sub-goal lasts at most; sub-goals are cells 1 to c steps from the agent. 3
-    from the ablation over c in {3, 5, 10} (bench/results/hierarchy/README.md): at 2.5M
-    steps, three seeds of c = 3 reach test6 normalised returns 0.54-0.63, c = 5 0.12-0.25."""
+    """c: steps a sub-goal lasts at most; sub-goals are cells 1 to c steps from the agent. 3,
+    chosen on val6 (bench/results/hierarchy/README.md, "Choices re-made on val6"): at 2.5M
+    steps the own-goal agent reaches a val6 normalised return of 0.865 with c = 3, 0.478 with
+    c = 5 (the first ablation, over {3, 5, 10}, had read test6)."""
     iterations: int = 45
     """K: value-propagation rounds of the high-level network (>= the longest path planned)."""
     channels: int = 16
