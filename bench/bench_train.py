@@ -178,7 +178,7 @@ def _bench_hierarchical(
             raise SystemExit("bench_train: --from takes the run's config; no --set with it")
         agent = HierarchicalDTSIL.load(from_run)
         torch.set_num_threads(cfg.torch_threads)
-        agent.next_eval = math.inf  # no periodic test evaluation inside the timed iterations
+        agent.zero_shot.next = math.inf  # no periodic test evaluation inside the timed iterations
     for _ in range(warmup):
         agent.iterate()
     import hdtsil.agents.learner as loop

@@ -8,12 +8,14 @@ counters, and a constructor ``cls(task, config)``.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, TypeVar
 
+import tasks
 from hdtsil.agents import driver
 from hdtsil.config import RESUMABLE, ConfigError, RunConfig, changed_fields, from_dict
 from hdtsil.datasets import lerobot
@@ -21,6 +23,7 @@ from hdtsil.state.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from hdtsil.state.files import atomic_write_bytes
 from hdtsil.state.metrics import Metrics
 from hdtsil.state.rundir import SNAPSHOT_DIR, lock_run_dir
+from maze_generator.scoring import score_zero_shot
 
 A = TypeVar("A", bound="AgentBase")
 
@@ -42,6 +45,58 @@ def evaluation_env_options(task: Any) -> dict[str, Any]:
     (``structure_order="cycle"``, docs/interfaces.md), so that with every env running the same
     number of episodes (:func:`eval_envs`), N * M episodes are exactly N per structure."""
     return {"structure_order": "cycle"} if len(task.structures) > 1 else {}
+
+
+ZERO_SHOT_COLUMNS = ("test_return", "test_norm_return", "test_gold_rate", "test_trap_rate")
+"""Metrics columns of the periodic zero-shot evaluation (:class:`PeriodicZeroShot`): mean
+return, normalised return, gold rate and apple-trap rate on ``hier.eval_task`` (the names are
+older than the validation suite; the run's config says which task they hold)."""
+
+EVAL_SEED = 1_000_003
+"""The periodic evaluation of update u is seeded ``EVAL_SEED + u`` (env i: ``+ i``)."""
+
+
+class PeriodicZeroShot:
+    """The periodic zero-shot evaluation of an agent trained on a suite of maze structures,
+    every ``every`` environment steps (0: never) on ``task``, ``episodes`` episodes, spread
+    evenly over its structures: the hierarchy's (``hier.eval_every``, its own goal) and a flat
+    agent's on the same suites, so that their curves compare at equal steps.
+
+    ``evaluate(episodes, task, seed)`` runs the agent's evaluation (the buffer and networks
+    untouched) and returns episodes :func:`maze_generator.scoring.score_zero_shot` scores."""
+
+    def __init__(self, every: int, task: Any, episodes: int) -> None:
+        self.every = int(every)
+        self.task = task
+        self.episodes = int(episodes)
+        self.next: float = float(every) if every > 0 else math.inf
+        self.last: dict[str, float] = {}
+
+    def due(self, env_steps: int) -> bool:
+        return env_steps >= self.next
+
+    def run(self, evaluate: Callable[..., Any], env_steps: int, updates: int) -> dict[str, float]:
+        """Evaluate now (seed ``EVAL_SEED + updates``); the metrics of :data:`ZERO_SHOT_COLUMNS`."""
+        task = tasks.resolve(self.task)
+        res = evaluate(self.episodes, task, EVAL_SEED + updates)
+        s = score_zero_shot(task.structures, res)
+        while self.next <= env_steps:
+            self.next += self.every
+        self.last = {
+            "test_return": float(res.returns.mean()),
+            "test_norm_return": float(s.normalized.mean()),
+            "test_gold_rate": float(res.gold.mean()),
+            "test_trap_rate": float(s.trapped.mean()),
+        }
+        return dict(self.last)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"next_eval": float(self.next), "last_eval": dict(self.last)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        nxt = float(state["next_eval"])
+        self.next = nxt if math.isinf(nxt) else int(nxt)
+        self.last = dict(state.get("last_eval", self.last))
 
 
 def _without_seed(cfg: RunConfig) -> RunConfig:

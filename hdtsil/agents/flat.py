@@ -22,7 +22,13 @@ import torch
 import tasks
 from hdtsil import runtime
 from hdtsil.agents import driver
-from hdtsil.agents.base import AgentBase, eval_envs, evaluation_env_options
+from hdtsil.agents.base import (
+    ZERO_SHOT_COLUMNS,
+    AgentBase,
+    PeriodicZeroShot,
+    eval_envs,
+    evaluation_env_options,
+)
 from hdtsil.agents.learner import (
     CONCAT_COLUMNS,
     EpisodeWindow,
@@ -225,6 +231,18 @@ class FlatDTSIL(AgentBase):
                 )
             self.members = MemberRecords(k, a.num_envs, spec, a.buffer, cfg.window)
             self.extra_columns = (*self.extra_columns, *self.members.columns())
+        self.zero_shot: PeriodicZeroShot | None = None
+        """The periodic zero-shot evaluation on a suite of mazes (``hier.eval_every`` > 0: the
+        same schedule, task and episodes as the hierarchy's, so that the curves compare)."""
+        if a.hier.eval_every > 0:
+            if not getattr(self.task, "structure_ids", ()):
+                raise ConfigError(
+                    f"hier.eval_every = {a.hier.eval_every}: the periodic zero-shot evaluation "
+                    f"is for tasks of maze structures (train12); task {self.task.name!r} has none"
+                )
+            h = a.hier
+            self.zero_shot = PeriodicZeroShot(h.eval_every, h.eval_task, h.eval_episodes)
+            self.extra_columns = (*self.extra_columns, *ZERO_SHOT_COLUMNS)
         follower = (
             self._make_follower(a.num_envs) if self.algo.uses_demo and not cfg.collectors else None
         )
@@ -321,11 +339,26 @@ class FlatDTSIL(AgentBase):
             self.members.add(result.episodes)
         self.env_steps += result.steps
         self.updates += 1
+        zero_shot = {}
+        if self.zero_shot is not None and self.zero_shot.due(self.env_steps):
+            zero_shot = self._periodic_eval()
         dt = time.perf_counter() - t0
         self.elapsed += dt
-        m = self._metrics(stats, result.steps / dt if dt > 0 else math.nan)
+        m = self._metrics(stats, result.steps / dt if dt > 0 else math.nan, zero_shot)
         self.history.append(m)
         return m
+
+    def _periodic_eval(self) -> dict[str, float]:
+        """The periodic zero-shot evaluation, now (its metrics columns): exploitation
+        demonstrations from a copy of the buffer (none for an unseen structure), actions
+        sampled, or the most probable with ``hier.eval_greedy = "both"`` (one level)."""
+        assert self.zero_shot is not None
+        greedy = self.config.agent.hier.eval_greedy == "both"
+
+        def episodes(n: int, task: Any, seed: int) -> EvalResult:
+            return self.evaluate(n, exploit=True, seed=seed, task=task, greedy=greedy)
+
+        return self.zero_shot.run(episodes, self.env_steps, self.updates)
 
     def snapshot_buffers(self) -> dict[str, Any]:
         """The buffer, and each SVPG policy's (``buffer_p<k>``)."""
@@ -336,7 +369,7 @@ class FlatDTSIL(AgentBase):
         """p = schedule(progress) of the buffer config (Alg. 2)."""
         return float(self.config.agent.buffer.schedule(self.progress))
 
-    def _metrics(self, s: LearnStats, sps: float) -> Metrics:
+    def _metrics(self, s: LearnStats, sps: float, more: dict[str, float] | None = None) -> Metrics:
         w = self.window
         stats = self.buffer.stats()
         return Metrics(
@@ -365,6 +398,7 @@ class FlatDTSIL(AgentBase):
                 **self._room_metrics(),
                 **(self._random_initial_metrics() if self.concat_metrics else {}),
                 **(self.members.metrics() if self.members is not None else {}),
+                **(more or {}),
             },
         )
 
@@ -575,6 +609,8 @@ class FlatDTSIL(AgentBase):
         }
         if self.members is not None:
             state["members"] = self.members.state_dict()
+        if self.zero_shot is not None:
+            state["zero_shot"] = self.zero_shot.state_dict()
         return Checkpoint(
             config=to_dict(self.config),
             counters={"env_steps": self.env_steps, "updates": self.updates},
@@ -596,6 +632,8 @@ class FlatDTSIL(AgentBase):
         self.window.load_state_dict(state["window"])
         if self.members is not None:
             self.members.load_state_dict(state["members"])
+        if self.zero_shot is not None and "zero_shot" in state:
+            self.zero_shot.load_state_dict(state["zero_shot"])
         self.env_steps = int(ckpt.counters["env_steps"])
         self.updates = int(ckpt.counters["updates"])
         self.elapsed = float(ckpt.extra.get("elapsed", 0.0))

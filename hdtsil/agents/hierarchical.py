@@ -12,7 +12,6 @@ learner (two PPO levels, the relabelled supervised objective); docs/hierarchy.md
 
 from __future__ import annotations
 
-import math
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -25,7 +24,13 @@ import torch
 import tasks
 from hdtsil import runtime
 from hdtsil.agents import driver
-from hdtsil.agents.base import AgentBase, eval_envs, evaluation_env_options
+from hdtsil.agents.base import (
+    ZERO_SHOT_COLUMNS,
+    AgentBase,
+    PeriodicZeroShot,
+    eval_envs,
+    evaluation_env_options,
+)
 from hdtsil.agents.flat import _GoldAtStart, _resolve_config
 from hdtsil.agents.learner import HIGH, LOW, EpisodeWindow, Learner, PPOLevel, SubgoalImitation
 from hdtsil.buffer import TrajectoryBuffer
@@ -47,7 +52,6 @@ from hdtsil.learn.ppo import make_optimizer
 from hdtsil.nets.hier import COND_DIM, Level
 from hdtsil.state.checkpoint import Checkpoint
 from hdtsil.state.metrics import Metrics
-from maze_generator.scoring import score_zero_shot
 from tasks.apple_gold import maze_suite
 
 NAN = float("nan")
@@ -245,15 +249,14 @@ class HierarchicalDTSIL(AgentBase):
         self.env_steps = 0
         self.updates = 0
         self.elapsed = 0.0
-        self.last_eval: dict[str, float] = {}
-        self.next_eval = h.eval_every if h.eval_every > 0 else math.inf
+        self.zero_shot = PeriodicZeroShot(h.eval_every, h.eval_task, h.eval_episodes)
+        """The periodic evaluation on ``hier.eval_task`` (val6), with the run's own goal."""
         self.history: list[Metrics] = []
         self.extra_columns: tuple[str, ...] = (
             "subgoal_success", "goal_success", "high_decisions", "high_policy_loss",
             "high_value_loss", "high_entropy", "high_sl_accuracy", "high_sl_loss",
             "goal_net_loss", "goal_net_episodes",
-            *(f"return_s{sid:02d}" for sid in self.structure_ids),
-            "test_return", "test_norm_return", "test_gold_rate", "test_trap_rate",
+            *(f"return_s{sid:02d}" for sid in self.structure_ids), *ZERO_SHOT_COLUMNS,
         )  # fmt: skip
         """Metric columns beyond the core ones (sl_accuracy etc. are the low level's)."""
 
@@ -359,7 +362,7 @@ class HierarchicalDTSIL(AgentBase):
         }
         for sid, w in self.structure_windows.items():
             extra[f"return_s{sid:02d}"] = float(np.mean(w)) if w else NAN
-        if self.env_steps >= self.next_eval:
+        if self.zero_shot.due(self.env_steps):
             extra.update(self._periodic_eval())
         dt = time.perf_counter() - t0
         self.elapsed += dt
@@ -619,25 +622,12 @@ class HierarchicalDTSIL(AgentBase):
         return _ShapeChecked(LoopPolicy(controller, source, obs_input=True), tuple(space.shape))
 
     def _periodic_eval(self) -> dict[str, float]:
+        """The periodic zero-shot evaluation, now (its metrics columns)."""
+        return self.zero_shot.run(self._zero_shot_episodes, self.env_steps, self.updates)
+
+    def _zero_shot_episodes(self, episodes: int, task: Any, seed: int) -> ZeroShotResult:
         h = self.config.agent.hier
-        task = tasks.resolve(h.eval_task)
-        res = self.evaluate(
-            h.eval_episodes,
-            task=task,
-            seed=1_000_003 + self.updates,
-            greedy=h.eval_greedy,
-            goal=h.goal,
-        )
-        s = score_zero_shot(task.structures, res)
-        while self.next_eval <= self.env_steps:
-            self.next_eval += h.eval_every
-        self.last_eval = {
-            "test_return": float(res.returns.mean()),
-            "test_norm_return": float(s.normalized.mean()),
-            "test_gold_rate": float(res.gold.mean()),
-            "test_trap_rate": float(s.trapped.mean()),
-        }
-        return dict(self.last_eval)
+        return self.evaluate(episodes, task=task, seed=seed, greedy=h.eval_greedy, goal=h.goal)
 
     # ------------------------------------------------------------------ persistence
 
@@ -649,8 +639,7 @@ class HierarchicalDTSIL(AgentBase):
             "learner": self.learner.state_dict(),
             "window": self.window.state_dict(),
             "structure_windows": {int(k): list(v) for k, v in self.structure_windows.items()},
-            "next_eval": float(self.next_eval),  # inf without periodic evaluation
-            "last_eval": dict(self.last_eval),
+            **self.zero_shot.state_dict(),  # next_eval: inf without periodic evaluation
         }
         state["goal_learner"] = self.goal_learner.state_dict()
         policy = {f"high.{k}": v for k, v in self.high.net.state_dict().items()}
@@ -697,9 +686,7 @@ class HierarchicalDTSIL(AgentBase):
         self.window.load_state_dict(state["window"])
         for k, v in state["structure_windows"].items():
             self.structure_windows[int(k)] = deque((float(x) for x in v), maxlen=self.config.window)
-        nxt = float(state["next_eval"])
-        self.next_eval = nxt if math.isinf(nxt) else int(nxt)
-        self.last_eval = dict(state.get("last_eval", self.last_eval))
+        self.zero_shot.load_state_dict(state)
         self.env_steps = int(ckpt.counters["env_steps"])
         self.updates = int(ckpt.counters["updates"])
         self.elapsed = float(ckpt.extra.get("elapsed", 0.0))

@@ -87,8 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval_every",
         default=None,
         metavar="STEPS",
-        help="hierarchical agent: evaluate zero-shot on hier.eval_task (val6) every STEPS "
-        "environment steps (same as --set hier.eval_every=STEPS)",
+        help="on a suite of mazes (train12), any agent: evaluate zero-shot on hier.eval_task "
+        "(val6) every STEPS environment steps (same as --set hier.eval_every=STEPS)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     fields_group = p.add_argument_group("config fields (same as --set PATH=VALUE)")

@@ -180,7 +180,10 @@ class HierConfig:
     sl_samples: int = 256
     """States per supervised update of each level (from buffer trajectories, C.9)."""
     eval_every: int = 0
-    """Environment steps between zero-shot evaluations on ``eval_task`` (0: never)."""
+    """Environment steps between zero-shot evaluations on ``eval_task`` (0: never). A flat
+    agent on a suite of mazes follows the same schedule, task and episodes (its evaluation:
+    exploitation demonstrations from a copy of its buffer, actions greedy only with
+    ``eval_greedy = both``), so that baselines and the hierarchy compare at equal steps."""
     eval_task: str = "val6"
     """Task of the periodic zero-shot evaluation (its structures never enter the buffer):
     the validation suite, so that test6 is evaluated only once per final run (``python -m

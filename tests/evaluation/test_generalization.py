@@ -26,7 +26,8 @@ from evaluation.generalization import (
 from evaluation.intervals import Bootstrap, bootstrap_ci, resample_means
 from hdtsil import FlatDTSIL, HierarchicalDTSIL
 from hdtsil.cli.export import main as export_main
-from hdtsil.config import apply_overrides, component_seeds
+from hdtsil.agents.base import ZERO_SHOT_COLUMNS
+from hdtsil.config import ConfigError, apply_overrides, component_seeds
 from hdtsil.state.checkpoint import CheckpointError
 from maze_generator.io import StructureFormatError, save
 
@@ -171,6 +172,26 @@ def test_periodic_evaluation_runs_on_val6_in_equal_numbers(monkeypatch):
     monkeypatch.setattr(agent, "evaluate", spy)
     agent._periodic_eval()
     assert seen == [("val6", [2] * 6)]
+
+
+def test_flat_agents_evaluate_periodically_like_the_hierarchy(tmp_path):
+    """A flat baseline on train12 logs the hierarchy's zero-shot columns on the same schedule
+    (every 128 steps here: 2 iterations of 64), NaN between, and resumes its schedule."""
+    cfg = flat_config("ppo", "hier.eval_every=128", "hier.eval_episodes=6", "total_steps=384")
+    run = tmp_path / "flat"
+    agent = FlatDTSIL("train12", cfg)
+    assert set(ZERO_SHOT_COLUMNS) <= set(agent.extra_columns)
+    rows = [agent.iterate() for _ in range(3)]
+    got = [r.extra.get("test_norm_return", math.nan) for r in rows]
+    assert math.isnan(got[0]) and not math.isnan(got[1]) and math.isnan(got[2])
+    assert 0.0 <= rows[1].extra["test_gold_rate"] <= 1.0
+    agent.save_run(run)
+    back = FlatDTSIL.load(run)
+    assert back.zero_shot.next == agent.zero_shot.next == 256
+    assert not math.isnan(back.iterate().extra.get("test_norm_return", math.nan))
+    with pytest.raises(ConfigError, match="maze structures"):
+        FlatDTSIL("deepsea10", apply_overrides(tasks.default_config("deepsea10", "ppo"),
+                                              ["hier.eval_every=100"]))  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- maze dirs
