@@ -325,7 +325,7 @@ def test_own_goal_agent_needs_no_gold_colour():
 def test_a_config_of_the_version_before_keeps_its_rules():
     new = to_dict(HierConfig())
     added = {"exploit_goal", "goal", "goal_channels", "goal_memory", "goal_batch",
-             "goal_updates", "goal_lr"}  # fmt: skip
+             "goal_updates", "goal_lr", "high_net"}  # fmt: skip
     old = {k: v for k, v in new.items() if k not in added}  # a section written before them
     assert len(old) == 14
     cfg = from_dict(HierConfig, old)
