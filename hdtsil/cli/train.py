@@ -172,7 +172,10 @@ def resolve(
                 f"--resume: the run's algo is {saved.agent.algo!r}, not {args.algo!r}"
             )
         cfg = apply_overrides(saved, overrides)
-        changed = changed_fields(saved, cfg) - RESUMABLE
+        # task options from the command line are strings until the task converts them: compare
+        # both as the task checks them (--set task.goal_plane=true equals the saved True)
+        task = tasks.resolve(saved.task)
+        changed = changed_fields(task.check_config(saved), task.check_config(cfg)) - RESUMABLE
         if changed:
             raise ConfigError(
                 f"--resume cannot change {', '.join(sorted(changed))} of the saved run "

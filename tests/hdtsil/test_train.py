@@ -214,6 +214,17 @@ def test_cli_refuses_to_overwrite_or_resume_nothing(tmp_path, capsys):
     assert _run(["--out", str(run), "--resume", "--algo", "ppo"]) == 2
 
 
+def test_cli_resume_accepts_the_same_typed_task_options(tmp_path, capsys):
+    """A resume may repeat the command that started the run: a bool or int task option from
+    the command line equals the saved, converted value; another value is refused."""
+    run = tmp_path / "run"
+    opts = ["--set", "task.start_anywhere=true", "--set", "task.rgb_scale=2"]
+    assert main(["--out", str(run), "--steps", "64", *SMALL, *opts]) == 0
+    assert main(["--out", str(run), "--steps", "128", "--resume", *SMALL, *opts]) == 0
+    assert _run(["--out", str(run), "--resume", "--set", "task.rgb_scale=3"]) == 2
+    assert "cannot change task_options.rgb_scale" in capsys.readouterr().err
+
+
 class _Payload:
     """Unpickling this would create ``path``: the file a crafted checkpoint must never make."""
 
