@@ -8,10 +8,9 @@ gold region (bottom right) runs the whole width of every corridor; 3 apples on t
 cells, a 1,000-step time limit. Timed, ``--repeats`` times each (the median is reported): the
 reachability query (``Query(gold="must")``) and the optimum (``OPTIMAL``) over both gold cells,
 what ``python -m evaluation generalization --mazes DIR`` runs for every file when it loads a
-directory (``load_maze_dir``), and the same two on a train12 structure. The agent itself
-refuses a 100 x 100 maze (it reads 13 x 17 maps), before any planning; ``load_maze_dir``
-without the agent's shape plans it, and that whole call is timed too; with a 1,000-step
-limit it refuses the file, naming the line of the gold it cannot reach in time (recorded).
+directory (``load_maze_dir``), and the same two on a train12 structure. The evaluation
+itself refuses a 100 x 100 maze file (the agent reads 13 x 17 maps) before any planning:
+the message and the time it took are recorded.
 """
 
 from __future__ import annotations
@@ -88,24 +87,17 @@ def main() -> None:
             print(f"{label:<11} {qname:<10} {med:8.4f} s  (shortest way {shortest} steps)")
     with tempfile.TemporaryDirectory() as d:
         save(big, Path(d) / "big.txt")
-        med, times = timed(lambda: load_maze_dir(d), 1)
-        rows.append({"maze": "large", "query": "load_maze_dir (both queries, every start x gold)",
-                     "seconds_median": med, "seconds": times})  # fmt: skip
-        print(f"load_maze_dir of the large maze: {med:.2f} s")
-        refused = {}
-        for why, shape, limit in (
-            ("agent_shape", (13, 17), a.time_limit),
-            ("short_limit", None, 1000),
-        ):
-            save(loads(serpentine(a.size, limit), "<serpentine>"), Path(d) / "big.txt")
-            try:
-                load_maze_dir(d, shape)
-            except ValueError as exc:
-                refused[why] = str(exc).replace(d, "DIR")
-            else:  # pragma: no cover - both are refused
-                refused[why] = "(accepted)"
-            print(f"{why}: {refused[why]}")
-    write_record(a.out, "planner_large", rows, load_before, refusals=refused)
+        t0 = time.perf_counter()
+        try:
+            load_maze_dir(d, (13, 17))
+        except ValueError as exc:
+            refused = str(exc).replace(d, "DIR")
+        else:  # pragma: no cover - the check exists
+            refused = "(accepted)"
+        refused_s = time.perf_counter() - t0
+        print(f"refused in {refused_s:.3f} s: {refused}")
+    write_record(a.out, "planner_large", rows, load_before, refusal=refused,
+                 refusal_seconds=refused_s)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -25,8 +25,8 @@ from evaluation.generalization import (
 )
 from evaluation.intervals import Bootstrap, bootstrap_ci, resample_means
 from hdtsil import FlatDTSIL, HierarchicalDTSIL
-from hdtsil.cli.export import main as export_main
 from hdtsil.agents.base import ZERO_SHOT_COLUMNS
+from hdtsil.cli.export import main as export_main
 from hdtsil.config import ConfigError, apply_overrides, component_seeds
 from hdtsil.state.checkpoint import CheckpointError
 from maze_generator.io import StructureFormatError, save
