@@ -32,6 +32,7 @@ FAMILIES: tuple[str, ...] = (
     "tasks.point_maze",  # pointmaze1, pointmaze2 (their envs need the mujoco extra)
     "tasks.atari",  # montezuma, pitfall, venture and their -sticky variants (the atari extra)
     "tasks.navigation",  # navigation (its envs need the navigation extra: MiniWorld, EGL)
+    "tasks.bin_picking",  # bin_picking (its envs need the robots extra: robosuite)
 )
 """The task family modules, imported here: each registers its tasks, presets included (a new
 family adds its line; docs/tasks.md)."""
