@@ -194,6 +194,7 @@ class _Sim:
         self.gripper_geoms = np.array([name2id(g) for g in self.gripper.contact_geoms])
         self.eef_site = robot.eef_site_id["right"]
         self.box_body = env.obj_body_id[cereal.name]
+        self._box_pose = (f"{cereal.name}_pos", f"{cereal.name}_quat")
         self.rest_z = float(env.bin1_pos[2] - cereal.bottom_offset[2])
         self.state_spec = self.mj.mjtState.mjSTATE_INTEGRATION
         self.state_size = int(self.mj.mj_stateSize(self.model, self.state_spec))
@@ -217,11 +218,19 @@ class _Sim:
         cmd[:3] = self.data.site_xpos[self.eef_site] + self.move_step * _DIRECTIONS[action]
         cmd[6] = 1.0 if closed else -1.0
         self.env.step(cmd)
+        # robosuite's split physics steps leave positions and velocities of bodies and sites
+        # one physics step behind the joints; bring them to the state the step arrived at
+        self.mj.mj_forward(self.model, self.data)
 
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The (44,) float32 observation from robosuite's observables, computed now (robosuite
         samples them at the start of a step), and the end-effector's and box's positions."""
-        obs = self.env._get_observations(force_update=True)
+        env = self.env
+        # the box's pose first: robosuite computes its pose relative to the end-effector from
+        # the cached one, and lists that observable before the box's own pose
+        for name in self._box_pose:
+            env._observables[name].update(env.model_timestep, env._obs_cache, force=True)
+        obs = env._get_observations(force_update=True)
         vec = np.concatenate([obs[k] for k, _, _ in OBS_KEYS]).astype(np.float32)
         np.clip(vec, -_OBS_HIGH, _OBS_HIGH, out=vec)
         return vec, np.array(obs["robot0_eef_pos"]), np.array(obs["Cereal_pos"])
@@ -253,7 +262,7 @@ class _Sim:
         self.mj.mj_forward(self.model, self.data)
         self.gripper.current_action = np.array(ramp, dtype=np.float64)
         for controller in self.robot.part_controllers.values():
-            controller.update(force=True)  # their cached kinematics, from the restored state
+            controller.new_update = True  # their cached kinematics are recomputed next step
 
     def versions(self) -> dict[str, str]:
         rs = _robosuite()
