@@ -399,9 +399,9 @@ def test_smoke_dtsil_iteration(tmp_path):
     argv = [
         "--tasks", "bin_picking", "--algo", "dtsil",
         "--steps", "256", "--out", str(out), "--no-progress", "--tensorboard", "false",
-        "--set", "ppo.num_envs=2", "--set", "ppo.minibatches=2", "--set", "ppo.num_steps=64",
+        "--set", "ppo.minibatches=2", "--set", "ppo.num_envs=2", "--set", "ppo.num_steps=64",
         "--set", "ppo.epochs=1",
-        "--set", "sl.min_demos=1", "--set", "sl.num_segments=2", "--set", "sl.updates_below=1",
+        "--set", "sl.min_demos=1", "--set", "sl.num_segments=4", "--set", "sl.updates_below=1",
         "--set", "net.hidden_size=32", "--set", "net.attention_units=32",
         "--set", "task.time_limit=40",  # episodes end within each iteration's 64 steps
         "--torch_threads", "1",

@@ -36,6 +36,7 @@ BUILTIN = {
     **{g: "atari" for g in ("montezuma", "pitfall", "venture")},
     **{f"{g}-sticky": "atari_sticky" for g in ("montezuma", "pitfall", "venture")},
     "navigation": "navigation",
+    "bin_picking": "bin_picking",
 }
 """Every task the family modules register, and its family."""
 
@@ -84,12 +85,17 @@ CHANGES["navigation"] = {
     "net.encoder": "cnn", "buffer.top_k": 10, "buffer.exploit_gap": 0.0,
     "buffer.obs_max_visits": 100,
 }  # fmt: skip
+CHANGES["bin_picking"] = {
+    "ppo.bootstrap_truncated": True, "net.encoder": "mlp", "buffer.top_k": 10,
+    "buffer.exploit_gap": 0.0, "imitation.part_len": 40, "imitation.lookahead": 40,
+}  # fmt: skip
 CHANGES["point_maze2"] = CHANGES["point_maze"]
 CHANGES["atari_sticky"] = {**CHANGES["atari"], "buffer.schedule": StepSchedule(0.875)}
 """Each family's changes from Apple-Gold's config of the same method."""
 
 DEMO_CHANGES: dict[str, dict[str, Any]] = {
     "navigation": {"buffer.random_initial": True},  # Alg. 4-5 (C.4)
+    "bin_picking": {"buffer.random_initial": True},  # Alg. 4-5 (C.5)
     "point_maze": {"net.demo_offset_scale": 10.0},
     "point_maze2": {
         "net.demo_offset_scale": 10.0, "ppo.norm_adv": False, "imitation.random_hold": 10,
@@ -203,13 +209,14 @@ def _python(code: str) -> str:
 
 def test_config_is_below_tasks_and_the_optional_families_register_lazily():
     """hdtsil.config imports no task; importing tasks registers every family with its presets
-    and imports none of mujoco, ale_py, miniworld and pyglet (their envs import them when
-    built)."""
+    and imports none of mujoco, ale_py, miniworld, pyglet and robosuite (their envs import
+    them when built)."""
     out = _python(
         "import sys, hdtsil.config\n"
         "print('tasks' in sys.modules)\n"
         "import tasks\n"
-        "print(sorted({'mujoco', 'ale_py', 'miniworld', 'pyglet'} & set(sys.modules)))\n"
+        "optional = {'mujoco', 'ale_py', 'miniworld', 'pyglet', 'robosuite'}\n"
+        "print(sorted(optional & set(sys.modules)))\n"
         "print(tasks.default_config('pitfall').agent.net.encoder,"
         " tasks.default_config('pointmaze1').agent.ppo.lr)\n"
     )
