@@ -38,3 +38,19 @@ fi
 # and this CPU build of 2.13.0 lies on disk; a bare range would fetch a CUDA build instead.
 .venv/bin/python -m pip install --quiet torch==2.13.0
 .venv/bin/python -m pip install --quiet -e ".[test,navigation]"
+
+# Opt-in (HDTSIL_ROBOTS=1 bash scripts/setup.sh): the bin-picking task's environment, a second
+# virtual environment .venv-robots beside .venv, which stays as it is (robosuite 1.5.2 needs a
+# mujoco 3.3.x, .venv has mujoco 4). robosuite goes in without its declared dependencies (the
+# `robots` extra lists the ones it runs on; pyproject.toml says why).
+#   .venv-robots/bin/python -m pytest tests/tasks/test_bin_picking.py tests/tasks/test_point_maze.py
+if [ "${HDTSIL_ROBOTS:-0}" = 1 ]; then
+    if [ ! -x .venv-robots/bin/python ]; then
+        python3 -m venv .venv-robots
+    fi
+    ROBOTS=(.venv-robots/bin/python -m pip install --quiet)
+    .venv-robots/bin/python -m pip install --quiet --upgrade pip
+    "${ROBOTS[@]}" torch==2.13.0
+    "${ROBOTS[@]}" -e ".[test,robots]"
+    "${ROBOTS[@]}" --no-deps robosuite==1.5.2
+fi

@@ -80,10 +80,11 @@ about (1, 1, 0) / sqrt 2, the matrix ((0, 1, 0), (1, 0, 0), (0, 0, -1)): the gri
 straight down, its fingers closing along world y (robosuite's starting pose, within 5
 degrees)."""
 
-WORKSPACE: Final = ((-0.25, 0.35), (-0.55, 0.55), (0.8, 1.3))
+WORKSPACE: Final = ((-0.25, 0.35), (-0.55, 0.55), (0.775, 1.275))
 """(low, high) of x, y and z in metres, world frame: the embedding's ranges. They cover both
 bins (x -0.095 to 0.295, y -0.495 to 0.525, floors at z = 0.8) and the arm's reach above them;
-a position outside is clipped to the border."""
+a position outside is clipped to the border. z starts at 0.775 so that the box standing on a
+floor (its centre at 0.895) lies in the middle of a 5 cm cell, not on a border."""
 
 OBS_KEYS: Final = (
     ("robot0_joint_pos_sin", 7, 1.0),
@@ -157,7 +158,13 @@ def _robosuite() -> Any:
     logger = logging.getLogger("robosuite_logs")  # robosuite's own logger
     if not any(isinstance(f, _QuietRobosuite) for f in logger.filters):
         logger.addFilter(_QuietRobosuite())
-    return optional_module("robosuite", "robots", "the bin-picking task's envs")
+    try:
+        return optional_module("robosuite", "robots", "the bin-picking task's envs")
+    except ImportError as exc:
+        raise ImportError(
+            f"{exc}, and robosuite itself without its dependencies: pip install --no-deps "
+            "robosuite==1.5.2 (or HDTSIL_ROBOTS=1 bash scripts/setup.sh: .venv-robots)"
+        ) from exc
 
 
 def _mujoco() -> Any:

@@ -252,7 +252,7 @@ def test_starts_fill_the_square_in_the_left_bin_and_several_cells():
     box = np.concatenate([xy, np.full((len(xy), 1), 0.9)], axis=1)
     e = bp.embedding_of(eef, box, np.zeros(len(xy)), np.zeros(len(xy)))
     starts = {bytes(k) for k in bp.BIN_PICKING_SPEC.cell_keys(e)}
-    assert 4 <= len(starts) <= 12  # the highly random starts of Alg. 4-5: several start cells
+    assert len(starts) == 12  # 4 x 3 cells of the box: the random starts of Alg. 4-5
 
 
 def test_reset_is_seeded_and_check_env_is_clean(env):
