@@ -255,8 +255,9 @@ class _Sim:
         return bool(by_gripper.size and by_gripper.all())
 
     def in_bin(self) -> bool:
-        """robosuite's own success test of the box: in its compartment of the right bin, lower
-        than 10 cm above its floor, and the end-effector more than about 4 cm from it."""
+        """robosuite's own success test of the box: its centre inside its compartment of the
+        right bin and below z = 0.9 (standing on the floor), the end-effector more than
+        atanh(0.4) / 10 = 4.2 cm from it."""
         return bool(self.env._check_success())
 
     def get_state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -312,16 +313,17 @@ class BinPickingEnv(gymnasium.Env[np.ndarray, np.int64]):
         5 down (-z): robosuite's operational-space controller (OSC_POSE, its default gains) is
         given the target the end-effector's position plus ``move_step`` (0.05 m) along the
         axis, the orientation the gripper pointing straight down, for one agent step (1/20 s,
-        25 physics steps); the arm covers about 1.3 cm a step. 6 toggles the gripper's command
-        between open and closed (the arm's target is then where it is); robosuite's Panda
-        gripper ramps its fingers over about 10 steps. The gripper starts commanded open.
+        25 physics steps); once moving, the arm covers about 1.2 cm a step. 6 toggles the
+        gripper's command between open and closed (the arm's target is then where it is);
+        robosuite's Panda gripper ramps its fingers over about 10 steps. The gripper starts
+        commanded open.
 
     Rewards (C.5), after every step
         +0.5 when the box becomes held (it touches the gripper and nothing else: lifted by the
         fingers), -0.5 when a held box stops being held (opened, dropped or set down), +1 while
         the box is in its compartment by robosuite's own success test (its centre inside the
-        compartment and less than 10 cm above the bin, the end-effector over about 4 cm from
-        its centre). Nothing else.
+        compartment and below z = 0.9, i.e. standing on the floor, the end-effector over 4.2 cm
+        from its centre). Nothing else.
 
     Start and episode
         The box upright and unrotated (its 3 cm side between the fingers) at a position
