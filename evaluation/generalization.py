@@ -622,11 +622,27 @@ def combine(
                 row[m] = d["overall"][m]
                 row[f"{m}_ci"] = d["overall"][f"{m}_ci"]
             per_seed.append(row)
-        out_groups.append({
+        group = {
             "task": g["task"], "algo": g["algo"], "protocol": g["protocol"],
             "episodes_per_structure": runs[0][1]["episodes_per_structure"],
             "mean": mean, "per_structure": structures, "per_seed": per_seed,
-        })  # fmt: skip
+        }  # fmt: skip
+        points = [d.get("points") for _, d in runs]
+        if all(points):  # a test-time memory: every point's overall numbers over seeds
+            marks = [[p["memory_episodes"] for p in ps] for ps in points]
+            if any(m != marks[0] for m in marks):
+                raise ValueError(
+                    f"{runs[0][0]} and the others: memory measured at different points {marks}"
+                )
+            group["points"] = []
+            for j, episodes in enumerate(marks[0]):
+                row = {"memory_episodes": episodes, "seeds": len(runs)}
+                for m in METRICS:
+                    x = np.array([ps[j]["overall"][m] for ps in points])
+                    row[m] = float(x.mean())
+                    row[f"{m}_ci"] = bootstrap.ci(x)
+                group["points"].append(row)
+        out_groups.append(group)
     return {
         "format": TABLE_FORMAT,
         "version": VERSION,
@@ -664,6 +680,15 @@ def format_combined(doc: dict[str, Any]) -> str:
         "rows: that run's interval over its episodes (resampled within each structure)."
     )
     for g in doc["groups"]:
+        if "points" in g:
+            lines += ["", f"{g['task']}, {g['algo']}, {_protocol_label(g['protocol'])}: by "
+                      f"memory episodes, mean of {g['mean']['seeds']} seeds", "",
+                      "| memory episodes | normalised return | gold rate | apple-trap rate "
+                      "| return |", "|---|---|---|---|---|"]  # fmt: skip
+            for r in g["points"]:
+                cells = [_fmt(r[m], r[f"{m}_ci"], 3 if m == "normalized_return" else 2)
+                         for m in METRICS]  # fmt: skip
+                lines.append(f"| {r['memory_episodes']} | " + " | ".join(cells) + " |")
         lines += ["", f"{g['task']}, {g['algo']}, {_protocol_label(g['protocol'])}: per "
                   f"structure, mean of {g['mean']['seeds']} seeds", "",
                   "| structure | normalised return | gold rate | apple-trap rate | return |",

@@ -353,6 +353,12 @@ def test_cli_memory_reports_every_point(tmp_path, hier_run, capsys):
     rows = read_csv(out.with_suffix(".csv"))
     assert [r["memory_episodes"] for r in rows] == ["0"] * 8 + ["4"] * 8  # 6 + overall + seed
     assert "test-time memory of 4 episodes" in capsys.readouterr().out
+    table = combine([out], Bootstrap(100, 0))
+    (group,) = table["groups"]
+    assert [p["memory_episodes"] for p in group["points"]] == [0, 4]
+    for got, want in zip(group["points"], doc["points"], strict=True):
+        assert got["normalized_return"] == want["overall"]["normalized_return"]  # one seed
+    assert "| 4 | " in format_combined(table)
     base = ["generalization", str(hier_run), "--tasks", "val6", "--episodes", "1"]
     assert main([*base, "--points", "0,2"]) == 2
     assert "give --memory" in capsys.readouterr().err
