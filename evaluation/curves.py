@@ -50,7 +50,7 @@ HIERARCHY_PANELS: tuple[tuple[str, str], ...] = (
     ("avg_reward", "training average reward"),
     ("best_reward", "training best reward"),
     ("num_cells", "number of cells"),
-    ("test_norm_return", "test-set normalised return"),
+    ("test_norm_return", "zero-shot normalised return (hier.eval_task: val6 since 2026-12-22)"),
 )
 """Panels in the style of the paper's Figure 16 (hierarchical agent on the maze suites)."""
 
